@@ -1,0 +1,214 @@
+"""rtctl's configuration: frozen, validated records with the paper's values as defaults.
+
+Every field names its unit (in the name, or in ``unit=`` where the unit is awkward to spell,
+such as the modal nonlinear coefficients). Files are TOML; see ``examples/rtctl.toml`` and
+``rtctl config-schema`` for the full reference.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rtctl.errors import ConfigError
+from rtctl.schema import build, num
+
+__all__ = [
+    "Actuator",
+    "Dynamics",
+    "ModelConfig",
+    "ControllerConfig",
+    "LimitsConfig",
+    "AmplifierConfig",
+    "LoopConfig",
+    "RtctlConfig",
+    "load_toml",
+    "load_model",
+    "load_config",
+]
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """Geometry and materials of the bimorph (the paper's Table 1, part T226-H4-203X)."""
+
+    length_mm: float = num(24.53, unit="mm", gt=0, le=1000, doc="free length l")
+    width_mm: float = num(6.4, unit="mm", gt=0, le=1000, doc="width Y")
+    piezo_thickness_mm: float = num(0.265, unit="mm", gt=0, le=10, doc="one PZT layer, tp")
+    shim_thickness_mm: float = num(0.140, unit="mm", gt=0, le=10, doc="brass shim, tb")
+    piezo_density_kg_m3: float = num(7500.0, unit="kg/m^3", gt=0, le=30000)
+    shim_density_kg_m3: float = num(9000.0, unit="kg/m^3", gt=0, le=30000)
+    piezo_modulus_gpa: float = num(51.51, unit="GPa", gt=0, le=1000, doc="c11E")
+    shim_modulus_gpa: float = num(105.0, unit="GPa", gt=0, le=1000, doc="cb")
+    e31_c_m2: float = num(13.11, unit="C/m^2", gt=0, le=100, doc="piezoelectric constant")
+    eps33_nf_m: float = num(25.5, unit="nF/m", gt=0, le=1e4, doc="permittivity (reported only)")
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """The single-mode equation (21) in the mass-normalised modal coordinate q (m*kg^0.5).
+
+    Signs follow PAPER.md: softening k1 < 0, mu1 > 0 (damping grows with amplitude), and
+    k2 > 0 so that the quintic keeps the potential bounded at large amplitude (the paper
+    does not give its sign; it adds well under 1 % of stiffness in the range used).
+    """
+
+    natural_freq_rad_s: float = num(
+        2637.0, unit="rad/s", gt=0, le=1e6, doc="measured first natural frequency wn"
+    )
+    damping_ratio: float = num(
+        0.01, gt=0, lt=1, doc="linear damping ratio xi (not given by the paper: assumed Q=50)"
+    )
+    k1_modal: float = num(-6.94e17, unit="1/(s^2 m^2 kg)", ge=-1e22, le=1e22, doc="cubic stiffness")
+    k2_modal: float = num(
+        1.443e28, unit="1/(s^2 m^4 kg^2)", ge=-1e33, le=1e33, doc="quintic stiffness"
+    )
+    mu1_modal: float = num(
+        6.28e13, unit="1/(s m^2 kg)", ge=0, le=1e18, doc="amplitude-dependent damping"
+    )
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """A plant description: what the controller believes, or what the simulator is."""
+
+    actuator: Actuator = field(default_factory=Actuator)
+    dynamics: Dynamics = field(default_factory=Dynamics)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains of the boundary-layer sliding-mode law (31) and the observer (38)-(39).
+
+    The state is the tip displacement. K and Phi are in tip millimetres so that the paper's
+    K = 75,000 (Table 2) reads as printed (PAPER.md point 5). lambda and Phi are not given
+    by the paper; the defaults are justified in docs/controller.md.
+    """
+
+    lambda_rad_s: float = num(4000.0, unit="rad/s", gt=0, le=1e5, doc="sliding surface slope")
+    switching_gain_mm_s2: float = num(
+        75000.0, unit="mm/s^2 (tip)", gt=0, le=1e9, doc="K of eq. (31)"
+    )
+    boundary_layer_mm_s: float = num(
+        7.5, unit="mm/s (tip)", gt=0, le=1e6, doc="Phi: width of the saturation in s"
+    )
+    observer_gain_rad_s: float = num(2800.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
+    b_min_ratio: float = num(
+        1.0, gt=0, le=1, doc="lower bound of the input gain b as a fraction of the model's"
+    )
+    b_max_ratio: float = num(
+        1.0, ge=1, le=100, doc="upper bound of b as a multiple of the model's; b_hat=sqrt(min*max)"
+    )
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Limits on the actuator voltage (the amplifier's output, i.e. the plant's input)."""
+
+    voltage_min_v: float = num(-90.0, unit="V", ge=-1e4, le=0)
+    voltage_max_v: float = num(90.0, unit="V", ge=0, le=1e4)
+    slew_v_per_s: float = num(
+        4e5, unit="V/s", gt=0, le=1e9, doc="largest voltage change rate (20 V per 50 us sample)"
+    )
+
+    def __post_init__(self) -> None:
+        if self.voltage_max_v <= self.voltage_min_v:
+            raise ConfigError("voltage_max_v", "must be greater than voltage_min_v")
+
+
+@dataclass(frozen=True)
+class AmplifierConfig:
+    """The linear piezo amplifier between the DAQ output and the actuator (EPA-104-230)."""
+
+    gain_v_per_v: float = num(20.0, unit="V/V", gt=0, le=1e4, doc="voltage gain (unverified)")
+    input_min_v: float = num(-10.0, unit="V", ge=-100, le=0)
+    input_max_v: float = num(10.0, unit="V", ge=0, le=100)
+    output_limit_v: float = num(200.0, unit="V", gt=0, le=1e4, doc="+- output swing")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The control loop's timing."""
+
+    rate_hz: float = num(20000.0, unit="Hz", ge=100, le=200000, doc="sample rate")
+    computation_delay_samples: int = num(
+        0, integer=True, ge=0, le=1, doc="0: the new voltage applies at once; 1: a sample later"
+    )
+
+    @property
+    def dt_s(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class RtctlConfig:
+    """The whole controller configuration (the daemon's and the offline simulation's)."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    amplifier: AmplifierConfig = field(default_factory=AmplifierConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+
+    def __post_init__(self) -> None:
+        amp = self.amplifier
+        lo = max(amp.gain_v_per_v * amp.input_min_v, -amp.output_limit_v)
+        hi = min(amp.gain_v_per_v * amp.input_max_v, amp.output_limit_v)
+        if self.limits.voltage_min_v < lo:
+            raise ConfigError(
+                "limits.voltage_min_v",
+                f"{self.limits.voltage_min_v:g} V is beyond what the amplifier can produce: "
+                f"allowed [{lo:g}, 0] V",
+            )
+        if self.limits.voltage_max_v > hi:
+            raise ConfigError(
+                "limits.voltage_max_v",
+                f"{self.limits.voltage_max_v:g} V is beyond what the amplifier can produce: "
+                f"allowed [0, {hi:g}] V",
+            )
+        dt = self.loop.dt_s
+        c = self.controller
+        # Discrete-time stability: each continuous rate must stay well below the sample rate.
+        for name, rate in (
+            ("controller.lambda_rad_s", c.lambda_rad_s),
+            ("controller.observer_gain_rad_s", c.observer_gain_rad_s),
+        ):
+            if rate * dt > 0.5:
+                raise ConfigError(
+                    name, f"{rate:g} rad/s is too fast for {self.loop.rate_hz:g} Hz: "
+                    f"allowed (0, {0.5 / dt:g}] rad/s (rate*dt <= 0.5)",
+                )
+        layer_rate = c.switching_gain_mm_s2 / c.boundary_layer_mm_s
+        if layer_rate * dt > 1.0:
+            raise ConfigError(
+                "controller.boundary_layer_mm_s",
+                f"K/Phi = {layer_rate:g} 1/s would chatter at {self.loop.rate_hz:g} Hz: "
+                f"allowed Phi >= {c.switching_gain_mm_s2 * dt:g} mm/s (K*dt/Phi <= 1)",
+            )
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a syntax error becomes a ConfigError naming the file."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(str(p), "file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(p), f"not valid TOML: {exc}") from None
+
+
+def load_model(source: str | Path | Mapping[str, Any] | None = None) -> ModelConfig:
+    """A plant description from a TOML file (sections [actuator], [dynamics]) or a mapping."""
+    data = load_toml(source) if isinstance(source, str | Path) else source
+    return build(ModelConfig, data)
+
+
+def load_config(source: str | Path | Mapping[str, Any] | None = None) -> RtctlConfig:
+    """The controller configuration from a TOML file or a mapping; defaults where absent."""
+    data = load_toml(source) if isinstance(source, str | Path) else source
+    return build(RtctlConfig, data)

@@ -1,0 +1,30 @@
+"""The one exception tree of rtctl.
+
+Every error a user can cause derives from :class:`RtctlError`, so a caller (CLI, service,
+client) can catch one type and print a message that already says what to fix.
+"""
+
+from __future__ import annotations
+
+__all__ = ["RtctlError", "ConfigError", "SimulationError"]
+
+
+class RtctlError(Exception):
+    """Base of every error rtctl raises on purpose."""
+
+
+class ConfigError(RtctlError, ValueError):
+    """A configuration value is missing, malformed or out of its allowed range.
+
+    ``field`` is the dotted path of the offending value (``controller.lambda_rad_s``), so
+    the message can point at the exact line of a TOML file or the exact CLI option.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        self.reason = message
+        super().__init__(f"{field}: {message}")
+
+
+class SimulationError(RtctlError):
+    """A run cannot be evaluated as asked (for example too short for a steady state)."""

@@ -1,0 +1,110 @@
+"""The unpaced closed loop: controller ticks against the simulated plant, as fast as possible.
+
+Sensor (resolution, noise), amplifier (gain error, saturation), computation delay and a
+matched disturbance sit between the controller and the plant exactly where the rig has
+them, so the same control_tick sees the same kind of signals.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rtctl.kernels.jit import kernel
+from rtctl.kernels.layout import C_DT
+from rtctl.kernels.plant import plant_step
+from rtctl.kernels.tick import control_tick
+
+__all__ = [
+    "closed_loop",
+    "quantize",
+    "TRACE_COLUMNS",
+    "S_RESOLUTION",
+    "S_NOISE",
+    "S_GAIN_RATIO",
+    "S_OUT_LIMIT",
+    "S_DIST_AMP",
+    "S_DIST_FREQ",
+    "S_DIST_OFFSET",
+    "S_DELAY",
+    "S_SUBSTEPS",
+    "S_SIZE",
+]
+
+# Simulation environment array.
+S_RESOLUTION = 0  # sensor quantum, m (0: none)
+S_NOISE = 1  # sensor noise standard deviation, m
+S_GAIN_RATIO = 2  # actual / nominal amplifier gain
+S_OUT_LIMIT = 3  # amplifier output saturation, V
+S_DIST_AMP = 4  # matched disturbance amplitude, equivalent plant volts
+S_DIST_FREQ = 5  # its frequency, rad/s
+S_DIST_OFFSET = 6  # its constant part, V
+S_DELAY = 7  # computation delay, samples (0 or 1)
+S_SUBSTEPS = 8  # RK4 substeps per sample
+S_SIZE = 9
+
+TRACE_COLUMNS = ("t_s", "x_m", "v_m_s", "y_m", "xd_m", "v_hat_m_s", "u_v", "s_m_s", "applied_v")
+
+
+@kernel
+def quantize(x: float, quantum: float) -> float:
+    """Round to the sensor's resolution (no-op for quantum 0)."""
+    if quantum <= 0.0:
+        return x
+    return quantum * math.floor(x / quantum + 0.5)
+
+
+@kernel
+def closed_loop(
+    n_ticks: int,
+    plant_state: np.ndarray,
+    plant_m: np.ndarray,
+    model_m: np.ndarray,
+    c: np.ndarray,
+    ref: np.ndarray,
+    env: np.ndarray,
+    obs: np.ndarray,
+    seed: int,
+    trace: np.ndarray,
+) -> None:
+    """Run ``n_ticks`` samples; row k of ``trace`` holds TRACE_COLUMNS at t = k dt."""
+    np.random.seed(seed)
+    dt = c[C_DT]
+    substeps = int(env[S_SUBSTEPS])
+    delay = int(env[S_DELAY])
+    u_prev = 0.0  # last controller output
+    applied = 0.0  # plant voltage (as commanded) over the last interval
+    pending = 0.0  # output waiting for the one-sample delay
+    for k in range(n_ticks):
+        t = k * dt
+        x = plant_state[0]
+        y = x
+        if env[S_NOISE] > 0.0:
+            y += env[S_NOISE] * np.random.standard_normal()
+        y = quantize(y, env[S_RESOLUTION])
+        u, s, xd, v_hat = control_tick(t, y, applied, u_prev, obs, ref, c, model_m)
+        if delay == 0:
+            applied = u
+        else:
+            applied = pending
+            pending = u
+        u_prev = u
+        volts = applied * env[S_GAIN_RATIO]
+        lim = env[S_OUT_LIMIT]
+        if volts > lim:
+            volts = lim
+        elif volts < -lim:
+            volts = -lim
+        volts += env[S_DIST_OFFSET] + env[S_DIST_AMP] * math.sin(env[S_DIST_FREQ] * (t + 0.5 * dt))
+        row = trace[k]
+        row[0] = t
+        row[1] = x
+        row[2] = plant_state[1]
+        row[3] = y
+        row[4] = xd
+        row[5] = v_hat
+        row[6] = u
+        row[7] = s
+        row[8] = applied
+        plant_step(plant_state, volts, dt, substeps, plant_m)

@@ -1,0 +1,50 @@
+"""Index layout of the float64 arrays the compiled kernels take instead of Python objects.
+
+Numba freezes module-level integers as compile-time constants, so ``m[M_WN2]`` costs the
+same as a local variable. Each array is built in exactly one place (the ``*_array``
+helpers of rtctl.model, rtctl.controller, rtctl.reference) and read only through these
+names.
+"""
+
+# Model in tip coordinates (SI, tip metres): x'' = f(x, x') + b*V.
+M_MU = 0  # linear damping mu = 2 xi wn, 1/s
+M_MU1 = 1  # amplitude-dependent damping, 1/(s m^2)
+M_WN2 = 2  # wn^2, 1/s^2
+M_K1 = 3  # cubic stiffness, 1/(s^2 m^2)
+M_K2 = 4  # quintic stiffness, 1/(s^2 m^4)
+M_B = 5  # input gain b = phi1(l)*mpi, m/(s^2 V)
+M_SIZE = 6
+
+# Controller and observer gains, in SI tip units.
+C_LAMBDA = 0  # rad/s
+C_K = 1  # switching gain, m/s^2
+C_PHI = 2  # boundary layer, m/s
+C_BHAT = 3  # b_hat = sqrt(b_min*b_max), m/(s^2 V)
+C_H = 4  # observer gain, rad/s
+C_VMIN = 5  # voltage limits, V
+C_VMAX = 6
+C_DV = 7  # largest voltage change per sample, V
+C_DT = 8  # sample period, s
+C_SIZE = 9
+
+# Observer state.
+O_W = 0  # observer internal state w, m/s
+O_Y = 1  # position at the previous sample, m
+O_V = 2  # velocity estimate x2_hat, m/s
+O_READY = 3  # 0 until the first sample initialised it
+O_SIZE = 4
+
+# Reference: a header then up to R_MAX_COMPONENTS sine components.
+R_KIND = 0  # one of REF_*
+R_T0 = 1  # start time, s
+R_RAMP = 2  # ramp-in (sines) or transition (step) duration, s
+R_OFFSET = 3  # constant offset / hold value / step start, m
+R_TARGET = 4  # step end value, m
+R_NCOMP = 5  # number of sine components
+R_HEADER = 6
+R_MAX_COMPONENTS = 16
+R_SIZE = R_HEADER + 3 * R_MAX_COMPONENTS  # (amplitude m, freq rad/s, phase rad) each
+
+REF_HOLD = 0.0
+REF_SINES = 1.0
+REF_STEP = 2.0

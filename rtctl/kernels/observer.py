@@ -1,0 +1,80 @@
+"""The reduced-order high-gain velocity observer, eqs. (38), (39), (42).
+
+Discretisation (PAPER.md point 7). A plain Euler step with y held over the sample puts a
+half-sample lag on the position the observer sees: at 2.5 krad/s and 20 kHz that is a
+0.06 rad phase error, several percent of the velocity. Here each tick integrates eq. (38)
+from the previous sample to this one with RK4, the measurement interpolated linearly
+between the two samples (both known at this tick) and the voltage that was actually applied
+over that interval held. The estimate's error is then O((w dt)^2) of the velocity, under
+0.1 % at 2.8 krad/s (tests/test_observer.py measures it).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtctl.kernels.jit import kernel
+from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y
+from rtctl.kernels.plant import drift
+
+__all__ = ["observer_reset", "observer_step", "observer_step_euler"]
+
+
+@kernel
+def observer_reset(o: np.ndarray) -> None:
+    """Forget the past: the next sample re-initialises the observer at zero velocity."""
+    o[:] = 0.0
+
+
+@kernel
+def _w_dot(w: float, y: float, volts: float, h: float, m: np.ndarray) -> float:
+    """Eq. (38): w' = -h (w + h y) + f0(y, w + h y, u)."""
+    v_hat = w + h * y
+    return -h * v_hat + drift(y, v_hat, m) + m[M_B] * volts
+
+
+@kernel
+def observer_step(
+    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: np.ndarray
+) -> float:
+    """Take the sample ``y`` (tip m) and return the velocity estimate x2_hat (m/s).
+
+    ``applied_volts`` is the plant voltage that was in effect since the previous sample.
+    """
+    if o[O_READY] == 0.0:
+        o[O_W] = -h * y  # x2_hat = 0 at start
+        o[O_Y] = y
+        o[O_V] = 0.0
+        o[O_READY] = 1.0
+        return 0.0
+    y0 = o[O_Y]
+    y_half = 0.5 * (y0 + y)
+    w = o[O_W]
+    k1 = _w_dot(w, y0, applied_volts, h, m)
+    k2 = _w_dot(w + 0.5 * dt * k1, y_half, applied_volts, h, m)
+    k3 = _w_dot(w + 0.5 * dt * k2, y_half, applied_volts, h, m)
+    k4 = _w_dot(w + dt * k3, y, applied_volts, h, m)
+    w = w + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    v_hat = w + h * y
+    o[O_W] = w
+    o[O_Y] = y
+    o[O_V] = v_hat
+    return v_hat
+
+
+@kernel
+def observer_step_euler(
+    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: np.ndarray
+) -> float:
+    """The naive forward-Euler discretisation with y held, kept as the documented baseline."""
+    if o[O_READY] == 0.0:
+        o[O_W] = -h * y
+        o[O_Y] = y
+        o[O_V] = 0.0
+        o[O_READY] = 1.0
+        return 0.0
+    w = o[O_W] + dt * _w_dot(o[O_W], o[O_Y], applied_volts, h, m)
+    o[O_W] = w
+    o[O_Y] = y
+    o[O_V] = w + h * y
+    return o[O_V]

@@ -1,0 +1,50 @@
+"""The single-mode plant, eq. (21), in tip coordinates, and its RK4 step.
+
+``drift`` is f(X) of eq. (25); the observer and the controller call the same function
+with their own model array, so there is one implementation of the physics.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtctl.kernels.jit import kernel
+from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
+
+__all__ = ["drift", "acceleration", "plant_step"]
+
+
+@kernel
+def drift(x: float, v: float, m: np.ndarray) -> float:
+    """f(x, x') = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 (tip metres, m/s^2)."""
+    x2 = x * x
+    return -(m[M_MU] + m[M_MU1] * x2) * v - x * (m[M_WN2] + x2 * (m[M_K1] + m[M_K2] * x2))
+
+
+@kernel
+def acceleration(x: float, v: float, volts: float, m: np.ndarray) -> float:
+    """x'' of the plant for an input voltage (the amplifier's output)."""
+    return drift(x, v, m) + m[M_B] * volts
+
+
+@kernel
+def plant_step(state: np.ndarray, volts: float, dt: float, substeps: int, m: np.ndarray) -> None:
+    """Advance ``state`` = [x, x'] by ``dt`` with the voltage held, in RK4 substeps."""
+    h = dt / substeps
+    x = state[0]
+    v = state[1]
+    for _ in range(substeps):
+        a1 = acceleration(x, v, volts, m)
+        x2 = x + 0.5 * h * v
+        v2 = v + 0.5 * h * a1
+        a2 = acceleration(x2, v2, volts, m)
+        x3 = x + 0.5 * h * v2
+        v3 = v + 0.5 * h * a2
+        a3 = acceleration(x3, v3, volts, m)
+        x4 = x + h * v3
+        v4 = v + h * a3
+        a4 = acceleration(x4, v4, volts, m)
+        x = x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
+        v = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    state[0] = x
+    state[1] = v

@@ -1,0 +1,209 @@
+"""Declarative, validated configuration records.
+
+A record is a frozen dataclass whose fields are declared with :func:`num` (a bounded finite
+number), :func:`choice` (one of a fixed set of strings) or a nested record. :func:`build`
+turns a mapping (a parsed TOML table, CLI overrides) into a record and refuses anything
+else with a :class:`~rtctl.errors.ConfigError` that names the dotted field and the allowed
+range: unknown keys, wrong types, NaN or infinity, values outside their bounds.
+
+Keeping the bounds next to the field means the documentation (``describe``), the error
+messages and the check itself can never disagree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from collections.abc import Mapping
+from typing import Any, TypeVar
+
+from rtctl.errors import ConfigError
+
+__all__ = ["num", "choice", "build", "replace", "to_dict", "describe", "Record"]
+
+Record = Any  # a frozen dataclass instance declared with num()/choice()
+T = TypeVar("T")
+
+_META = "rtctl"
+
+
+@dataclasses.dataclass(frozen=True)
+class _NumSpec:
+    unit: str
+    doc: str
+    lo: float | None
+    hi: float | None
+    lo_open: bool
+    hi_open: bool
+    integer: bool
+
+    def allowed(self) -> str:
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        left = "(" if self.lo_open or self.lo is None else "["
+        right = ")" if self.hi_open or self.hi is None else "]"
+        kind = "an integer" if self.integer else "a finite number"
+        unit = f" {self.unit}" if self.unit else ""
+        return f"{kind} in {left}{lo}, {hi}{right}{unit}"
+
+    def check(self, path: str, value: Any) -> float | int:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        if self.integer:
+            if isinstance(value, float):
+                if not value.is_integer():
+                    raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+                value = int(value)
+        else:
+            value = float(value)
+            if not math.isfinite(value):
+                raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        too_low = self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo)
+        too_high = self.hi is not None and (value >= self.hi if self.hi_open else value > self.hi)
+        if too_low or too_high:
+            raise ConfigError(path, f"{value!r} is out of range: expected {self.allowed()}")
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class _ChoiceSpec:
+    options: tuple[str, ...]
+    doc: str
+
+    def allowed(self) -> str:
+        return "one of " + ", ".join(repr(o) for o in self.options)
+
+    def check(self, path: str, value: Any) -> str:
+        if value not in self.options or not isinstance(value, str):
+            raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        return str(value)
+
+
+def num(
+    default: float,
+    *,
+    unit: str = "",
+    doc: str = "",
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    le: float | None = None,
+    integer: bool = False,
+) -> Any:
+    """A numeric field with a default, a unit and bounds (``gt``/``ge``/``lt``/``le``)."""
+    spec = _NumSpec(
+        unit=unit,
+        doc=doc,
+        lo=gt if gt is not None else ge,
+        hi=lt if lt is not None else le,
+        lo_open=gt is not None,
+        hi_open=lt is not None,
+        integer=integer,
+    )
+    spec.check("<default>", default)
+    return dataclasses.field(default=default, metadata={_META: spec})
+
+
+def choice(default: str, options: tuple[str, ...], *, doc: str = "") -> Any:
+    """A string field restricted to ``options``."""
+    return dataclasses.field(default=default, metadata={_META: _ChoiceSpec(options, doc)})
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _record_tuple(hint: Any) -> Any:
+    """X for a ``tuple[X, ...]`` hint whose X is a record, else None."""
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+            return args[0]
+    return None
+
+
+def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -> T:
+    """Validate ``data`` against record type ``cls`` and return the record.
+
+    Missing keys take their defaults; nested records are built recursively; the record's
+    own ``__post_init__`` may add cross-field checks (raising ConfigError).
+    """
+    data = {} if data is None else data
+    if not isinstance(data, Mapping):
+        raise ConfigError(path or "<root>", f"expected a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{path}.{unknown[0]}" if path else unknown[0]
+        raise ConfigError(where, f"unknown key; allowed keys: {', '.join(sorted(fields))}")
+    hints = _hints(cls)
+    values: dict[str, Any] = {}
+    for name, f in fields.items():
+        sub = f"{path}.{name}" if path else name
+        spec = f.metadata.get(_META)
+        if spec is not None:
+            if name in data:
+                values[name] = spec.check(sub, data[name])
+        elif dataclasses.is_dataclass(hints[name]):
+            values[name] = build(hints[name], data.get(name), sub)
+        elif _record_tuple(hints[name]) is not None and name in data:
+            items = data[name]
+            if not isinstance(items, list | tuple):
+                raise ConfigError(sub, f"expected a list of tables, got {items!r}")
+            item_cls = _record_tuple(hints[name])
+            values[name] = tuple(build(item_cls, it, f"{sub}[{i}]") for i, it in enumerate(items))
+        elif name in data:
+            raise ConfigError(sub, "this field cannot be set")
+    try:
+        return cls(**values)
+    except ConfigError as exc:
+        if path and not exc.field.startswith(path):
+            raise ConfigError(f"{path}.{exc.field}", exc.reason) from None
+        raise
+
+
+def replace(record: T, overrides: Mapping[str, Any], path: str = "") -> T:
+    """A copy of ``record`` with ``overrides`` (a possibly nested mapping) validated and applied."""
+    merged = _merge(to_dict(record), overrides)
+    return build(type(record), merged, path)
+
+
+def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def to_dict(record: Any) -> dict[str, Any]:
+    """The record as plain nested dicts (TOML/JSON friendly)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(record):
+        value = getattr(record, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = [to_dict(v) if dataclasses.is_dataclass(v) else v for v in value]
+        else:
+            out[f.name] = value
+    return out
+
+
+def describe(cls: type, path: str = "") -> list[tuple[str, str, str]]:
+    """(dotted field, allowed values, doc) for every field of ``cls``: the schema reference."""
+    rows: list[tuple[str, str, str]] = []
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        sub = f"{path}.{f.name}" if path else f.name
+        spec = f.metadata.get(_META)
+        if spec is not None:
+            rows.append((sub, spec.allowed(), spec.doc))
+        elif dataclasses.is_dataclass(hints[f.name]):
+            rows.extend(describe(hints[f.name], sub))
+        elif _record_tuple(hints[f.name]) is not None:
+            rows.extend(describe(_record_tuple(hints[f.name]), f"{sub}[]"))
+    return rows
