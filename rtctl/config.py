@@ -85,17 +85,21 @@ class ControllerConfig:
 
     The state is the tip displacement. K and Phi are in tip millimetres so that the paper's
     K = 75,000 (Table 2) reads as printed (PAPER.md point 5). lambda and Phi are not given
-    by the paper; the defaults are justified in docs/controller.md.
+    by the paper. The paper's observer gain h = 2,800 rad/s is about the tracking frequency
+    itself, which lets a 3 % error in wn through as a 4-5 % tracking error; the defaults
+    raise h and lambda to 8,000 rad/s (0.4 of the sample rate in rad/sample) and set
+    K/Phi = 20,000 1/s. docs/controller.md gives the analysis and bench/tracking.py the
+    figures; examples/paper-gains.toml holds the paper's set.
     """
 
-    lambda_rad_s: float = num(4000.0, unit="rad/s", gt=0, le=1e5, doc="sliding surface slope")
+    lambda_rad_s: float = num(8000.0, unit="rad/s", gt=0, le=1e5, doc="sliding surface slope")
     switching_gain_mm_s2: float = num(
         75000.0, unit="mm/s^2 (tip)", gt=0, le=1e9, doc="K of eq. (31)"
     )
     boundary_layer_mm_s: float = num(
-        7.5, unit="mm/s (tip)", gt=0, le=1e6, doc="Phi: width of the saturation in s"
+        3.75, unit="mm/s (tip)", gt=0, le=1e6, doc="Phi: width of the saturation in s"
     )
-    observer_gain_rad_s: float = num(2800.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
+    observer_gain_rad_s: float = num(8000.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
     b_min_ratio: float = num(
         1.0, gt=0, le=1, doc="lower bound of the input gain b as a fraction of the model's"
     )

@@ -138,7 +138,7 @@ def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float
     if periods < MIN_STEADY_PERIODS:
         need = earliest + MIN_STEADY_PERIODS * period
         raise SimulationError(
-            f"seconds: {seconds:g} s holds only {periods:.1f} steady-state periods after the "
+            f"seconds: {seconds:g} s holds only {max(periods, 0.0):.1f} steady-state periods after the "
             f"ramp; need at least {MIN_STEADY_PERIODS}: use seconds >= {need:.4g}"
         )
     return start, seconds, periods

@@ -1,0 +1,164 @@
+"""The ``rtctl`` command line: ``model``, ``sim`` and ``config-schema``.
+
+Options override files, files override defaults, and everything passes through the same
+validation, so an error names the field (and the option that set it) and its allowed range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
+from rtctl.errors import ConfigError, RtctlError
+from rtctl.reference import Trajectory
+from rtctl.report import format_model, format_sim
+from rtctl.schema import build, describe, replace
+from rtctl.sim import SimConfig, simulate
+
+__all__ = ["main"]
+
+# CLI option -> dotted path inside {"config", "trajectory", "sim"}
+_SIM_OPTIONS: dict[str, tuple[str, type]] = {
+    "kind": ("trajectory.kind", str),
+    "amplitude_um": ("trajectory.amplitude_um", float),
+    "freq_rad_s": ("trajectory.freq_rad_s", float),
+    "phase_rad": ("trajectory.phase_rad", float),
+    "offset_um": ("trajectory.offset_um", float),
+    "target_um": ("trajectory.target_um", float),
+    "ramp_s": ("trajectory.ramp_s", float),
+    "seconds": ("sim.seconds", float),
+    "substeps": ("sim.substeps", int),
+    "seed": ("sim.seed", int),
+    "resolution_nm": ("sim.sensor.resolution_nm", float),
+    "noise_nm": ("sim.sensor.noise_nm_rms", float),
+    "disturbance_v": ("sim.disturbance.amplitude_v", float),
+    "disturbance_freq_rad_s": ("sim.disturbance.freq_rad_s", float),
+    "amplifier_gain_ratio": ("sim.amplifier_gain_ratio", float),
+    "delay_samples": ("config.loop.computation_delay_samples", int),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("model", help="print the modal model derived from Table 1")
+    src = m.add_mutually_exclusive_group()
+    src.add_argument("--config", type=Path, help="rtctl TOML config (uses its [model])")
+    src.add_argument("--model", type=Path, help="model TOML ([actuator], [dynamics])")
+    m.add_argument("--json", action="store_true", help="machine-readable output")
+
+    s = sub.add_parser("sim", help="offline closed-loop simulation on the compiled kernels")
+    s.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
+    s.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
+    s.add_argument("--plant", type=Path, help="plant TOML in the model schema (mismatch)")
+    for opt, (path, typ) in _SIM_OPTIONS.items():
+        s.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--save", type=Path, help="write the trace to this .npz file")
+
+    sub.add_parser("config-schema", help="list every configuration field and its range")
+    return p
+
+
+def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    node = tree
+    *parents, leaf = dotted.split(".")
+    for key in parents:
+        node = node.setdefault(key, {})
+    node[leaf] = value
+
+
+_OPTION_OF_FIELD = {
+    path.removeprefix("config."): "--" + opt.replace("_", "-")
+    for opt, (path, _) in _SIM_OPTIONS.items()
+}
+
+
+def _option_for(field: str) -> str:
+    """' (--option)' when a CLI option sets this dotted field, so the user knows what to fix."""
+    opt = _OPTION_OF_FIELD.get(field)
+    return f" ({opt})" if opt else ""
+
+
+def _cmd_model(args: argparse.Namespace) -> int:
+    from rtctl.model import modal_model
+
+    cfg: ModelConfig = (
+        load_config(args.config).model if args.config else load_model(args.model)
+    )
+    model = modal_model(cfg)
+    if args.json:
+        from rtctl.schema import to_dict
+
+        print(json.dumps({"input": to_dict(cfg), "derived": model.as_dict()}, indent=2))
+    else:
+        print(format_model(cfg, model))
+    return 0
+
+
+def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimConfig, Any]:
+    scenario = load_toml(args.scenario) if args.scenario else {}
+    unknown = sorted(set(scenario) - {"trajectory", "sim", "plant"})
+    if unknown:
+        raise ConfigError(f"{args.scenario}:{unknown[0]}", "unknown section; allowed: trajectory, sim, plant")
+    over: dict[str, Any] = {}
+    for opt, (path, _) in _SIM_OPTIONS.items():
+        value = getattr(args, opt)
+        if value is not None:
+            _set(over, path, value)
+    cfg = load_config(args.config)
+    if "config" in over:
+        cfg = replace(cfg, over["config"])
+    traj = build(Trajectory, {**scenario.get("trajectory", {}), **over.get("trajectory", {})}, "trajectory")
+    sim_data = scenario.get("sim", {})
+    sim = replace(build(SimConfig, sim_data, "sim"), over.get("sim", {}), "sim")
+    plant: ModelConfig | None = None
+    if args.plant:
+        plant = load_model(args.plant)
+    elif "plant" in scenario:
+        plant = build(ModelConfig, scenario["plant"], "plant")
+    return cfg, traj, sim, plant
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    cfg, traj, sim, plant = _sim_inputs(args)
+    result = simulate(cfg, traj, sim, plant)
+    if args.save:
+        result.save(args.save)
+    if args.json:
+        print(json.dumps({"metrics": result.metrics.as_dict(), **result.meta}, indent=2))
+    else:
+        print(format_sim(cfg, traj, sim, args.plant or ("scenario [plant]" if plant else None), result))
+    return 0
+
+
+def _cmd_schema(_: argparse.Namespace) -> int:
+    for title, cls in (("config", RtctlConfig), ("trajectory", Trajectory), ("sim", SimConfig)):
+        print(f"[{title}]")
+        for field, allowed, doc in describe(cls):
+            print(f"  {field:42s} {allowed}" + (f"  -- {doc}" if doc else ""))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the process exit code."""
+    args = _parser().parse_args(argv)
+    handlers = {"model": _cmd_model, "sim": _cmd_sim, "config-schema": _cmd_schema}
+    try:
+        return handlers[args.command](args)
+    except ConfigError as exc:
+        print(f"rtctl: invalid {exc.field}{_option_for(exc.field)}: {exc.reason}", file=sys.stderr)
+        return 2
+    except RtctlError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""Human-readable reports of the model and of a simulation run (the CLI's text output)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rtctl.config import ModelConfig, RtctlConfig
+from rtctl.model import ModalModel
+from rtctl.reference import Trajectory
+from rtctl.sim import SimConfig, SimResult
+
+__all__ = ["format_model", "format_sim"]
+
+
+def format_model(cfg: ModelConfig, m: ModalModel) -> str:
+    """The Table 1 inputs, the identified coefficients and every derived constant, with units."""
+    a, d = cfg.actuator, cfg.dynamics
+    gap = 100.0 * (m.omega1_theory_rad_s / m.wn_rad_s - 1.0)
+    rows = [
+        "actuator (Table 1)",
+        f"  length l                 {a.length_mm:g} mm",
+        f"  width Y                  {a.width_mm:g} mm",
+        f"  PZT / shim thickness     {a.piezo_thickness_mm:g} / {a.shim_thickness_mm:g} mm",
+        f"  PZT / shim density       {a.piezo_density_kg_m3:g} / {a.shim_density_kg_m3:g} kg/m^3",
+        f"  c11E / cb                {a.piezo_modulus_gpa:g} / {a.shim_modulus_gpa:g} GPa",
+        f"  e31                      {a.e31_c_m2:g} C/m^2",
+        "dynamics (eq. 21, modal coordinate q in m kg^0.5)",
+        f"  wn (measured, used)      {d.natural_freq_rad_s:g} rad/s",
+        f"  omega1 (Table 1 beam)    {m.omega1_theory_rad_s:.1f} rad/s  ({gap:+.1f} % vs measured)",
+        f"  damping ratio xi         {d.damping_ratio:g}  (assumed; mu = {m.mu_per_s:.4g} 1/s)",
+        f"  k1                       {d.k1_modal:.4g} 1/(s^2 m^2 kg)",
+        f"  k2                       {d.k2_modal:.4g} 1/(s^2 m^4 kg^2)",
+        f"  mu1                      {d.mu1_modal:.4g} 1/(s m^2 kg)",
+        "derived",
+        f"  bending stiffness CIe    {m.bending_stiffness_n_m2:.6g} N m^2",
+        f"  mass per length rhoAe    {m.mass_per_length_kg_m:.6g} kg/m  (beam {m.beam_mass_kg * 1e3:.4g} g)",
+        f"  eta1                     {m.mode_norm_eta1:.6g} kg^-0.5",
+        f"  phi1(l)                  {m.tip_mode_phi_l:.6g} kg^-0.5  (tip m per unit q)",
+        f"  phi1'(l)                 {m.tip_slope_dphi_l:.6g} m^-1 kg^-0.5",
+        f"  Mp                       {m.coupling_mp:.6g} N m/V",
+        f"  mpi                      {m.modal_input_mpi:.6g} m kg^0.5 s^-2 V^-1",
+        f"  b (tip)                  {m.b_tip_m_s2_per_v:.6g} m/s^2 per V",
+        f"  static tip deflection    {m.static_tip_um_per_v:.4g} um/V",
+        f"  linear resonant gain     {m.resonant_tip_um_per_v:.4g} um/V  (Q = {1 / (2 * m.damping_ratio):g})",
+        f"  1 um tip                 q = {m.q_from_tip_um(1.0):.6g} m kg^0.5",
+        "tip-coordinate coefficients (x'' = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 + b V)",
+        f"  mu1                      {m.mu1_tip_per_s_m2:.6g} 1/(s m^2)",
+        f"  k1                       {m.k1_tip_per_s2_m2:.6g} 1/(s^2 m^2)",
+        f"  k2                       {m.k2_tip_per_s2_m4:.6g} 1/(s^2 m^4)",
+    ]
+    return "\n".join(rows)
+
+
+def format_sim(
+    cfg: RtctlConfig, traj: Trajectory, sim: SimConfig, plant: Path | str | None, r: SimResult
+) -> str:
+    """One screen: what ran, then the paper's metrics over the steady-state window."""
+    m = r.metrics
+    amp = traj.amplitude_for_metric_um()
+    what = (
+        f"{traj.kind} {traj.amplitude_um:g} um at {traj.freq_rad_s:g} rad/s"
+        if traj.kind == "sine"
+        else f"{traj.kind} (amplitude {amp:g} um)"
+    )
+    ticks = r.trace.shape[0]
+    lim = cfg.limits
+    rows = [
+        f"rtctl sim: {what}, {sim.seconds:g} s = {ticks} ticks at {cfg.loop.rate_hz:g} Hz, "
+        f"computation delay {cfg.loop.computation_delay_samples} sample(s)",
+        f"plant: {plant if plant else 'the controller model itself (exact model)'}; "
+        f"sensor {sim.sensor.resolution_nm:g} nm, noise {sim.sensor.noise_nm_rms:g} nm rms; "
+        f"disturbance {sim.disturbance.amplitude_v:g} V",
+        f"steady-state window {m.window_start_s:.4f}-{m.window_end_s:.4f} s"
+        + (f" ({m.window_periods:.1f} periods)" if m.window_periods else ""),
+        f"tracking error      peak {m.peak_error_pct:.3f} %   rms {m.rms_error_pct:.3f} %"
+        f"   (of {amp:g} um)",
+        f"velocity estimate   peak {m.peak_velocity_error_pct:.3f} %   rms "
+        f"{m.rms_velocity_error_pct:.3f} %   (of peak velocity)",
+        f"voltage             peak {m.peak_voltage_v:.2f} V (run), {m.peak_voltage_steady_v:.2f} V "
+        f"(steady); largest step {m.max_step_v:.3f} V/sample; limits "
+        f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
+    ]
+    return "\n".join(rows)
