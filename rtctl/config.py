@@ -86,9 +86,9 @@ class ControllerConfig:
     The state is the tip displacement. K and Phi are in tip millimetres so that the paper's
     K = 75,000 (Table 2) reads as printed (PAPER.md point 5). lambda and Phi are not given
     by the paper. The paper's observer gain h = 2,800 rad/s is about the tracking frequency
-    itself, which lets a 3 % error in wn through as a 4-5 % tracking error; the defaults
-    raise h and lambda to 8,000 rad/s (0.4 of the sample rate in rad/sample) and set
-    K/Phi = 20,000 1/s. docs/controller.md gives the analysis and bench/tracking.py the
+    itself, which lets a 3 % error in wn through as a 4-7 % tracking error; the defaults
+    raise h to 10,000 rad/s and lambda to 8,000 rad/s (h dt = 0.5, lambda dt = 0.4) and set
+    K/Phi = 20,000 1/s (K dt/Phi = 1). docs/controller.md gives the analysis and bench/tracking.py the
     figures; examples/paper-gains.toml holds the paper's set.
     """
 
@@ -99,7 +99,7 @@ class ControllerConfig:
     boundary_layer_mm_s: float = num(
         3.75, unit="mm/s (tip)", gt=0, le=1e6, doc="Phi: width of the saturation in s"
     )
-    observer_gain_rad_s: float = num(8000.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
+    observer_gain_rad_s: float = num(10000.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
     b_min_ratio: float = num(
         1.0, gt=0, le=1, doc="lower bound of the input gain b as a fraction of the model's"
     )

@@ -4,17 +4,52 @@ nopython + nogil so the paced loop can run a whole tick with the GIL released; c
 daemon restart does not recompile; error_model="numpy" so a division by zero gives inf/NaN
 (which the safety checks catch) instead of a Python exception that nopython code cannot
 raise cheaply, and without the per-division zero test.
+
+Numba's cache checks only the source file of the function it loads, not the files of the
+kernels that function calls: after an edit to observer.py, closedloop.py's cached machine
+code would silently keep the old observer. So the cache lives in a directory named by a
+hash of every kernel source file (and the numba version): any edit starts a fresh cache.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+from pathlib import Path
 from typing import Any
 
 import numba
+from numba.core import config as numba_config
 
-__all__ = ["kernel"]
+__all__ = ["kernel", "cache_dir"]
+
+_KERNEL_DIR = Path(__file__).resolve().parent
+
+
+def _sources_digest() -> str:
+    h = hashlib.sha256(numba.__version__.encode())
+    for path in sorted(_KERNEL_DIR.glob("*.py")):
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    """Where the compiled kernels are cached: $NUMBA_CACHE_DIR or $XDG_CACHE_HOME or
+    ~/.cache, then rtctl-<digest of the kernel sources>."""
+    base = os.environ.get("NUMBA_CACHE_DIR") or os.environ.get("XDG_CACHE_HOME")
+    root = Path(base) if base else Path.home() / ".cache"
+    return root / f"rtctl-kernels-{_DIGEST}"
+
+
+_DIGEST = _sources_digest()
 
 
 def kernel(fn: Any) -> Any:
-    """Compile ``fn`` as an rtctl kernel."""
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    """Compile ``fn`` as an rtctl kernel (cached under :func:`cache_dir`)."""
+    saved = numba_config.CACHE_DIR
+    numba_config.CACHE_DIR = str(cache_dir())
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    finally:
+        numba_config.CACHE_DIR = saved

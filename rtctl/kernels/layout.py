@@ -32,7 +32,8 @@ O_W = 0  # observer internal state w, m/s
 O_Y = 1  # position at the previous sample, m
 O_V = 2  # velocity estimate x2_hat, m/s
 O_READY = 3  # 0 until the first sample initialised it
-O_SIZE = 4
+O_Y2 = 4  # position two samples back, m
+O_SIZE = 5
 
 # Reference: a header then up to R_MAX_COMPONENTS sine components.
 R_KIND = 0  # one of REF_*

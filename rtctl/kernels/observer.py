@@ -2,11 +2,14 @@
 
 Discretisation (PAPER.md point 7). A plain Euler step with y held over the sample puts a
 half-sample lag on the position the observer sees: at 2.5 krad/s and 20 kHz that is a
-0.06 rad phase error, several percent of the velocity. Here each tick integrates eq. (38)
-from the previous sample to this one with RK4, the measurement interpolated linearly
-between the two samples (both known at this tick) and the voltage that was actually applied
-over that interval held. The estimate's error is then O((w dt)^2) of the velocity, under
-0.1 % at 2.8 krad/s (tests/test_observer.py measures it).
+0.06 rad phase error, several percent of the velocity (6.8 % measured). Here each tick
+integrates eq. (38) from the previous sample to this one with RK4, the voltage that was
+actually applied over that interval held, and the measurement interpolated between samples
+already taken. The interpolation must be better than linear: eq. (38) feeds y in with gain
+h^2, so an interpolation error dy shows in the velocity amplified by about h/w. Linear
+interpolation (error ~ (w dt)^2/12) costs 0.4 % at h = 8,000 rad/s; the quadratic through
+the last three samples used here (error ~ (w dt)^3/16) costs under 0.1 % at 2.5-2.8 krad/s
+(tests/test_observer.py measures both).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import kernel
-from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y
+from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y, O_Y2
 from rtctl.kernels.plant import drift
 
 __all__ = ["observer_reset", "observer_step", "observer_step_euler"]
@@ -44,19 +47,22 @@ def observer_step(
     if o[O_READY] == 0.0:
         o[O_W] = -h * y  # x2_hat = 0 at start
         o[O_Y] = y
+        o[O_Y2] = y
         o[O_V] = 0.0
         o[O_READY] = 1.0
         return 0.0
-    y0 = o[O_Y]
-    y_half = 0.5 * (y0 + y)
+    y1 = o[O_Y]
+    # Quadratic through y(-dt), y(0), y(dt), evaluated at dt/2.
+    y_half = 0.125 * (3.0 * y + 6.0 * y1 - o[O_Y2])
     w = o[O_W]
-    k1 = _w_dot(w, y0, applied_volts, h, m)
+    k1 = _w_dot(w, y1, applied_volts, h, m)
     k2 = _w_dot(w + 0.5 * dt * k1, y_half, applied_volts, h, m)
     k3 = _w_dot(w + 0.5 * dt * k2, y_half, applied_volts, h, m)
     k4 = _w_dot(w + dt * k3, y, applied_volts, h, m)
     w = w + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     v_hat = w + h * y
     o[O_W] = w
+    o[O_Y2] = y1
     o[O_Y] = y
     o[O_V] = v_hat
     return v_hat
@@ -70,6 +76,7 @@ def observer_step_euler(
     if o[O_READY] == 0.0:
         o[O_W] = -h * y
         o[O_Y] = y
+        o[O_Y2] = y
         o[O_V] = 0.0
         o[O_READY] = 1.0
         return 0.0
