@@ -102,16 +102,18 @@ class Trajectory:
         return sum(c.amplitude_um for c in self.sines())
 
 
-def reference_array(traj: Trajectory, rate_hz: float) -> np.ndarray:
+def reference_array(traj: Trajectory, rate_hz: float, path: str = "") -> np.ndarray:
     """The trajectory as the float64 array reference_eval reads.
 
     Refuses a frequency with fewer than 8 samples per period at ``rate_hz``: the observer
-    and the zero-order hold are only accurate well below the Nyquist frequency.
+    and the zero-order hold are only accurate well below the Nyquist frequency. ``path``
+    prefixes the field named in that error (``"trajectory"`` where it came from a file).
     """
     w_max = 2.0 * math.pi * rate_hz / _MIN_SAMPLES_PER_PERIOD
     for i, comp in enumerate(traj.sines()):
         if comp.freq_rad_s > w_max:
             where = "freq_rad_s" if traj.kind == "sine" else f"components[{i}].freq_rad_s"
+            where = f"{path}.{where}" if path else where
             raise ConfigError(
                 where, f"{comp.freq_rad_s:g} rad/s is too fast for {rate_hz:g} Hz: "
                 f"allowed (0, {w_max:g}] rad/s (at least 8 samples per period)",

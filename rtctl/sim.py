@@ -199,9 +199,9 @@ def simulate(
     sim = sim or SimConfig()
     plant = plant or cfg.model
     steady_window(traj, sim.seconds)  # refuse an unevaluable run before computing it
+    ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
     model = modal_model(cfg.model)
     plant_model = modal_model(plant)
-    ref = reference_array(traj, cfg.loop.rate_hz)
     n = int(round(sim.seconds * cfg.loop.rate_hz))
     trace = np.zeros((n, len(TRACE_COLUMNS)))
     state = np.array([traj.offset_um * 1e-6, 0.0])  # at rest where the reference starts

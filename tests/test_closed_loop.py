@@ -1,0 +1,146 @@
+"""The offline closed loop: tracking, robustness, the boundary layer and the limits."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rtctl.config import RtctlConfig
+from rtctl.controller import gain_array
+from rtctl.errors import SimulationError
+from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
+from rtctl.kernels.layout import C_DV, C_PHI, C_SIZE, C_VMAX, C_VMIN, O_SIZE
+from rtctl.kernels.smc import limit_voltage
+from rtctl.mismatch import DECLARED, mismatched_plant
+from rtctl.model import modal_model
+from rtctl.reference import SineComponent, Trajectory, reference_array
+from rtctl.schema import replace
+from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, environment_array, simulate
+
+TABLE3 = [(20.0, 2500.0, 5.6), (30.0, 2630.0, 4.3), (40.0, 2700.0, 1.8), (60.0, 2800.0, 3.1),
+          (95.0, 2500.0, 4.9)]
+SIM = SimConfig(seconds=0.06)
+
+
+@pytest.mark.parametrize(("amp", "w", "paper"), TABLE3)
+def test_exact_model_tracks_well_under_one_percent(amp: float, w: float, paper: float) -> None:
+    m = simulate(RtctlConfig(), Trajectory(amplitude_um=amp, freq_rad_s=w), SIM).metrics
+    assert m.peak_error_pct < 0.2  # measured 0.03-0.06 %, sensor quantum 10 nm
+    assert m.peak_velocity_error_pct < 0.5
+    assert m.peak_voltage_v < 25.0
+
+
+@pytest.mark.parametrize(("amp", "w", "paper"), TABLE3)
+def test_declared_mismatch_is_at_or_below_the_papers_error(
+    amp: float, w: float, paper: float
+) -> None:
+    cfg = RtctlConfig()
+    sim = replace(SIM, {"disturbance": {"amplitude_v": 0.5, "freq_rad_s": 1000.0}})
+    plant = mismatched_plant(cfg.model, DECLARED)
+    m = simulate(cfg, Trajectory(amplitude_um=amp, freq_rad_s=w), sim, plant).metrics
+    assert m.peak_error_pct <= paper
+    assert m.peak_voltage_v <= cfg.limits.voltage_max_v
+
+
+def test_paper_gains_let_a_wn_error_through() -> None:
+    """Why the defaults raise h: with h = 2,800 rad/s a 3 % wn error alone costs > 3 %."""
+    paper = replace(RtctlConfig(), {"controller": {
+        "observer_gain_rad_s": 2800.0, "lambda_rad_s": 4000.0, "boundary_layer_mm_s": 7.5}})
+    plant = mismatched_plant(paper.model, replace(DECLARED, {"k1": 0, "k2": 0, "mu1": 0,
+                                                             "mpi": 0}))
+    traj = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
+    worse = simulate(paper, traj, SIM, plant).metrics.peak_error_pct
+    better = simulate(RtctlConfig(), traj, SIM, plant).metrics.peak_error_pct
+    assert worse > 3.0
+    assert better < worse / 3.0
+
+
+def _max_step_v(phi_m_s: float | None) -> float:
+    """Largest sample-to-sample voltage change in the steady state, with the boundary layer
+    set directly in the kernel's gain array (validation refuses a thin layer on purpose)."""
+    cfg = replace(RtctlConfig(), {"limits": {"slew_v_per_s": 1e9}})
+    model = modal_model(cfg.model)
+    c = gain_array(cfg, model)
+    if phi_m_s is not None:
+        c[C_PHI] = phi_m_s
+    traj = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
+    plant = modal_model(mismatched_plant(cfg.model, DECLARED)).kernel_array()
+    trace = np.zeros((1200, len(TRACE_COLUMNS)))
+    closed_loop(1200, np.zeros(2), plant, model.kernel_array(), c,
+                reference_array(traj, 20000.0), environment_array(cfg, SimConfig()),
+                np.zeros(O_SIZE), 0, trace)
+    u = trace[600:, TRACE_COLUMNS.index("u_v")]
+    return float(np.max(np.abs(np.diff(u))))
+
+
+def test_boundary_layer_prevents_chattering() -> None:
+    """Default Phi: the voltage moves smoothly (the ideal voltage's own slope is about
+    w * 6 V * dt = 0.8 V per sample). A layer 1000x thinner acts as the sign function of
+    eq. (31) and switches by up to 2K/b = 16 V between samples."""
+    smooth = _max_step_v(None)
+    sign_like = _max_step_v(3.75e-6)
+    assert smooth < 2.0
+    assert sign_like > 8.0
+
+
+def test_voltage_and_slew_limits_always_hold() -> None:
+    cfg = replace(RtctlConfig(), {"limits": {"voltage_min_v": -3.0, "voltage_max_v": 3.0,
+                                             "slew_v_per_s": 10000.0}})
+    traj = Trajectory(amplitude_um=95.0, freq_rad_s=2500.0)  # needs ~7 V: it must saturate
+    r = simulate(cfg, traj, SimConfig(seconds=0.06, sensor=SensorConfig(noise_nm_rms=30.0)))
+    u = r.column("u_v")
+    assert np.max(u) <= 3.0 and np.min(u) >= -3.0
+    assert np.max(u) == pytest.approx(3.0)  # it did saturate
+    assert np.max(np.abs(np.diff(u))) <= 10000.0 * 5e-5 + 1e-12
+    assert r.metrics.peak_error_pct > 10.0  # and could not track: the limit won
+
+
+def test_limit_voltage_never_passes_nan_or_out_of_range() -> None:
+    c = np.zeros(C_SIZE)
+    c[C_VMIN], c[C_VMAX], c[C_DV] = -5.0, 5.0, 1.0
+    assert limit_voltage(np.nan, 2.0, c) == 2.0
+    assert limit_voltage(np.inf, 2.0, c) == 3.0
+    assert limit_voltage(-np.inf, -4.5, c) == -5.0
+    assert limit_voltage(100.0, 4.9, c) == 5.0
+    assert limit_voltage(0.3, 0.0, c) == 0.3
+
+
+def test_one_sample_delay_is_modelled_and_still_tracks() -> None:
+    traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
+    cfg1 = replace(RtctlConfig(), {"loop": {"computation_delay_samples": 1}})
+    r0 = simulate(RtctlConfig(), traj, SIM)
+    r1 = simulate(cfg1, traj, SIM)
+    applied, u = r1.column("applied_v"), r1.column("u_v")
+    np.testing.assert_array_equal(applied[1:], u[:-1])  # the plant gets last sample's output
+    np.testing.assert_array_equal(r0.column("applied_v"), r0.column("u_v"))
+    assert r1.metrics.peak_error_pct > r0.metrics.peak_error_pct
+    assert r1.metrics.peak_error_pct < 5.0
+
+
+def test_multisine_step_and_hold_track() -> None:
+    cfg = RtctlConfig()
+    multi = Trajectory(kind="multisine", components=(
+        SineComponent(20.0, 2500.0, 0.0), SineComponent(10.0, 2700.0, 1.0)))
+    assert simulate(cfg, multi, SIM).metrics.peak_error_pct < 0.5
+    step = Trajectory(kind="step", offset_um=0.0, target_um=30.0, ramp_s=0.005)
+    m = simulate(cfg, step, SimConfig(seconds=0.03)).metrics
+    assert m.peak_error_pct < 0.5
+    hold = Trajectory(kind="hold", offset_um=10.0)
+    r = simulate(cfg, hold, SimConfig(seconds=0.02,
+                                      disturbance=DisturbanceConfig(amplitude_v=0.5)))
+    # 0.5 V of disturbance moves the open-loop tip by ~0.7 um; closed loop holds 0.2 um.
+    assert np.max(np.abs(r.column("x_m")[-100:] - 10e-6)) < 0.2e-6
+
+
+def test_a_run_too_short_for_a_steady_state_is_refused_before_running() -> None:
+    with pytest.raises(SimulationError, match="seconds"):
+        simulate(RtctlConfig(), Trajectory(), SimConfig(seconds=0.02))
+
+
+def test_noise_is_seeded_and_reproducible() -> None:
+    sim = SimConfig(seconds=0.05, sensor=SensorConfig(noise_nm_rms=20.0), seed=7)
+    a = simulate(RtctlConfig(), Trajectory(), sim).trace
+    b = simulate(RtctlConfig(), Trajectory(), sim).trace
+    c = simulate(RtctlConfig(), Trajectory(), replace(sim, {"seed": 8})).trace
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
