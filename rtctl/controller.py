@@ -9,6 +9,7 @@ import numpy as np
 from rtctl.config import RtctlConfig
 from rtctl.kernels.layout import (
     C_BHAT,
+    C_DELAY,
     C_DT,
     C_DV,
     C_H,
@@ -37,4 +38,5 @@ def gain_array(cfg: RtctlConfig, model: ModalModel) -> np.ndarray:
     c[C_VMAX] = cfg.limits.voltage_max_v
     c[C_DV] = cfg.limits.slew_v_per_s * cfg.loop.dt_s
     c[C_DT] = cfg.loop.dt_s
+    c[C_DELAY] = cfg.loop.computation_delay_samples
     return c

@@ -9,7 +9,7 @@ from rtctl.config import RtctlConfig
 from rtctl.controller import gain_array
 from rtctl.errors import SimulationError
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
-from rtctl.kernels.layout import C_DV, C_PHI, C_SIZE, C_VMAX, C_VMIN, O_SIZE
+from rtctl.kernels.layout import C_DELAY, C_DV, C_PHI, C_SIZE, C_VMAX, C_VMIN, O_SIZE
 from rtctl.kernels.smc import limit_voltage
 from rtctl.mismatch import DECLARED, mismatched_plant
 from rtctl.model import modal_model
@@ -55,22 +55,29 @@ def test_paper_gains_let_a_wn_error_through() -> None:
     assert better < worse / 3.0
 
 
-def _max_step_v(phi_m_s: float | None) -> float:
-    """Largest sample-to-sample voltage change in the steady state, with the boundary layer
-    set directly in the kernel's gain array (validation refuses a thin layer on purpose)."""
-    cfg = replace(RtctlConfig(), {"limits": {"slew_v_per_s": 1e9}})
+def _kernel_run(
+    cfg: RtctlConfig, traj: Trajectory, c_overrides: dict[int, float], ticks: int = 1200
+) -> np.ndarray:
+    """Run the closed_loop kernel directly with entries of its gain array overridden:
+    settings that validation refuses on purpose, to show why it does."""
     model = modal_model(cfg.model)
     c = gain_array(cfg, model)
-    if phi_m_s is not None:
-        c[C_PHI] = phi_m_s
-    traj = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
+    for index, value in c_overrides.items():
+        c[index] = value
     plant = modal_model(mismatched_plant(cfg.model, DECLARED)).kernel_array()
-    trace = np.zeros((1200, len(TRACE_COLUMNS)))
-    closed_loop(1200, np.zeros(2), plant, model.kernel_array(), c,
-                reference_array(traj, 20000.0), environment_array(cfg, SimConfig()),
+    trace = np.zeros((ticks, len(TRACE_COLUMNS)))
+    closed_loop(ticks, np.zeros(2), plant, model.kernel_array(), c,
+                reference_array(traj, cfg.loop.rate_hz), environment_array(cfg, SimConfig()),
                 np.zeros(O_SIZE), 0, trace)
-    u = trace[600:, TRACE_COLUMNS.index("u_v")]
-    return float(np.max(np.abs(np.diff(u))))
+    return trace
+
+
+def _max_step_v(phi_m_s: float | None) -> float:
+    """Largest sample-to-sample voltage change in the steady state under DECLARED mismatch."""
+    cfg = replace(RtctlConfig(), {"limits": {"slew_v_per_s": 1e9}})
+    traj = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
+    trace = _kernel_run(cfg, traj, {} if phi_m_s is None else {C_PHI: phi_m_s})
+    return float(np.max(np.abs(np.diff(trace[600:, TRACE_COLUMNS.index("u_v")]))))
 
 
 def test_boundary_layer_prevents_chattering() -> None:
@@ -105,7 +112,7 @@ def test_limit_voltage_never_passes_nan_or_out_of_range() -> None:
     assert limit_voltage(0.3, 0.0, c) == 0.3
 
 
-def test_one_sample_delay_is_modelled_and_still_tracks() -> None:
+def test_one_sample_delay_is_modelled_and_compensated() -> None:
     traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
     cfg1 = replace(RtctlConfig(), {"loop": {"computation_delay_samples": 1}})
     r0 = simulate(RtctlConfig(), traj, SIM)
@@ -113,8 +120,16 @@ def test_one_sample_delay_is_modelled_and_still_tracks() -> None:
     applied, u = r1.column("applied_v"), r1.column("u_v")
     np.testing.assert_array_equal(applied[1:], u[:-1])  # the plant gets last sample's output
     np.testing.assert_array_equal(r0.column("applied_v"), r0.column("u_v"))
-    assert r1.metrics.peak_error_pct > r0.metrics.peak_error_pct
-    assert r1.metrics.peak_error_pct < 5.0
+    assert r1.metrics.peak_error_pct < 0.2  # the predictor removes the delay's cost
+    # Under mismatch, without the predictor (the law unaware of the delay) it is worse.
+    def peak_pct(trace: np.ndarray) -> float:
+        x, xd = trace[600:, TRACE_COLUMNS.index("x_m")], trace[600:, TRACE_COLUMNS.index("xd_m")]
+        return float(np.max(np.abs(x - xd))) / 20e-6 * 100
+
+    with_predictor = peak_pct(_kernel_run(cfg1, traj, {}))
+    without = peak_pct(_kernel_run(cfg1, traj, {C_DELAY: 0.0}))
+    assert with_predictor < 3.0
+    assert without > 1.5 * with_predictor
 
 
 def test_multisine_step_and_hold_track() -> None:

@@ -25,7 +25,8 @@ C_VMIN = 5  # voltage limits, V
 C_VMAX = 6
 C_DV = 7  # largest voltage change per sample, V
 C_DT = 8  # sample period, s
-C_SIZE = 9
+C_DELAY = 9  # computation delay the law compensates, samples (0 or 1)
+C_SIZE = 10
 
 # Observer state.
 O_W = 0  # observer internal state w, m/s

@@ -11,7 +11,7 @@ import numpy as np
 from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 
-__all__ = ["drift", "acceleration", "plant_step"]
+__all__ = ["drift", "acceleration", "rk4_step", "plant_step"]
 
 
 @kernel
@@ -28,23 +28,31 @@ def acceleration(x: float, v: float, volts: float, m: np.ndarray) -> float:
 
 
 @kernel
+def rk4_step(x: float, v: float, volts: float, h: float, m: np.ndarray) -> tuple[float, float]:
+    """One classical Runge-Kutta step of length ``h`` with the voltage held."""
+    a1 = acceleration(x, v, volts, m)
+    x2 = x + 0.5 * h * v
+    v2 = v + 0.5 * h * a1
+    a2 = acceleration(x2, v2, volts, m)
+    x3 = x + 0.5 * h * v2
+    v3 = v + 0.5 * h * a2
+    a3 = acceleration(x3, v3, volts, m)
+    x4 = x + h * v3
+    v4 = v + h * a3
+    a4 = acceleration(x4, v4, volts, m)
+    return (
+        x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4),
+        v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+    )
+
+
+@kernel
 def plant_step(state: np.ndarray, volts: float, dt: float, substeps: int, m: np.ndarray) -> None:
     """Advance ``state`` = [x, x'] by ``dt`` with the voltage held, in RK4 substeps."""
     h = dt / substeps
     x = state[0]
     v = state[1]
     for _ in range(substeps):
-        a1 = acceleration(x, v, volts, m)
-        x2 = x + 0.5 * h * v
-        v2 = v + 0.5 * h * a1
-        a2 = acceleration(x2, v2, volts, m)
-        x3 = x + 0.5 * h * v2
-        v3 = v + 0.5 * h * a2
-        a3 = acceleration(x3, v3, volts, m)
-        x4 = x + h * v3
-        v4 = v + h * a3
-        a4 = acceleration(x4, v4, volts, m)
-        x = x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
-        v = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        x, v = rk4_step(x, v, volts, h, m)
     state[0] = x
     state[1] = v

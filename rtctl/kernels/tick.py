@@ -2,6 +2,12 @@
 
 This is the function both the offline simulation and the paced loop call, so what the
 benchmarks and tests measure is what runs on the rig.
+
+With a one-sample computation delay the voltage computed now only acts from the next
+sample on, while the previous output acts until then. The law is then evaluated on the
+state predicted one sample ahead (the model integrated over that interval with the
+previous output) against the reference at that time: a model-based predictor that removes
+most of the delay's cost (docs/controller.md).
 """
 
 from __future__ import annotations
@@ -9,8 +15,9 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import kernel
-from rtctl.kernels.layout import C_DT, C_H
+from rtctl.kernels.layout import C_DELAY, C_DT, C_H
 from rtctl.kernels.observer import observer_step
+from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_eval
 from rtctl.kernels.smc import limit_voltage, smc_voltage
 
@@ -32,9 +39,16 @@ def control_tick(
 
     ``applied_volts`` is what the plant received since the previous sample (the observer's
     input); ``u_prev`` is the last output (the slew limit's anchor).
-    Returns (volts, s, xd, x2_hat).
+    Returns (volts, s, xd, x2_hat), xd being the reference at ``t``.
     """
-    xd, vd, ad = reference_eval(t, ref)
-    v_hat = observer_step(obs, y, applied_volts, c[C_DT], c[C_H], m)
-    u, s = smc_voltage(y, v_hat, xd, vd, ad, c, m)
+    dt = c[C_DT]
+    v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m)
+    if c[C_DELAY] == 0.0:
+        xd, vd, ad = reference_eval(t, ref)
+        u, s = smc_voltage(y, v_hat, xd, vd, ad, c, m)
+    else:
+        x_next, v_next = rk4_step(y, v_hat, u_prev, dt, m)
+        xd1, vd1, ad1 = reference_eval(t + dt, ref)
+        u, s = smc_voltage(x_next, v_next, xd1, vd1, ad1, c, m)
+        xd = reference_eval(t, ref)[0]  # report the reference of this sample, not the next
     return limit_voltage(u, u_prev, c), s, xd, v_hat
