@@ -7,7 +7,7 @@ import platform
 import subprocess
 from importlib import metadata
 
-__all__ = ["machine_info", "format_machine"]
+__all__ = ["format_machine", "machine_info"]
 
 
 def _cpu_model() -> str:

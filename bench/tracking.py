@@ -20,21 +20,28 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from machine import format_machine, machine_info  # noqa: E402
+from machine import format_machine, machine_info
 
-from rtctl.config import RtctlConfig  # noqa: E402
-from rtctl.mismatch import DECLARED, Mismatch, corners, mismatched_plant  # noqa: E402
-from rtctl.reference import Trajectory  # noqa: E402
-from rtctl.schema import replace  # noqa: E402
-from rtctl.sim import DisturbanceConfig, SimConfig, simulate  # noqa: E402
+from rtctl.config import RtctlConfig
+from rtctl.mismatch import DECLARED, Mismatch, corners, mismatched_plant
+from rtctl.reference import Trajectory
+from rtctl.schema import replace
+from rtctl.sim import DisturbanceConfig, SimConfig, simulate
 
 # (amplitude um, frequency rad/s, the paper's steady-state error %)
-TABLE3 = ((20.0, 2500.0, 5.6), (30.0, 2630.0, 4.3), (40.0, 2700.0, 1.8), (60.0, 2800.0, 3.1),
-          (95.0, 2500.0, 4.9))
+TABLE3 = (
+    (20.0, 2500.0, 5.6),
+    (30.0, 2630.0, 4.3),
+    (40.0, 2700.0, 1.8),
+    (60.0, 2800.0, 3.1),
+    (95.0, 2500.0, 4.9),
+)
 GAIN_SETS: dict[str, dict[str, float]] = {
     "rtctl defaults": {},
     "paper Table 2 (K 75000, h 2800; lambda 4000, Phi 7.5 ours)": {
-        "observer_gain_rad_s": 2800.0, "lambda_rad_s": 4000.0, "boundary_layer_mm_s": 7.5,
+        "observer_gain_rad_s": 2800.0,
+        "lambda_rad_s": 4000.0,
+        "boundary_layer_mm_s": 7.5,
     },
 }
 DISTURBANCE = DisturbanceConfig(amplitude_v=0.5, freq_rad_s=1000.0)
@@ -65,25 +72,43 @@ def _row(cfg: RtctlConfig, a_um: float, w: float, paper: float, seconds: float) 
         v_peak = max(v_peak, m.peak_voltage_v)
         if m.peak_error_pct > worst:
             worst, worst_mm = m.peak_error_pct, mm
-    return Row(a_um, w, paper, exact.peak_error_pct, exact.rms_error_pct,
-               declared.peak_error_pct, declared.rms_error_pct, worst, worst_mm.label(), v_peak)
+    return Row(
+        a_um,
+        w,
+        paper,
+        exact.peak_error_pct,
+        exact.rms_error_pct,
+        declared.peak_error_pct,
+        declared.rms_error_pct,
+        worst,
+        worst_mm.label(),
+        v_peak,
+    )
 
 
 def _print_table(name: str, rows: list[Row], cfg: RtctlConfig) -> None:
     c = cfg.controller
-    print(f"\n== {name}: lambda {c.lambda_rad_s:g} rad/s, K {c.switching_gain_mm_s2:g} mm/s^2, "
-          f"Phi {c.boundary_layer_mm_s:g} mm/s, h {c.observer_gain_rad_s:g} rad/s, "
-          f"delay {cfg.loop.computation_delay_samples} sample(s)")
-    print(f"{'trajectory':>18} {'paper':>6} | {'exact':>13} | {'declared':>13} | "
-          f"{'worst of 32':>11} | {'peak V':>6} | verdict")
-    print(f"{'':>18} {'%':>6} | {'peak':>6} {'rms':>6} | {'peak':>6} {'rms':>6} | "
-          f"{'peak':>11} | {'':>6} |")
+    print(
+        f"\n== {name}: lambda {c.lambda_rad_s:g} rad/s, K {c.switching_gain_mm_s2:g} mm/s^2, "
+        f"Phi {c.boundary_layer_mm_s:g} mm/s, h {c.observer_gain_rad_s:g} rad/s, "
+        f"delay {cfg.loop.computation_delay_samples} sample(s)"
+    )
+    print(
+        f"{'trajectory':>18} {'paper':>6} | {'exact':>13} | {'declared':>13} | "
+        f"{'worst of 32':>11} | {'peak V':>6} | verdict"
+    )
+    print(
+        f"{'':>18} {'%':>6} | {'peak':>6} {'rms':>6} | {'peak':>6} {'rms':>6} | "
+        f"{'peak':>11} | {'':>6} |"
+    )
     for r in rows:
         ok = r.worst_peak_pct <= r.paper_pct and r.peak_voltage_v <= cfg.limits.voltage_max_v
-        print(f"{r.amplitude_um:>5g} sin({r.freq_rad_s:>4g} t) {r.paper_pct:>6.1f} | "
-              f"{r.exact_peak_pct:>6.2f} {r.exact_rms_pct:>6.2f} | {r.declared_peak_pct:>6.2f} "
-              f"{r.declared_rms_pct:>6.2f} | {r.worst_peak_pct:>11.2f} | {r.peak_voltage_v:>6.2f} | "
-              f"{'at/below paper' if ok else 'ABOVE paper'}")
+        print(
+            f"{r.amplitude_um:>5g} sin({r.freq_rad_s:>4g} t) {r.paper_pct:>6.1f} | "
+            f"{r.exact_peak_pct:>6.2f} {r.exact_rms_pct:>6.2f} | {r.declared_peak_pct:>6.2f} "
+            f"{r.declared_rms_pct:>6.2f} | {r.worst_peak_pct:>11.2f} | {r.peak_voltage_v:>6.2f} | "
+            f"{'at/below paper' if ok else 'ABOVE paper'}"
+        )
 
 
 def main() -> int:
@@ -93,18 +118,26 @@ def main() -> int:
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     info = machine_info()
-    results: dict[str, Any] = {"machine": info, "declared": DECLARED.label(),
-                               "disturbance_v": DISTURBANCE.amplitude_v, "sets": {}}
+    results: dict[str, Any] = {
+        "machine": info,
+        "declared": DECLARED.label(),
+        "disturbance_v": DISTURBANCE.amplitude_v,
+        "sets": {},
+    }
     if not args.json:
         print(format_machine(info))
-        print(f"declared mismatch (plant vs model): {DECLARED.label()}; plus a matched "
-              f"disturbance {DISTURBANCE.amplitude_v:g} V sin({DISTURBANCE.freq_rad_s:g} t); "
-              "worst of 32 = every sign corner of k1/k2/mu1 +-20 %, wn +-3 %, mpi +-10 %")
+        print(
+            f"declared mismatch (plant vs model): {DECLARED.label()}; plus a matched "
+            f"disturbance {DISTURBANCE.amplitude_v:g} V sin({DISTURBANCE.freq_rad_s:g} t); "
+            "worst of 32 = every sign corner of k1/k2/mu1 +-20 %, wn +-3 %, mpi +-10 %"
+        )
         print("sensor 10 nm quantum; errors are steady-state peak |e| / amplitude (PAPER.md 9)")
     t0 = time.perf_counter()
     for name, gains in GAIN_SETS.items():
-        cfg = replace(RtctlConfig(), {"controller": gains,
-                                      "loop": {"computation_delay_samples": args.delay_samples}})
+        cfg = replace(
+            RtctlConfig(),
+            {"controller": gains, "loop": {"computation_delay_samples": args.delay_samples}},
+        )
         rows = [_row(cfg, a, w, paper, args.seconds) for a, w, paper in TABLE3]
         results["sets"][name] = [r.__dict__ for r in rows]
         if not args.json:
@@ -112,8 +145,10 @@ def main() -> int:
     if args.json:
         print(json.dumps(results, indent=2))
     else:
-        print(f"\n{34 * len(TABLE3) * len(GAIN_SETS)} closed-loop runs of {args.seconds:g} s "
-              f"in {time.perf_counter() - t0:.1f} s")
+        print(
+            f"\n{34 * len(TABLE3) * len(GAIN_SETS)} closed-loop runs of {args.seconds:g} s "
+            f"in {time.perf_counter() - t0:.1f} s"
+        )
     return 0
 
 

@@ -89,9 +89,7 @@ def _option_for(field: str) -> str:
 def _cmd_model(args: argparse.Namespace) -> int:
     from rtctl.model import modal_model
 
-    cfg: ModelConfig = (
-        load_config(args.config).model if args.config else load_model(args.model)
-    )
+    cfg: ModelConfig = load_config(args.config).model if args.config else load_model(args.model)
     model = modal_model(cfg)
     if args.json:
         from rtctl.schema import to_dict
@@ -106,7 +104,9 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
     scenario = load_toml(args.scenario) if args.scenario else {}
     unknown = sorted(set(scenario) - {"trajectory", "sim", "plant"})
     if unknown:
-        raise ConfigError(f"{args.scenario}:{unknown[0]}", "unknown section; allowed: trajectory, sim, plant")
+        raise ConfigError(
+            f"{args.scenario}:{unknown[0]}", "unknown section; allowed: trajectory, sim, plant"
+        )
     over: dict[str, Any] = {}
     for opt, (path, _) in _SIM_OPTIONS.items():
         value = getattr(args, opt)
@@ -115,7 +115,9 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
     cfg = load_config(args.config)
     if "config" in over:
         cfg = replace(cfg, over["config"])
-    traj = build(Trajectory, {**scenario.get("trajectory", {}), **over.get("trajectory", {})}, "trajectory")
+    traj = build(
+        Trajectory, {**scenario.get("trajectory", {}), **over.get("trajectory", {})}, "trajectory"
+    )
     sim_data = scenario.get("sim", {})
     sim = replace(build(SimConfig, sim_data, "sim"), over.get("sim", {}), "sim")
     plant: ModelConfig | None = None
@@ -134,7 +136,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"metrics": result.metrics.as_dict(), **result.meta}, indent=2))
     else:
-        print(format_sim(cfg, traj, sim, args.plant or ("scenario [plant]" if plant else None), result))
+        print(
+            format_sim(
+                cfg, traj, sim, args.plant or ("scenario [plant]" if plant else None), result
+            )
+        )
     return 0
 
 

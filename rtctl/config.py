@@ -18,16 +18,16 @@ from rtctl.schema import build, num
 
 __all__ = [
     "Actuator",
-    "Dynamics",
-    "ModelConfig",
-    "ControllerConfig",
-    "LimitsConfig",
     "AmplifierConfig",
+    "ControllerConfig",
+    "Dynamics",
+    "LimitsConfig",
     "LoopConfig",
+    "ModelConfig",
     "RtctlConfig",
-    "load_toml",
-    "load_model",
     "load_config",
+    "load_model",
+    "load_toml",
 ]
 
 
@@ -88,8 +88,8 @@ class ControllerConfig:
     by the paper. The paper's observer gain h = 2,800 rad/s is about the tracking frequency
     itself, which lets a 3 % error in wn through as a 4-7 % tracking error; the defaults
     raise h to 10,000 rad/s and lambda to 8,000 rad/s (h dt = 0.5, lambda dt = 0.4) and set
-    K/Phi = 20,000 1/s (K dt/Phi = 1). docs/controller.md gives the analysis and bench/tracking.py the
-    figures; examples/paper-gains.toml holds the paper's set.
+    K/Phi = 20,000 1/s (K dt/Phi = 1). docs/controller.md gives the analysis and
+    bench/tracking.py the figures; examples/paper-gains.toml holds the paper's set.
     """
 
     lambda_rad_s: float = num(8000.0, unit="rad/s", gt=0, le=1e5, doc="sliding surface slope")
@@ -182,7 +182,8 @@ class RtctlConfig:
         ):
             if rate * dt > 0.5:
                 raise ConfigError(
-                    name, f"{rate:g} rad/s is too fast for {self.loop.rate_hz:g} Hz: "
+                    name,
+                    f"{rate:g} rad/s is too fast for {self.loop.rate_hz:g} Hz: "
                     f"allowed (0, {0.5 / dt:g}] rad/s (rate*dt <= 0.5)",
                 )
         layer_rate = c.switching_gain_mm_s2 / c.boundary_layer_mm_s

@@ -6,7 +6,7 @@ client) can catch one type and print a message that already says what to fix.
 
 from __future__ import annotations
 
-__all__ = ["RtctlError", "ConfigError", "SimulationError"]
+__all__ = ["ConfigError", "RtctlError", "SimulationError"]
 
 
 class RtctlError(Exception):

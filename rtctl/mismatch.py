@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from rtctl.config import ModelConfig
 from rtctl.schema import num, replace
 
-__all__ = ["Mismatch", "mismatched_plant", "corners", "DECLARED"]
+__all__ = ["DECLARED", "Mismatch", "corners", "mismatched_plant"]
 
 
 @dataclass(frozen=True)
@@ -54,9 +54,7 @@ def mismatched_plant(model: ModelConfig, mm: Mismatch) -> ModelConfig:
     )
 
 
-def corners(
-    k: float = 0.2, wn: float = 0.03, mpi: float = 0.1
-) -> Iterator[Mismatch]:
+def corners(k: float = 0.2, wn: float = 0.03, mpi: float = 0.1) -> Iterator[Mismatch]:
     """All 32 sign combinations of the bounds (k for k1, k2, mu1)."""
     for s in itertools.product((-1.0, 1.0), repeat=5):
         yield Mismatch(k1=s[0] * k, k2=s[1] * k, mu1=s[2] * k, wn=s[3] * wn, mpi=s[4] * mpi)

@@ -16,7 +16,7 @@ import numpy as np
 from rtctl.config import ModelConfig
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_SIZE, M_WN2
 
-__all__ = ["ModalModel", "modal_model", "GAMMA1_L"]
+__all__ = ["GAMMA1_L", "ModalModel", "modal_model"]
 
 GAMMA1_L = 1.8751040687  # first root of 1 + cos(x) cosh(x) = 0 (clamped-free beam)
 _QUADRATURE_POINTS = 96

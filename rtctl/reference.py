@@ -29,7 +29,7 @@ from rtctl.kernels.layout import (
 )
 from rtctl.schema import choice, num
 
-__all__ = ["SineComponent", "Trajectory", "reference_array", "MAX_EXCURSION_UM"]
+__all__ = ["MAX_EXCURSION_UM", "SineComponent", "Trajectory", "reference_array"]
 
 MAX_EXCURSION_UM = 500.0  # no trajectory may ask for more than this peak tip displacement
 _MIN_SAMPLES_PER_PERIOD = 8.0
@@ -115,7 +115,8 @@ def reference_array(traj: Trajectory, rate_hz: float, path: str = "") -> np.ndar
             where = "freq_rad_s" if traj.kind == "sine" else f"components[{i}].freq_rad_s"
             where = f"{path}.{where}" if path else where
             raise ConfigError(
-                where, f"{comp.freq_rad_s:g} rad/s is too fast for {rate_hz:g} Hz: "
+                where,
+                f"{comp.freq_rad_s:g} rad/s is too fast for {rate_hz:g} Hz: "
                 f"allowed (0, {w_max:g}] rad/s (at least 8 samples per period)",
             )
     r = np.zeros(R_SIZE)

@@ -33,7 +33,8 @@ def format_model(cfg: ModelConfig, m: ModalModel) -> str:
         f"  mu1                      {d.mu1_modal:.4g} 1/(s m^2 kg)",
         "derived",
         f"  bending stiffness CIe    {m.bending_stiffness_n_m2:.6g} N m^2",
-        f"  mass per length rhoAe    {m.mass_per_length_kg_m:.6g} kg/m  (beam {m.beam_mass_kg * 1e3:.4g} g)",
+        f"  mass per length rhoAe    {m.mass_per_length_kg_m:.6g} kg/m"
+        f"  (beam {m.beam_mass_kg * 1e3:.4g} g)",
         f"  eta1                     {m.mode_norm_eta1:.6g} kg^-0.5",
         f"  phi1(l)                  {m.tip_mode_phi_l:.6g} kg^-0.5  (tip m per unit q)",
         f"  phi1'(l)                 {m.tip_slope_dphi_l:.6g} m^-1 kg^-0.5",
@@ -41,7 +42,8 @@ def format_model(cfg: ModelConfig, m: ModalModel) -> str:
         f"  mpi                      {m.modal_input_mpi:.6g} m kg^0.5 s^-2 V^-1",
         f"  b (tip)                  {m.b_tip_m_s2_per_v:.6g} m/s^2 per V",
         f"  static tip deflection    {m.static_tip_um_per_v:.4g} um/V",
-        f"  linear resonant gain     {m.resonant_tip_um_per_v:.4g} um/V  (Q = {1 / (2 * m.damping_ratio):g})",
+        f"  linear resonant gain     {m.resonant_tip_um_per_v:.4g} um/V"
+        f"  (Q = {1 / (2 * m.damping_ratio):g})",
         f"  1 um tip                 q = {m.q_from_tip_um(1.0):.6g} m kg^0.5",
         "tip-coordinate coefficients (x'' = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 + b V)",
         f"  mu1                      {m.mu1_tip_per_s_m2:.6g} 1/(s m^2)",

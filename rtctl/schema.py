@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 from rtctl.errors import ConfigError
 
-__all__ = ["num", "choice", "build", "replace", "to_dict", "describe", "Record"]
+__all__ = ["Record", "build", "choice", "describe", "num", "replace", "to_dict"]
 
 Record = Any  # a frozen dataclass instance declared with num()/choice()
 T = TypeVar("T")
@@ -47,7 +47,8 @@ class _NumSpec:
         unit = f" {self.unit}" if self.unit else ""
         return f"{kind} in {left}{lo}, {hi}{right}{unit}"
 
-    def check(self, path: str, value: Any) -> float | int:
+    def check(self, path: str, raw: Any) -> float | int:
+        value: float | int = raw
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
         if self.integer:

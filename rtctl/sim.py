@@ -38,10 +38,10 @@ from rtctl.reference import Trajectory, reference_array
 from rtctl.schema import num, to_dict
 
 __all__ = [
-    "SensorConfig",
     "DisturbanceConfig",
-    "SimConfig",
     "Metrics",
+    "SensorConfig",
+    "SimConfig",
     "SimResult",
     "simulate",
     "steady_window",
@@ -116,9 +116,10 @@ class SimResult:
 
     def save(self, path: str | Path) -> None:
         """Write the trace as .npz, one array per column plus the run's metadata as JSON."""
-        arrays = {name: self.column(name) for name in TRACE_COLUMNS}
         meta = dict(self.meta, metrics=self.metrics.as_dict(), columns=list(TRACE_COLUMNS))
-        np.savez_compressed(Path(path), meta_json=np.array(json.dumps(meta)), **arrays)
+        arrays: dict[str, Any] = {name: self.column(name) for name in TRACE_COLUMNS}
+        arrays["meta_json"] = np.array(json.dumps(meta))
+        np.savez_compressed(Path(path), **arrays)
 
 
 def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float]:
@@ -129,7 +130,8 @@ def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float
     if w is None:
         if seconds - earliest < 1e-3:
             raise SimulationError(
-                f"seconds: {seconds:g} s leaves no steady state; need at least {earliest + 1e-3:g} s"
+                f"seconds: {seconds:g} s leaves no steady state; "
+                f"need at least {earliest + 1e-3:g} s"
             )
         return earliest, seconds, 0.0
     period = 2 * math.pi / w
@@ -138,8 +140,8 @@ def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float
     if periods < MIN_STEADY_PERIODS:
         need = earliest + MIN_STEADY_PERIODS * period
         raise SimulationError(
-            f"seconds: {seconds:g} s holds only {max(periods, 0.0):.1f} steady-state periods after the "
-            f"ramp; need at least {MIN_STEADY_PERIODS}: use seconds >= {need:.4g}"
+            f"seconds: {seconds:g} s holds only {max(periods, 0.0):.1f} steady-state periods "
+            f"after the ramp; need at least {MIN_STEADY_PERIODS}: use seconds >= {need:.4g}"
         )
     return start, seconds, periods
 
@@ -202,7 +204,7 @@ def simulate(
     ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
     model = modal_model(cfg.model)
     plant_model = modal_model(plant)
-    n = int(round(sim.seconds * cfg.loop.rate_hz))
+    n = round(sim.seconds * cfg.loop.rate_hz)
     trace = np.zeros((n, len(TRACE_COLUMNS)))
     state = np.array([traj.offset_um * 1e-6, 0.0])  # at rest where the reference starts
     closed_loop(
@@ -223,8 +225,15 @@ def simulate(
         "sim": to_dict(sim),
         "plant": to_dict(plant),
         "units": {
-            "t_s": "s", "x_m": "m", "v_m_s": "m/s", "y_m": "m", "xd_m": "m",
-            "v_hat_m_s": "m/s", "u_v": "V", "s_m_s": "m/s", "applied_v": "V",
+            "t_s": "s",
+            "x_m": "m",
+            "v_m_s": "m/s",
+            "y_m": "m",
+            "xd_m": "m",
+            "v_hat_m_s": "m/s",
+            "u_v": "V",
+            "s_m_s": "m/s",
+            "applied_v": "V",
         },
     }
     return SimResult(trace=trace, metrics=tracking_metrics(trace, traj, sim.seconds), meta=meta)

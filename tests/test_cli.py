@@ -65,7 +65,9 @@ def test_scenario_file_and_options_combine(
     assert doc["sim"]["sensor"]["noise_nm_rms"] == 5.0  # type: ignore[index]
 
 
-def test_save_writes_the_trace_with_units(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_save_writes_the_trace_with_units(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "run.npz"
     assert main(["sim", *QUICK, "--save", str(out)]) == 0
     with np.load(out) as data:
@@ -79,7 +81,10 @@ def test_save_writes_the_trace_with_units(tmp_path: Path, capsys: pytest.Capture
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (["--amplitude-um", "-5"], "trajectory.amplitude_um (--amplitude-um): -5.0 is out of range"),
+        (
+            ["--amplitude-um", "-5"],
+            "trajectory.amplitude_um (--amplitude-um): -5.0 is out of range",
+        ),
         (["--freq-rad-s", "30000"], "freq_rad_s (--freq-rad-s): 30000 rad/s is too fast"),
         (["--delay-samples", "2"], "loop.computation_delay_samples (--delay-samples)"),
         (["--noise-nm", "nan"], "sim.sensor.noise_nm_rms (--noise-nm)"),
@@ -94,7 +99,9 @@ def test_bad_options_exit_2_naming_the_field(
     assert words in err
 
 
-def test_bad_plant_file_names_file_field(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_plant_file_names_file_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     plant = tmp_path / "plant.toml"
     plant.write_text("[actuator]\nshim_thickness_mm = -1\n")
     assert main(["sim", *QUICK, "--plant", str(plant)]) == 2

@@ -17,8 +17,13 @@ from rtctl.reference import SineComponent, Trajectory, reference_array
 from rtctl.schema import replace
 from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, environment_array, simulate
 
-TABLE3 = [(20.0, 2500.0, 5.6), (30.0, 2630.0, 4.3), (40.0, 2700.0, 1.8), (60.0, 2800.0, 3.1),
-          (95.0, 2500.0, 4.9)]
+TABLE3 = [
+    (20.0, 2500.0, 5.6),
+    (30.0, 2630.0, 4.3),
+    (40.0, 2700.0, 1.8),
+    (60.0, 2800.0, 3.1),
+    (95.0, 2500.0, 4.9),
+]
 SIM = SimConfig(seconds=0.06)
 
 
@@ -44,10 +49,17 @@ def test_declared_mismatch_is_at_or_below_the_papers_error(
 
 def test_paper_gains_let_a_wn_error_through() -> None:
     """Why the defaults raise h: with h = 2,800 rad/s a 3 % wn error alone costs > 3 %."""
-    paper = replace(RtctlConfig(), {"controller": {
-        "observer_gain_rad_s": 2800.0, "lambda_rad_s": 4000.0, "boundary_layer_mm_s": 7.5}})
-    plant = mismatched_plant(paper.model, replace(DECLARED, {"k1": 0, "k2": 0, "mu1": 0,
-                                                             "mpi": 0}))
+    paper = replace(
+        RtctlConfig(),
+        {
+            "controller": {
+                "observer_gain_rad_s": 2800.0,
+                "lambda_rad_s": 4000.0,
+                "boundary_layer_mm_s": 7.5,
+            }
+        },
+    )
+    plant = mismatched_plant(paper.model, replace(DECLARED, {"k1": 0, "k2": 0, "mu1": 0, "mpi": 0}))
     traj = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
     worse = simulate(paper, traj, SIM, plant).metrics.peak_error_pct
     better = simulate(RtctlConfig(), traj, SIM, plant).metrics.peak_error_pct
@@ -66,9 +78,18 @@ def _kernel_run(
         c[index] = value
     plant = modal_model(mismatched_plant(cfg.model, DECLARED)).kernel_array()
     trace = np.zeros((ticks, len(TRACE_COLUMNS)))
-    closed_loop(ticks, np.zeros(2), plant, model.kernel_array(), c,
-                reference_array(traj, cfg.loop.rate_hz), environment_array(cfg, SimConfig()),
-                np.zeros(O_SIZE), 0, trace)
+    closed_loop(
+        ticks,
+        np.zeros(2),
+        plant,
+        model.kernel_array(),
+        c,
+        reference_array(traj, cfg.loop.rate_hz),
+        environment_array(cfg, SimConfig()),
+        np.zeros(O_SIZE),
+        0,
+        trace,
+    )
     return trace
 
 
@@ -91,8 +112,10 @@ def test_boundary_layer_prevents_chattering() -> None:
 
 
 def test_voltage_and_slew_limits_always_hold() -> None:
-    cfg = replace(RtctlConfig(), {"limits": {"voltage_min_v": -3.0, "voltage_max_v": 3.0,
-                                             "slew_v_per_s": 10000.0}})
+    cfg = replace(
+        RtctlConfig(),
+        {"limits": {"voltage_min_v": -3.0, "voltage_max_v": 3.0, "slew_v_per_s": 10000.0}},
+    )
     traj = Trajectory(amplitude_um=95.0, freq_rad_s=2500.0)  # needs ~7 V: it must saturate
     r = simulate(cfg, traj, SimConfig(seconds=0.06, sensor=SensorConfig(noise_nm_rms=30.0)))
     u = r.column("u_v")
@@ -121,6 +144,7 @@ def test_one_sample_delay_is_modelled_and_compensated() -> None:
     np.testing.assert_array_equal(applied[1:], u[:-1])  # the plant gets last sample's output
     np.testing.assert_array_equal(r0.column("applied_v"), r0.column("u_v"))
     assert r1.metrics.peak_error_pct < 0.2  # the predictor removes the delay's cost
+
     # Under mismatch, without the predictor (the law unaware of the delay) it is worse.
     def peak_pct(trace: np.ndarray) -> float:
         x, xd = trace[600:, TRACE_COLUMNS.index("x_m")], trace[600:, TRACE_COLUMNS.index("xd_m")]
@@ -134,15 +158,16 @@ def test_one_sample_delay_is_modelled_and_compensated() -> None:
 
 def test_multisine_step_and_hold_track() -> None:
     cfg = RtctlConfig()
-    multi = Trajectory(kind="multisine", components=(
-        SineComponent(20.0, 2500.0, 0.0), SineComponent(10.0, 2700.0, 1.0)))
+    multi = Trajectory(
+        kind="multisine",
+        components=(SineComponent(20.0, 2500.0, 0.0), SineComponent(10.0, 2700.0, 1.0)),
+    )
     assert simulate(cfg, multi, SIM).metrics.peak_error_pct < 0.5
     step = Trajectory(kind="step", offset_um=0.0, target_um=30.0, ramp_s=0.005)
     m = simulate(cfg, step, SimConfig(seconds=0.03)).metrics
     assert m.peak_error_pct < 0.5
     hold = Trajectory(kind="hold", offset_um=10.0)
-    r = simulate(cfg, hold, SimConfig(seconds=0.02,
-                                      disturbance=DisturbanceConfig(amplitude_v=0.5)))
+    r = simulate(cfg, hold, SimConfig(seconds=0.02, disturbance=DisturbanceConfig(amplitude_v=0.5)))
     # 0.5 V of disturbance moves the open-loop tip by ~0.7 um; closed loop holds 0.2 um.
     assert np.max(np.abs(r.column("x_m")[-100:] - 10e-6)) < 0.2e-6
 

@@ -16,7 +16,10 @@ def test_defaults_are_the_papers_values() -> None:
     cfg = RtctlConfig()
     a, d = cfg.model.actuator, cfg.model.dynamics
     assert (a.length_mm, a.width_mm, a.piezo_thickness_mm, a.shim_thickness_mm) == (
-        24.53, 6.4, 0.265, 0.140,
+        24.53,
+        6.4,
+        0.265,
+        0.140,
     )
     assert (a.piezo_modulus_gpa, a.shim_modulus_gpa, a.e31_c_m2) == (51.51, 105.0, 13.11)
     assert d.natural_freq_rad_s == 2637.0
@@ -28,22 +31,36 @@ def test_defaults_are_the_papers_values() -> None:
 @pytest.mark.parametrize(
     ("data", "field", "words"),
     [
-        ({"model": {"actuator": {"shim_thickness_mm": -0.1}}}, "model.actuator.shim_thickness_mm",
-         "(0, 10] mm"),
-        ({"model": {"dynamics": {"damping_ratio": math.nan}}}, "model.dynamics.damping_ratio",
-         "nan"),
+        (
+            {"model": {"actuator": {"shim_thickness_mm": -0.1}}},
+            "model.actuator.shim_thickness_mm",
+            "(0, 10] mm",
+        ),
+        (
+            {"model": {"dynamics": {"damping_ratio": math.nan}}},
+            "model.dynamics.damping_ratio",
+            "nan",
+        ),
         ({"controller": {"lambda_rad_s": 0.0}}, "controller.lambda_rad_s", "(0, 100000]"),
-        ({"controller": {"observer_gain_rad_s": 50000.0}}, "controller.observer_gain_rad_s",
-         "(0, 10000] rad/s"),
-        ({"controller": {"boundary_layer_mm_s": 1.0}}, "controller.boundary_layer_mm_s",
-         "Phi >= 3.75 mm/s"),
+        (
+            {"controller": {"observer_gain_rad_s": 50000.0}},
+            "controller.observer_gain_rad_s",
+            "(0, 10000] rad/s",
+        ),
+        (
+            {"controller": {"boundary_layer_mm_s": 1.0}},
+            "controller.boundary_layer_mm_s",
+            "Phi >= 3.75 mm/s",
+        ),
         ({"controller": {"lamda_rad_s": 1.0}}, "controller.lamda_rad_s", "unknown key"),
         ({"limits": {"voltage_max_v": 250.0}}, "limits.voltage_max_v", "[0, 200] V"),
         ({"limits": {"voltage_max_v": "high"}}, "limits.voltage_max_v", "'high'"),
-        ({"loop": {"computation_delay_samples": True}}, "loop.computation_delay_samples",
-         "an integer in [0, 1]"),
-        ({"loop": {"computation_delay_samples": 0.5}}, "loop.computation_delay_samples",
-         "integer"),
+        (
+            {"loop": {"computation_delay_samples": True}},
+            "loop.computation_delay_samples",
+            "an integer in [0, 1]",
+        ),
+        ({"loop": {"computation_delay_samples": 0.5}}, "loop.computation_delay_samples", "integer"),
         ({"loop": 3}, "loop", "expected a table"),
         ({"amplifier": {"gain_v_per_v": 5.0}}, "limits.voltage_min_v", "[-50, 0] V"),
     ],
@@ -96,7 +113,7 @@ def test_replace_validates_and_leaves_the_original() -> None:
     new = replace(cfg, {"controller": {"lambda_rad_s": 5000.0}})
     assert new.controller.lambda_rad_s == 5000.0
     assert cfg.controller.lambda_rad_s == 8000.0
-    with pytest.raises(ConfigError, match="controller.lambda_rad_s"):
+    with pytest.raises(ConfigError, match=r"controller\.lambda_rad_s"):
         replace(cfg, {"controller": {"lambda_rad_s": -1.0}})
 
 

@@ -17,19 +17,19 @@ from rtctl.kernels.plant import plant_step
 from rtctl.kernels.tick import control_tick
 
 __all__ = [
-    "closed_loop",
-    "quantize",
-    "TRACE_COLUMNS",
-    "S_RESOLUTION",
-    "S_NOISE",
-    "S_GAIN_RATIO",
-    "S_OUT_LIMIT",
+    "S_DELAY",
     "S_DIST_AMP",
     "S_DIST_FREQ",
     "S_DIST_OFFSET",
-    "S_DELAY",
-    "S_SUBSTEPS",
+    "S_GAIN_RATIO",
+    "S_NOISE",
+    "S_OUT_LIMIT",
+    "S_RESOLUTION",
     "S_SIZE",
+    "S_SUBSTEPS",
+    "TRACE_COLUMNS",
+    "closed_loop",
+    "quantize",
 ]
 
 # Simulation environment array.

@@ -14,14 +14,16 @@ hash of every kernel source file (and the numba version): any edit starts a fres
 from __future__ import annotations
 
 import hashlib
+import importlib
 import os
 from pathlib import Path
 from typing import Any
 
 import numba
-from numba.core import config as numba_config
 
-__all__ = ["kernel", "cache_dir"]
+numba_config: Any = importlib.import_module("numba.core.config")
+
+__all__ = ["cache_dir", "kernel"]
 
 _KERNEL_DIR = Path(__file__).resolve().parent
 

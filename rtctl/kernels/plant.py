@@ -11,7 +11,7 @@ import numpy as np
 from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 
-__all__ = ["drift", "acceleration", "rk4_step", "plant_step"]
+__all__ = ["acceleration", "drift", "plant_step", "rk4_step"]
 
 
 @kernel

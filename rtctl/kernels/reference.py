@@ -23,7 +23,7 @@ from rtctl.kernels.layout import (
     REF_STEP,
 )
 
-__all__ = ["smoothstep", "reference_eval"]
+__all__ = ["reference_eval", "smoothstep"]
 
 
 @kernel

@@ -13,7 +13,7 @@ from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import C_BHAT, C_DV, C_K, C_LAMBDA, C_PHI, C_VMAX, C_VMIN
 from rtctl.kernels.plant import drift
 
-__all__ = ["smc_voltage", "limit_voltage"]
+__all__ = ["limit_voltage", "smc_voltage"]
 
 
 @kernel

@@ -1,0 +1,34 @@
+"""The shipped example files load, and say what they claim to say."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from rtctl.cli import main
+from rtctl.config import RtctlConfig, load_config, load_model
+from rtctl.mismatch import DECLARED, mismatched_plant
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_full_example_is_exactly_the_defaults() -> None:
+    assert load_config(EXAMPLES / "rtctl.toml") == RtctlConfig()
+
+
+def test_paper_gains_example() -> None:
+    c = load_config(EXAMPLES / "paper-gains.toml").controller
+    assert (c.switching_gain_mm_s2, c.observer_gain_rad_s) == (75000.0, 2800.0)
+
+
+def test_plant_example_is_the_declared_mismatch() -> None:
+    expected = mismatched_plant(RtctlConfig().model, DECLARED)
+    got = load_model(EXAMPLES / "plant-mismatch.toml")
+    for section in ("actuator", "dynamics"):
+        for name, value in vars(getattr(expected, section)).items():
+            assert abs(getattr(getattr(got, section), name) - value) <= 1e-9 * abs(value), name
+
+
+def test_scenario_example_runs() -> None:
+    assert (
+        main(["sim", "--scenario", str(EXAMPLES / "scenario-40um.toml"), "--seconds", "0.05"]) == 0
+    )
