@@ -1,0 +1,292 @@
+/* The closed-loop tick of rtctl.kernels.closedloop.closed_loop, hand-written in C.
+ *
+ * This is the yardstick bench/kernels.py measures the numba kernels against, so it must do
+ * the same arithmetic in the same order: every expression below mirrors one line of
+ * rtctl/kernels/{plant,observer,smc,reference,tick,closedloop}.py (left-to-right evaluation,
+ * no reassociation, no contraction into FMAs: bench/kernels.py builds with
+ * -ffp-contract=off, matching numba, which does not contract without fastmath).
+ *
+ * The array indices (M_*, C_*, O_*, R_*, S_*, REF_*) are not written here: bench/kernels.py
+ * passes them as -D flags taken from rtctl.kernels.layout and rtctl.kernels.closedloop, so
+ * the two implementations cannot disagree about the layout.
+ *
+ * Sensor noise is not implemented (it would need numba's Mersenne Twister and Gaussian
+ * transform to compare traces): rtctl_closed_loop refuses env[S_NOISE] > 0.
+ */
+
+#include <math.h>
+
+#if !defined(M_MU) || !defined(C_DT) || !defined(C_DELAY) || !defined(O_READY) \
+    || !defined(O_Y2) || !defined(R_NCOMP) || !defined(S_SUBSTEPS) || !defined(REF_SINES) \
+    || !defined(TRACE_NCOL)
+#error "build through bench/kernels.py: the layout indices come from rtctl as -D flags"
+#endif
+
+/* plant.py: drift, acceleration, rk4_step, plant_step */
+
+static inline double drift(double x, double v, const double *m)
+{
+    double x2 = x * x;
+    return -(m[M_MU] + m[M_MU1] * x2) * v - x * (m[M_WN2] + x2 * (m[M_K1] + m[M_K2] * x2));
+}
+
+static inline double acceleration(double x, double v, double volts, const double *m)
+{
+    return drift(x, v, m) + m[M_B] * volts;
+}
+
+static inline void rk4_step(double x, double v, double volts, double h, const double *m,
+                            double *x_out, double *v_out)
+{
+    double a1 = acceleration(x, v, volts, m);
+    double x2 = x + 0.5 * h * v;
+    double v2 = v + 0.5 * h * a1;
+    double a2 = acceleration(x2, v2, volts, m);
+    double x3 = x + 0.5 * h * v2;
+    double v3 = v + 0.5 * h * a2;
+    double a3 = acceleration(x3, v3, volts, m);
+    double x4 = x + h * v3;
+    double v4 = v + h * a3;
+    double a4 = acceleration(x4, v4, volts, m);
+    *x_out = x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4);
+    *v_out = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
+}
+
+static inline void plant_step(double *state, double volts, double dt, long substeps,
+                              const double *m)
+{
+    double h = dt / (double)substeps;
+    double x = state[0];
+    double v = state[1];
+    for (long i = 0; i < substeps; i++) {
+        rk4_step(x, v, volts, h, m, &x, &v);
+    }
+    state[0] = x;
+    state[1] = v;
+}
+
+/* observer.py: _w_dot, observer_step (RK4; y at mid-sample from the quadratic through
+ * the last three samples) */
+
+static inline double w_dot(double w, double y, double volts, double h, const double *m)
+{
+    double v_hat = w + h * y;
+    return -h * v_hat + drift(y, v_hat, m) + m[M_B] * volts;
+}
+
+static inline double observer_step(double *o, double y, double applied_volts, double dt,
+                                   double h, const double *m)
+{
+    if (o[O_READY] == 0.0) {
+        o[O_W] = -h * y;
+        o[O_Y] = y;
+        o[O_Y2] = y;
+        o[O_V] = 0.0;
+        o[O_READY] = 1.0;
+        return 0.0;
+    }
+    double y1 = o[O_Y];
+    /* quadratic through y(-dt), y(0), y(dt), evaluated at dt/2 */
+    double y_half = 0.125 * (3.0 * y + 6.0 * y1 - o[O_Y2]);
+    double w = o[O_W];
+    double k1 = w_dot(w, y1, applied_volts, h, m);
+    double k2 = w_dot(w + 0.5 * dt * k1, y_half, applied_volts, h, m);
+    double k3 = w_dot(w + 0.5 * dt * k2, y_half, applied_volts, h, m);
+    double k4 = w_dot(w + dt * k3, y, applied_volts, h, m);
+    w = w + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4);
+    double v_hat = w + h * y;
+    o[O_W] = w;
+    o[O_Y2] = y1;
+    o[O_Y] = y;
+    o[O_V] = v_hat;
+    return v_hat;
+}
+
+/* smc.py: smc_voltage, limit_voltage */
+
+static inline double smc_voltage(double y, double v_hat, double xd, double vd, double ad,
+                                 const double *c, const double *m, double *s_out)
+{
+    double lam = c[C_LAMBDA];
+    double e = y - xd;
+    double e_dot = v_hat - vd;
+    double s = e_dot + lam * e;
+    double sat = s / c[C_PHI];
+    if (sat > 1.0) {
+        sat = 1.0;
+    } else if (sat < -1.0) {
+        sat = -1.0;
+    }
+    *s_out = s;
+    return (-drift(y, v_hat, m) + ad - lam * e_dot - c[C_K] * sat) / c[C_BHAT];
+}
+
+static inline double limit_voltage(double u, double u_prev, const double *c)
+{
+    double du = c[C_DV];
+    if (u != u) {
+        u = u_prev;
+    } else if (u > u_prev + du) {
+        u = u_prev + du;
+    } else if (u < u_prev - du) {
+        u = u_prev - du;
+    }
+    if (u > c[C_VMAX]) {
+        u = c[C_VMAX];
+    } else if (u < c[C_VMIN]) {
+        u = c[C_VMIN];
+    }
+    return u;
+}
+
+/* reference.py: smoothstep (quintic), reference_eval */
+
+static inline void smoothstep(double t, double duration, double *r, double *dr, double *ddr)
+{
+    if (t <= 0.0) {
+        *r = 0.0;
+        *dr = 0.0;
+        *ddr = 0.0;
+        return;
+    }
+    if (t >= duration) {
+        *r = 1.0;
+        *dr = 0.0;
+        *ddr = 0.0;
+        return;
+    }
+    double tau = t / duration;
+    double one = 1.0 - tau;
+    *r = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau));
+    *dr = 30.0 * tau * tau * one * one / duration;
+    *ddr = 60.0 * tau * one * (1.0 - 2.0 * tau) / (duration * duration);
+}
+
+static inline void reference_eval(double t, const double *r, double *xd, double *vd, double *ad)
+{
+    double kind = r[R_KIND];
+    double tr = t - r[R_T0];
+    double g, dg, ddg;
+    if (kind == REF_STEP) {
+        smoothstep(tr, r[R_RAMP], &g, &dg, &ddg);
+        double span = r[R_TARGET] - r[R_OFFSET];
+        *xd = r[R_OFFSET] + span * g;
+        *vd = span * dg;
+        *ad = span * ddg;
+        return;
+    }
+    if (kind != REF_SINES || tr <= 0.0) {
+        *xd = r[R_OFFSET];
+        *vd = 0.0;
+        *ad = 0.0;
+        return;
+    }
+    double x = 0.0;
+    double dx = 0.0;
+    double ddx = 0.0;
+    long ncomp = (long)r[R_NCOMP];
+    for (long i = 0; i < ncomp; i++) {
+        long j = R_HEADER + 3 * i;
+        double amp = r[j];
+        double w = r[j + 1];
+        double phase = w * tr + r[j + 2];
+        double sn = sin(phase);
+        double cs = cos(phase);
+        x += amp * sn;
+        dx += amp * w * cs;
+        ddx -= amp * w * w * sn;
+    }
+    smoothstep(tr, r[R_RAMP], &g, &dg, &ddg);
+    *xd = r[R_OFFSET] + g * x;
+    *vd = dg * x + g * dx;
+    *ad = ddg * x + 2.0 * dg * dx + g * ddx;
+}
+
+/* tick.py: control_tick. Returns the limited voltage; s, xd (the reference at t) and
+ * x2_hat through the pointers. With a computation delay the law acts on the state predicted
+ * one sample ahead with the previous output, against the reference at t + dt. */
+
+static inline double control_tick(double t, double y, double applied_volts, double u_prev,
+                                  double *obs, const double *ref, const double *c,
+                                  const double *m, double *s_out, double *xd_out,
+                                  double *v_hat_out)
+{
+    double dt = c[C_DT];
+    double v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m);
+    double u, xd, vd, ad;
+    if (c[C_DELAY] == 0.0) {
+        reference_eval(t, ref, &xd, &vd, &ad);
+        u = smc_voltage(y, v_hat, xd, vd, ad, c, m, s_out);
+    } else {
+        double x_next, v_next, xd1, vd1, ad1;
+        rk4_step(y, v_hat, u_prev, dt, m, &x_next, &v_next);
+        reference_eval(t + dt, ref, &xd1, &vd1, &ad1);
+        u = smc_voltage(x_next, v_next, xd1, vd1, ad1, c, m, s_out);
+        reference_eval(t, ref, &xd, &vd, &ad);
+    }
+    *xd_out = xd;
+    *v_hat_out = v_hat;
+    return limit_voltage(u, u_prev, c);
+}
+
+/* closedloop.py: quantize, closed_loop */
+
+static inline double quantize(double x, double quantum)
+{
+    if (quantum <= 0.0) {
+        return x;
+    }
+    return quantum * floor(x / quantum + 0.5);
+}
+
+/* Run n_ticks samples; row k of trace (n_ticks x TRACE_NCOL, C order) holds the columns of
+ * rtctl.kernels.closedloop.TRACE_COLUMNS at t = k dt. Returns 0, or -1 if noise is asked. */
+int rtctl_closed_loop(long n_ticks, double *plant_state, const double *plant_m,
+                      const double *model_m, const double *c, const double *ref,
+                      const double *env, double *obs, double *trace)
+{
+    if (env[S_NOISE] > 0.0) {
+        return -1;
+    }
+    double dt = c[C_DT];
+    long substeps = (long)env[S_SUBSTEPS];
+    long delay = (long)env[S_DELAY];
+    double u_prev = 0.0;
+    double applied = 0.0;
+    double pending = 0.0;
+    for (long k = 0; k < n_ticks; k++) {
+        double t = (double)k * dt;
+        double x = plant_state[0];
+        double y = quantize(x, env[S_RESOLUTION]);
+        double s, xd, v_hat;
+        double u = control_tick(t, y, applied, u_prev, obs, ref, c, model_m, &s, &xd, &v_hat);
+        /* delay, amplifier, disturbance */
+        if (delay == 0) {
+            applied = u;
+        } else {
+            applied = pending;
+            pending = u;
+        }
+        u_prev = u;
+        double volts = applied * env[S_GAIN_RATIO];
+        double lim = env[S_OUT_LIMIT];
+        if (volts > lim) {
+            volts = lim;
+        } else if (volts < -lim) {
+            volts = -lim;
+        }
+        volts += env[S_DIST_OFFSET] + env[S_DIST_AMP] * sin(env[S_DIST_FREQ] * (t + 0.5 * dt));
+        double *row = trace + k * TRACE_NCOL;
+        row[0] = t;
+        row[1] = x;
+        row[2] = plant_state[1];
+        row[3] = y;
+        row[4] = xd;
+        row[5] = v_hat;
+        row[6] = u;
+        row[7] = s;
+        row[8] = applied;
+        plant_step(plant_state, volts, dt, substeps, plant_m);
+    }
+    return 0;
+}
