@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from functools import cache
 
 import numpy as np
 
@@ -73,6 +74,12 @@ class ModalModel:
         return asdict(self)
 
 
+@cache
+def _gauss_legendre() -> tuple[np.ndarray, np.ndarray]:
+    """Quadrature nodes and weights on [-1, 1] (computing them costs ~1 ms: do it once)."""
+    return np.polynomial.legendre.leggauss(_QUADRATURE_POINTS)
+
+
 def _mode_shape(x: np.ndarray, length_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Un-normalised clamped-free first mode phibar(x) and its slope, eq. (13)."""
     g = GAMMA1_L / length_m
@@ -99,7 +106,7 @@ def modal_model(cfg: ModelConfig) -> ModalModel:
     )
     rho_ae = width * (a.shim_density_kg_m3 * tb + 2 * a.piezo_density_kg_m3 * tp)
 
-    nodes, weights = np.polynomial.legendre.leggauss(_QUADRATURE_POINTS)
+    nodes, weights = _gauss_legendre()
     xs = 0.5 * length * (nodes + 1.0)
     phibar, _ = _mode_shape(xs, length)
     integral = 0.5 * length * float(np.sum(weights * rho_ae * phibar**2))

@@ -11,7 +11,8 @@ import math
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.frozen import freeze_gains, freeze_model
+from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import C_DT
 from rtctl.kernels.plant import plant_step
 from rtctl.kernels.tick import control_tick
@@ -47,7 +48,7 @@ S_SIZE = 9
 TRACE_COLUMNS = ("t_s", "x_m", "v_m_s", "y_m", "xd_m", "v_hat_m_s", "u_v", "s_m_s", "applied_v")
 
 
-@kernel
+@inline_kernel
 def quantize(x: float, quantum: float) -> float:
     """Round to the sensor's resolution (no-op for quantum 0)."""
     if quantum <= 0.0:
@@ -70,7 +71,10 @@ def closed_loop(
 ) -> None:
     """Run ``n_ticks`` samples; row k of ``trace`` holds TRACE_COLUMNS at t = k dt."""
     np.random.seed(seed)
-    dt = c[C_DT]
+    pm = freeze_model(plant_m)
+    mm = freeze_model(model_m)
+    cc = freeze_gains(c)
+    dt = cc[C_DT]
     substeps = int(env[S_SUBSTEPS])
     delay = int(env[S_DELAY])
     u_prev = 0.0  # last controller output
@@ -83,7 +87,7 @@ def closed_loop(
         if env[S_NOISE] > 0.0:
             y += env[S_NOISE] * np.random.standard_normal()
         y = quantize(y, env[S_RESOLUTION])
-        u, s, xd, v_hat = control_tick(t, y, applied, u_prev, obs, ref, c, model_m)
+        u, s, xd, v_hat = control_tick(t, y, applied, u_prev, obs, ref, cc, mm)
         if delay == 0:
             applied = u
         else:
@@ -107,4 +111,4 @@ def closed_loop(
         row[6] = u
         row[7] = s
         row[8] = applied
-        plant_step(plant_state, volts, dt, substeps, plant_m)
+        plant_step(plant_state, volts, dt, substeps, pm)

@@ -1,4 +1,4 @@
-"""The one decorator every compiled kernel uses.
+"""The decorators every compiled kernel uses.
 
 nopython + nogil so the paced loop can run a whole tick with the GIL released; cache so a
 daemon restart does not recompile; error_model="numpy" so a division by zero gives inf/NaN
@@ -17,13 +17,13 @@ import hashlib
 import importlib
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numba
 
 numba_config: Any = importlib.import_module("numba.core.config")
 
-__all__ = ["cache_dir", "kernel"]
+__all__ = ["cache_dir", "inline_kernel", "kernel"]
 
 _KERNEL_DIR = Path(__file__).resolve().parent
 
@@ -47,11 +47,22 @@ def cache_dir() -> Path:
 _DIGEST = _sources_digest()
 
 
-def kernel(fn: Any) -> Any:
-    """Compile ``fn`` as an rtctl kernel (cached under :func:`cache_dir`)."""
+def _compile(fn: Any, inline: Literal["never", "always"]) -> Any:
     saved = numba_config.CACHE_DIR
     numba_config.CACHE_DIR = str(cache_dir())
     try:
-        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+        return numba.njit(cache=True, nogil=True, error_model="numpy", inline=inline)(fn)
     finally:
         numba_config.CACHE_DIR = saved
+
+
+def kernel(fn: Any) -> Any:
+    """Compile ``fn`` as an rtctl kernel (cached under :func:`cache_dir`)."""
+    return _compile(fn, "never")
+
+
+def inline_kernel(fn: Any) -> Any:
+    """A small kernel on the hot path, inlined into its callers at numba IR level: numba
+    does not inline across its function boundaries otherwise, and each call then costs
+    argument marshalling and status checks comparable to the function's own work."""
+    return _compile(fn, "always")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y, O_Y2
 from rtctl.kernels.plant import drift
 
@@ -29,14 +29,14 @@ def observer_reset(o: np.ndarray) -> None:
     o[:] = 0.0
 
 
-@kernel
+@inline_kernel
 def _w_dot(w: float, y: float, volts: float, h: float, m: np.ndarray) -> float:
     """Eq. (38): w' = -h (w + h y) + f0(y, w + h y, u)."""
     v_hat = w + h * y
     return -h * v_hat + drift(y, v_hat, m) + m[M_B] * volts
 
 
-@kernel
+@inline_kernel
 def observer_step(
     o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: np.ndarray
 ) -> float:

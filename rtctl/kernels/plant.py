@@ -8,26 +8,26 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 
 __all__ = ["acceleration", "drift", "plant_step", "rk4_step"]
 
 
-@kernel
+@inline_kernel
 def drift(x: float, v: float, m: np.ndarray) -> float:
     """f(x, x') = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 (tip metres, m/s^2)."""
     x2 = x * x
     return -(m[M_MU] + m[M_MU1] * x2) * v - x * (m[M_WN2] + x2 * (m[M_K1] + m[M_K2] * x2))
 
 
-@kernel
+@inline_kernel
 def acceleration(x: float, v: float, volts: float, m: np.ndarray) -> float:
     """x'' of the plant for an input voltage (the amplifier's output)."""
     return drift(x, v, m) + m[M_B] * volts
 
 
-@kernel
+@inline_kernel
 def rk4_step(x: float, v: float, volts: float, h: float, m: np.ndarray) -> tuple[float, float]:
     """One classical Runge-Kutta step of length ``h`` with the voltage held."""
     a1 = acceleration(x, v, volts, m)

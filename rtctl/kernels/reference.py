@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel
 from rtctl.kernels.layout import (
     R_HEADER,
     R_KIND,
@@ -26,7 +26,7 @@ from rtctl.kernels.layout import (
 __all__ = ["reference_eval", "smoothstep"]
 
 
-@kernel
+@inline_kernel
 def smoothstep(t: float, duration: float) -> tuple[float, float, float]:
     """Quintic 0 -> 1 over [0, duration] with its first and second time derivatives."""
     if t <= 0.0:
@@ -41,7 +41,7 @@ def smoothstep(t: float, duration: float) -> tuple[float, float, float]:
     return r, dr, ddr
 
 
-@kernel
+@inline_kernel
 def reference_eval(t: float, r: np.ndarray) -> tuple[float, float, float]:
     """(xd, xd', xd'') in tip metres at time ``t`` (s) for the reference array ``r``."""
     kind = r[R_KIND]

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel
 from rtctl.kernels.layout import C_BHAT, C_DV, C_K, C_LAMBDA, C_PHI, C_VMAX, C_VMIN
 from rtctl.kernels.plant import drift
 
 __all__ = ["limit_voltage", "smc_voltage"]
 
 
-@kernel
+@inline_kernel
 def smc_voltage(
     y: float, v_hat: float, xd: float, vd: float, ad: float, c: np.ndarray, m: np.ndarray
 ) -> tuple[float, float]:
@@ -34,7 +34,7 @@ def smc_voltage(
     return u, s
 
 
-@kernel
+@inline_kernel
 def limit_voltage(u: float, u_prev: float, c: np.ndarray) -> float:
     """Slew-limit against the previous output, then clamp to the range (last, so it always holds).
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel
 from rtctl.kernels.layout import C_DELAY, C_DT, C_H
 from rtctl.kernels.observer import observer_step
 from rtctl.kernels.plant import rk4_step
@@ -24,7 +24,7 @@ from rtctl.kernels.smc import limit_voltage, smc_voltage
 __all__ = ["control_tick"]
 
 
-@kernel
+@inline_kernel
 def control_tick(
     t: float,
     y: float,
