@@ -46,27 +46,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import format_machine, machine_info
 
-import rtctl.kernels.closedloop as closedloop_mod
 import rtctl.kernels.layout as layout_mod
 from rtctl.config import LoopConfig, RtctlConfig
 from rtctl.controller import gain_array
-from rtctl.kernels.closedloop import S_NOISE, TRACE_COLUMNS, closed_loop
-from rtctl.kernels.layout import O_SIZE
+from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
+from rtctl.kernels.layout import O_SIZE, S_NOISE
 from rtctl.model import modal_model
 from rtctl.reference import Trajectory, reference_array
 from rtctl.schema import replace
 from rtctl.sim import SensorConfig, SimConfig, environment_array, simulate
 
 C_SOURCE = Path(__file__).resolve().with_name("tick_ref.c")
-# -ffp-contract=off: numba (no fastmath) never fuses a*b+c into an FMA, so neither may gcc,
-# or -march=native would compute different numbers and the trace check would be meaningless.
-C_COMMON_FLAGS = ("-std=c11", "-shared", "-fPIC", "-ffp-contract=off")
+# The kernels compile for the host CPU with fastmath={"contract"} (a*b+c may become one
+# FMA, nothing else). The yardstick is gcc with the same licence: -march=native and
+# -ffp-contract=fast. Plain -O2 (baseline x86-64: no FMA) is printed beside it. Contraction
+# changes the last bits, so the traces agree to rounding rather than bit for bit.
+C_COMMON_FLAGS = ("-std=c11", "-shared", "-fPIC", "-ffp-contract=fast")
 C_BUILDS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("C gcc -O2", ("-O2",)),
     ("C gcc -O3 -march=native", ("-O3", "-march=native")),
+    ("C gcc -O2", ("-O2",)),
 )
 NUMBA = "numba"
-REFERENCE_C = C_BUILDS[0][0]  # the ratio target is against -O2
+REFERENCE_C = C_BUILDS[0][0]  # the ratio target is against the FMA-capable build
 MATCH_TOLERANCE = 1e-9  # max |numba - C| / max |signal|, per trace column
 TARGET_RATIO = 1.2
 TARGET_REALTIME = 300.0
@@ -202,7 +203,6 @@ def _layout_defines() -> list[str]:
     """-D flags for every index the C source uses, taken from rtctl itself (one source of
     truth: a layout change in rtctl cannot silently desynchronise the C)."""
     names = {k: v for k, v in vars(layout_mod).items() if k.isupper()}
-    names.update({k: v for k, v in vars(closedloop_mod).items() if k.startswith("S_")})
     names["TRACE_NCOL"] = len(TRACE_COLUMNS)
     return [f"-D{k}={v!r}" for k, v in sorted(names.items()) if isinstance(v, int | float)]
 
@@ -417,9 +417,9 @@ def summarise(timing: KernelTiming, inputs: KernelInputs) -> dict[str, Any]:
         "median_ns_per_tick": med,
         "min_ns_per_tick": {name: min(v) for name, v in timing.ns_per_tick.items()},
         "realtime_x": {name: inputs.dt_s / (v * 1e-9) for name, v in med.items()},
-        "ratio_numba_over_c_o2": med[NUMBA] / med[REFERENCE_C],
-        "ratio_numba_over_c_o2_paired_median": statistics.median(paired),
-        "ratio_numba_over_c_o3_native": med[NUMBA] / med[C_BUILDS[1][0]],
+        "ratio_numba_over_c_ref": med[NUMBA] / med[REFERENCE_C],
+        "ratio_numba_over_c_ref_paired_median": statistics.median(paired),
+        "ratio_numba_over_c_o2": med[NUMBA] / med[C_BUILDS[1][0]],
     }
 
 
@@ -445,13 +445,13 @@ def print_report(results: dict[str, Any]) -> None:
         for name, c in by_build.items():
             same = "bit-identical" if c["bit_identical"] else f"worst in {c['column']}"
             print(f"  {label:24s} {name:24s} {c['max_rel_diff']:.3g} ({same})")
-    ratio, rt = s["ratio_numba_over_c_o2"], s["realtime_x"][NUMBA]
+    ratio, rt = s["ratio_numba_over_c_ref"], s["realtime_x"][NUMBA]
     print(
-        f"\nnumba / C -O2             {ratio:.3f} (paired per-repeat median "
-        f"{s['ratio_numba_over_c_o2_paired_median']:.3f}); target <= {TARGET_RATIO}: "
+        f"\nnumba / C -O3 -march=nat  {ratio:.3f} (paired per-repeat median "
+        f"{s['ratio_numba_over_c_ref_paired_median']:.3f}); target <= {TARGET_RATIO}: "
         f"{_met(ratio <= TARGET_RATIO)}"
     )
-    print(f"numba / C -O3 -march=nat  {s['ratio_numba_over_c_o3_native']:.3f}")
+    print(f"numba / C -O2 (no FMA)    {s['ratio_numba_over_c_o2']:.3f}")
     print(
         f"numba kernel              {rt:.0f}x real time; target >= {TARGET_REALTIME:g}: "
         f"{_met(rt >= TARGET_REALTIME)}"

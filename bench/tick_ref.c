@@ -3,8 +3,9 @@
  * This is the yardstick bench/kernels.py measures the numba kernels against, so it must do
  * the same arithmetic in the same order: every expression below mirrors one line of
  * rtctl/kernels/{plant,observer,smc,reference,tick,closedloop}.py (left-to-right evaluation,
- * no reassociation, no contraction into FMAs: bench/kernels.py builds with
- * -ffp-contract=off, matching numba, which does not contract without fastmath).
+ * no reassociation). Like the kernels (fastmath={"contract"}), gcc may fuse a*b+c into an
+ * FMA (-ffp-contract=fast; only with -march=native is FMA available), so the traces agree
+ * to rounding, not bit for bit.
  *
  * The array indices (M_*, C_*, O_*, R_*, S_*, REF_*) are not written here: bench/kernels.py
  * passes them as -D flags taken from rtctl.kernels.layout and rtctl.kernels.closedloop, so
@@ -18,7 +19,7 @@
 
 #if !defined(M_MU) || !defined(C_DT) || !defined(C_DELAY) || !defined(O_READY) \
     || !defined(O_Y2) || !defined(R_NCOMP) || !defined(S_SUBSTEPS) || !defined(REF_SINES) \
-    || !defined(TRACE_NCOL)
+    || !defined(TRACE_NCOL) || !defined(F_CLAMPED) || !defined(O_SIZE)
 #error "build through bench/kernels.py: the layout indices come from rtctl as -D flags"
 #endif
 
@@ -121,20 +122,25 @@ static inline double smc_voltage(double y, double v_hat, double xd, double vd, d
     return (-drift(y, v_hat, m) + ad - lam * e_dot - c[C_K] * sat) / c[C_BHAT];
 }
 
-static inline double limit_voltage(double u, double u_prev, const double *c)
+static inline double limit_voltage(double u, double u_prev, const double *c, long *flags)
 {
     double du = c[C_DV];
+    *flags = 0;
     if (u != u) {
         u = u_prev;
     } else if (u > u_prev + du) {
         u = u_prev + du;
+        *flags |= F_SLEWED;
     } else if (u < u_prev - du) {
         u = u_prev - du;
+        *flags |= F_SLEWED;
     }
     if (u > c[C_VMAX]) {
         u = c[C_VMAX];
+        *flags |= F_CLAMPED;
     } else if (u < c[C_VMIN]) {
         u = c[C_VMIN];
+        *flags |= F_CLAMPED;
     }
     return u;
 }
@@ -202,18 +208,35 @@ static inline void reference_eval(double t, const double *r, double *xd, double 
     *ad = ddg * x + 2.0 * dg * dx + g * ddx;
 }
 
-/* tick.py: control_tick. Returns the limited voltage; s, xd (the reference at t) and
- * x2_hat through the pointers. With a computation delay the law acts on the state predicted
- * one sample ahead with the previous output, against the reference at t + dt. */
+/* tick.py: control_tick. Returns the limited voltage; s, xd (the reference at t), x2_hat
+ * and the F_* flags through the pointers. With a computation delay the law acts on the state
+ * predicted one sample ahead with the previous output, against the reference at t + dt. A
+ * non-finite sample or state gives 0 V and resets the observer. */
+
+static inline void observer_reset(double *o)
+{
+    for (long i = 0; i < O_SIZE; i++) {
+        o[i] = 0.0;
+    }
+}
 
 static inline double control_tick(double t, double y, double applied_volts, double u_prev,
                                   double *obs, const double *ref, const double *c,
                                   const double *m, double *s_out, double *xd_out,
-                                  double *v_hat_out)
+                                  double *v_hat_out, long *flags)
 {
     double dt = c[C_DT];
+    double vd, ad;
+    if (!isfinite(y)) {
+        observer_reset(obs);
+        reference_eval(t, ref, xd_out, &vd, &ad);
+        *s_out = NAN;
+        *v_hat_out = NAN;
+        *flags = F_BAD_SAMPLE;
+        return 0.0;
+    }
     double v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m);
-    double u, xd, vd, ad;
+    double u, xd;
     if (c[C_DELAY] == 0.0) {
         reference_eval(t, ref, &xd, &vd, &ad);
         u = smc_voltage(y, v_hat, xd, vd, ad, c, m, s_out);
@@ -226,7 +249,12 @@ static inline double control_tick(double t, double y, double applied_volts, doub
     }
     *xd_out = xd;
     *v_hat_out = v_hat;
-    return limit_voltage(u, u_prev, c);
+    if (!(isfinite(u) && isfinite(v_hat))) {
+        observer_reset(obs);
+        *flags = F_BAD_STATE;
+        return 0.0;
+    }
+    return limit_voltage(u, u_prev, c, flags);
 }
 
 /* closedloop.py: quantize, closed_loop */
@@ -259,7 +287,9 @@ int rtctl_closed_loop(long n_ticks, double *plant_state, const double *plant_m,
         double x = plant_state[0];
         double y = quantize(x, env[S_RESOLUTION]);
         double s, xd, v_hat;
-        double u = control_tick(t, y, applied, u_prev, obs, ref, c, model_m, &s, &xd, &v_hat);
+        long flags;
+        double u = control_tick(t, y, applied, u_prev, obs, ref, c, model_m, &s, &xd, &v_hat,
+                                &flags);
         /* delay, amplifier, disturbance */
         if (delay == 0) {
             applied = u;
@@ -286,6 +316,7 @@ int rtctl_closed_loop(long n_ticks, double *plant_state, const double *plant_m,
         row[6] = u;
         row[7] = s;
         row[8] = applied;
+        row[9] = (double)flags;
         plant_step(plant_state, volts, dt, substeps, plant_m);
     }
     return 0;

@@ -59,6 +59,13 @@ class Row:
     worst_peak_pct: float
     worst_corner: str
     peak_voltage_v: float  # over the exact, declared and all corner runs
+    limited_samples: int  # clamped or slew-limited samples, summed over those runs
+
+    def verdict(self, value_pct: float) -> str:
+        """'ok' when at or below the paper with the voltage limits never acting."""
+        if self.limited_samples:
+            return "LIMITED"
+        return "ok" if value_pct <= self.paper_pct else "ABOVE"
 
 
 def _row(cfg: RtctlConfig, a_um: float, w: float, paper: float, seconds: float) -> Row:
@@ -66,10 +73,11 @@ def _row(cfg: RtctlConfig, a_um: float, w: float, paper: float, seconds: float) 
     exact = simulate(cfg, traj, SimConfig(seconds=seconds)).metrics
     mism = SimConfig(seconds=seconds, disturbance=DISTURBANCE)
     declared = simulate(cfg, traj, mism, mismatched_plant(cfg.model, DECLARED)).metrics
-    worst, worst_mm, v_peak = -1.0, Mismatch(), max(exact.peak_voltage_v, declared.peak_voltage_v)
+    runs = [exact, declared]
+    worst, worst_mm = -1.0, Mismatch()
     for mm in corners():
         m = simulate(cfg, traj, mism, mismatched_plant(cfg.model, mm)).metrics
-        v_peak = max(v_peak, m.peak_voltage_v)
+        runs.append(m)
         if m.peak_error_pct > worst:
             worst, worst_mm = m.peak_error_pct, mm
     return Row(
@@ -82,7 +90,8 @@ def _row(cfg: RtctlConfig, a_um: float, w: float, paper: float, seconds: float) 
         declared.rms_error_pct,
         worst,
         worst_mm.label(),
-        v_peak,
+        max(m.peak_voltage_v for m in runs),
+        sum(m.clamped_samples + m.slewed_samples for m in runs),
     )
 
 
@@ -95,19 +104,19 @@ def _print_table(name: str, rows: list[Row], cfg: RtctlConfig) -> None:
     )
     print(
         f"{'trajectory':>18} {'paper':>6} | {'exact':>13} | {'declared':>13} | "
-        f"{'worst of 32':>11} | {'peak V':>6} | verdict"
+        f"{'worst of 32':>11} | {'peak V':>6} {'limited':>7} | vs paper: declared, worst"
     )
     print(
         f"{'':>18} {'%':>6} | {'peak':>6} {'rms':>6} | {'peak':>6} {'rms':>6} | "
-        f"{'peak':>11} | {'':>6} |"
+        f"{'peak':>11} | {'':>6} {'samples':>7} |"
     )
     for r in rows:
-        ok = r.worst_peak_pct <= r.paper_pct and r.peak_voltage_v <= cfg.limits.voltage_max_v
         print(
             f"{r.amplitude_um:>5g} sin({r.freq_rad_s:>4g} t) {r.paper_pct:>6.1f} | "
             f"{r.exact_peak_pct:>6.2f} {r.exact_rms_pct:>6.2f} | {r.declared_peak_pct:>6.2f} "
-            f"{r.declared_rms_pct:>6.2f} | {r.worst_peak_pct:>11.2f} | {r.peak_voltage_v:>6.2f} | "
-            f"{'at/below paper' if ok else 'ABOVE paper'}"
+            f"{r.declared_rms_pct:>6.2f} | {r.worst_peak_pct:>11.2f} | {r.peak_voltage_v:>6.2f} "
+            f"{r.limited_samples:>7d} | {r.verdict(r.declared_peak_pct)}, "
+            f"{r.verdict(r.worst_peak_pct)}"
         )
 
 
@@ -131,7 +140,12 @@ def main() -> int:
             f"disturbance {DISTURBANCE.amplitude_v:g} V sin({DISTURBANCE.freq_rad_s:g} t); "
             "worst of 32 = every sign corner of k1/k2/mu1 +-20 %, wn +-3 %, mpi +-10 %"
         )
-        print("sensor 10 nm quantum; errors are steady-state peak |e| / amplitude (PAPER.md 9)")
+        print("sensor 10 nm quantum; errors are steady-state peak |e| / amplitude (PAPER.md 9);")
+        print("'limited': samples where the voltage clamp or slew limit acted (0 = the law never")
+        print(
+            f"asked for more than [{RtctlConfig().limits.voltage_min_v:g}, "
+            f"{RtctlConfig().limits.voltage_max_v:g}] V at 20 V per sample)"
+        )
     t0 = time.perf_counter()
     for name, gains in GAIN_SETS.items():
         cfg = replace(

@@ -18,7 +18,7 @@ from rtctl.errors import ConfigError, RtctlError
 from rtctl.reference import Trajectory
 from rtctl.report import format_model, format_sim
 from rtctl.schema import build, describe, replace
-from rtctl.sim import SimConfig, simulate
+from rtctl.sim import SimConfig, json_safe, simulate
 
 __all__ = ["main"]
 
@@ -94,7 +94,8 @@ def _cmd_model(args: argparse.Namespace) -> int:
     if args.json:
         from rtctl.schema import to_dict
 
-        print(json.dumps({"input": to_dict(cfg), "derived": model.as_dict()}, indent=2))
+        doc = {"input": to_dict(cfg), "derived": model.as_dict()}
+        print(json.dumps(json_safe(doc), indent=2, allow_nan=False))
     else:
         print(format_model(cfg, model))
     return 0
@@ -134,7 +135,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.save:
         result.save(args.save)
     if args.json:
-        print(json.dumps({"metrics": result.metrics.as_dict(), **result.meta}, indent=2))
+        doc = {"metrics": result.metrics.as_dict(), **result.meta}
+        print(json.dumps(json_safe(doc), indent=2, allow_nan=False))
     else:
         print(
             format_sim(

@@ -7,6 +7,7 @@ such as the modal nonlinear coefficients). Files are TOML; see ``examples/rtctl.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -175,6 +176,13 @@ class RtctlConfig:
             )
         dt = self.loop.dt_s
         c = self.controller
+        wn = self.model.dynamics.natural_freq_rad_s
+        if wn * dt > 0.5:
+            raise ConfigError(
+                "loop.rate_hz",
+                f"{self.loop.rate_hz:g} Hz cannot control a {wn:g} rad/s resonance: "
+                f"allowed rate_hz >= {2.0 * wn:g} (wn*dt <= 0.5)",
+            )
         # Discrete-time stability: each continuous rate must stay well below the sample rate.
         for name, rate in (
             ("controller.lambda_rad_s", c.lambda_rad_s),
@@ -186,12 +194,16 @@ class RtctlConfig:
                     f"{rate:g} rad/s is too fast for {self.loop.rate_hz:g} Hz: "
                     f"allowed (0, {0.5 / dt:g}] rad/s (rate*dt <= 0.5)",
                 )
-        layer_rate = c.switching_gain_mm_s2 / c.boundary_layer_mm_s
+        # Inside the layer s decays by (1 - (b/b_hat) K dt/Phi) per sample, and b/b_hat can
+        # reach beta = sqrt(b_max/b_min) (the paper's eq. (32)).
+        beta = math.sqrt(c.b_max_ratio / c.b_min_ratio)
+        layer_rate = beta * c.switching_gain_mm_s2 / c.boundary_layer_mm_s
         if layer_rate * dt > 1.0:
             raise ConfigError(
                 "controller.boundary_layer_mm_s",
-                f"K/Phi = {layer_rate:g} 1/s would chatter at {self.loop.rate_hz:g} Hz: "
-                f"allowed Phi >= {c.switching_gain_mm_s2 * dt:g} mm/s (K*dt/Phi <= 1)",
+                f"beta*K/Phi = {layer_rate:g} 1/s would chatter at {self.loop.rate_hz:g} Hz "
+                f"(beta = {beta:g} from b_min_ratio, b_max_ratio): allowed Phi >= "
+                f"{beta * c.switching_gain_mm_s2 * dt:g} mm/s (beta*K*dt/Phi <= 1)",
             )
 
 

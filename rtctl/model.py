@@ -16,6 +16,7 @@ import numpy as np
 
 from rtctl.config import ModelConfig
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_SIZE, M_WN2
+from rtctl.reference import MAX_EXCURSION_UM
 
 __all__ = ["GAMMA1_L", "ModalModel", "modal_model"]
 
@@ -50,6 +51,8 @@ class ModalModel:
     b_tip_m_s2_per_v: float
     static_tip_um_per_v: float  # quasi-static deflection b/wn^2
     resonant_tip_um_per_v: float  # linear peak amplitude b/(mu wn)
+    fold_tip_um: float  # where wn^2 + 3 k1 x^2 + 5 k2 x^4 first vanishes (inf: never)
+    valid_excursion_um: float  # 80 % of the fold, capped at MAX_EXCURSION_UM
 
     def q_from_tip_um(self, tip_um: float) -> float:
         """Modal coordinate (m kg^0.5) of a tip displacement in micrometres."""
@@ -78,6 +81,16 @@ class ModalModel:
 def _gauss_legendre() -> tuple[np.ndarray, np.ndarray]:
     """Quadrature nodes and weights on [-1, 1] (computing them costs ~1 ms: do it once)."""
     return np.polynomial.legendre.leggauss(_QUADRATURE_POINTS)
+
+
+def _fold_tip_um(wn2: float, k1: float, k2: float) -> float:
+    """Smallest tip displacement (um) where the tangent stiffness wn^2 + 3 k1 x^2 + 5 k2 x^4
+    (tip coordinates) reaches zero: past it the single-mode model folds over."""
+    roots = np.roots([5.0 * k2, 3.0 * k1, wn2]) if k2 != 0.0 else np.array([-wn2 / (3.0 * k1)])
+    real = [
+        float(r.real) for r in np.atleast_1d(roots) if abs(r.imag) < 1e-12 * abs(r) and r.real > 0
+    ]
+    return math.sqrt(min(real)) * 1e6 if real else math.inf
 
 
 def _mode_shape(x: np.ndarray, length_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +136,9 @@ def modal_model(cfg: ModelConfig) -> ModalModel:
     omega1 = (GAMMA1_L / length) ** 2 * math.sqrt(cie / rho_ae)
     mu = 2.0 * d.damping_ratio * wn
     b_tip = phi_l * mpi
+    k1_tip = d.k1_modal / phi_l**2
+    k2_tip = d.k2_modal / phi_l**4
+    fold_um = _fold_tip_um(wn**2, k1_tip, k2_tip) if (k1_tip < 0 or k2_tip < 0) else math.inf
     return ModalModel(
         bending_stiffness_n_m2=cie,
         mass_per_length_kg_m=rho_ae,
@@ -140,9 +156,11 @@ def modal_model(cfg: ModelConfig) -> ModalModel:
         k2_modal=d.k2_modal,
         mu1_modal=d.mu1_modal,
         mu1_tip_per_s_m2=d.mu1_modal / phi_l**2,
-        k1_tip_per_s2_m2=d.k1_modal / phi_l**2,
-        k2_tip_per_s2_m4=d.k2_modal / phi_l**4,
+        k1_tip_per_s2_m2=k1_tip,
+        k2_tip_per_s2_m4=k2_tip,
         b_tip_m_s2_per_v=b_tip,
         static_tip_um_per_v=b_tip / wn**2 * 1e6,
         resonant_tip_um_per_v=b_tip / (mu * wn) * 1e6,
+        fold_tip_um=fold_um,
+        valid_excursion_um=min(0.8 * fold_um, MAX_EXCURSION_UM),
     )

@@ -74,7 +74,7 @@ class Trajectory:
             raise ConfigError("components", f"only a multisine takes components, not {self.kind!r}")
         if self.peak_um() > MAX_EXCURSION_UM:
             raise ConfigError(
-                "amplitude_um",
+                self.peak_field(),
                 f"peak excursion {self.peak_um():g} um exceeds the allowed {MAX_EXCURSION_UM:g} um",
             )
 
@@ -89,6 +89,14 @@ class Trajectory:
         if self.kind == "step":
             return max(abs(self.offset_um), abs(self.target_um))
         return abs(self.offset_um) + sum(c.amplitude_um for c in self.sines())
+
+    def peak_field(self) -> str:
+        """The field most responsible for the peak excursion (for error messages)."""
+        if self.kind == "step":
+            return "target_um" if abs(self.target_um) >= abs(self.offset_um) else "offset_um"
+        if self.kind == "hold" or abs(self.offset_um) >= self.peak_um() - abs(self.offset_um):
+            return "offset_um"
+        return "amplitude_um" if self.kind == "sine" else "components"
 
     def fundamental_rad_s(self) -> float | None:
         """The slowest sine's frequency (sets the steady-state window), None if no sine."""

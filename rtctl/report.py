@@ -24,6 +24,7 @@ def format_model(cfg: ModelConfig, m: ModalModel) -> str:
         f"  PZT / shim density       {a.piezo_density_kg_m3:g} / {a.shim_density_kg_m3:g} kg/m^3",
         f"  c11E / cb                {a.piezo_modulus_gpa:g} / {a.shim_modulus_gpa:g} GPa",
         f"  e31                      {a.e31_c_m2:g} C/m^2",
+        f"  eps33                    {a.eps33_nf_m:g} nF/m  (not used by the model)",
         "dynamics (eq. 21, modal coordinate q in m kg^0.5)",
         f"  wn (measured, used)      {d.natural_freq_rad_s:g} rad/s",
         f"  omega1 (Table 1 beam)    {m.omega1_theory_rad_s:.1f} rad/s  ({gap:+.1f} % vs measured)",
@@ -45,6 +46,8 @@ def format_model(cfg: ModelConfig, m: ModalModel) -> str:
         f"  linear resonant gain     {m.resonant_tip_um_per_v:.4g} um/V"
         f"  (Q = {1 / (2 * m.damping_ratio):g})",
         f"  1 um tip                 q = {m.q_from_tip_um(1.0):.6g} m kg^0.5",
+        f"  fold of the model        {m.fold_tip_um:.4g} um  (trajectories allowed up to "
+        f"{m.valid_excursion_um:.4g} um)",
         "tip-coordinate coefficients (x'' = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 + b V)",
         f"  mu1                      {m.mu1_tip_per_s_m2:.6g} 1/(s m^2)",
         f"  k1                       {m.k1_tip_per_s2_m2:.6g} 1/(s^2 m^2)",
@@ -75,11 +78,13 @@ def format_sim(
         f"steady-state window {m.window_start_s:.4f}-{m.window_end_s:.4f} s"
         + (f" ({m.window_periods:.1f} periods)" if m.window_periods else ""),
         f"tracking error      peak {m.peak_error_pct:.3f} %   rms {m.rms_error_pct:.3f} %"
-        f"   (of {amp:g} um)",
+        f"   (of {amp:g} um; peak {m.peak_error_nm:.1f} nm, rms {m.rms_error_nm:.1f} nm)",
         f"velocity estimate   peak {m.peak_velocity_error_pct:.3f} %   rms "
         f"{m.rms_velocity_error_pct:.3f} %   (of peak velocity)",
         f"voltage             peak {m.peak_voltage_v:.2f} V (run), {m.peak_voltage_steady_v:.2f} V "
         f"(steady); largest step {m.max_step_v:.3f} V/sample; limits "
         f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
+        f"limits acted       clamped {m.clamped_samples}, slew-limited {m.slewed_samples}, "
+        f"non-finite input or state {m.fault_samples} of {ticks} samples",
     ]
     return "\n".join(rows)

@@ -1,4 +1,4 @@
-"""Offline closed-loop simulation on the compiled kernels, and its tracking metrics.
+"""Offline closed-loop simulation on the compiled kernels.
 
 The plant may differ from the controller's model (mismatch); sensor resolution and noise,
 amplifier gain error and saturation, a matched disturbance and the computation delay are
@@ -17,8 +17,10 @@ import numpy as np
 
 from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.controller import gain_array
-from rtctl.errors import SimulationError
-from rtctl.kernels.closedloop import (
+from rtctl.errors import ConfigError, SimulationError
+from rtctl.kernels.closedloop import TRACE_COLUMNS, TRACE_UNITS, closed_loop
+from rtctl.kernels.layout import (
+    O_SIZE,
     S_DELAY,
     S_DIST_AMP,
     S_DIST_FREQ,
@@ -29,28 +31,23 @@ from rtctl.kernels.closedloop import (
     S_RESOLUTION,
     S_SIZE,
     S_SUBSTEPS,
-    TRACE_COLUMNS,
-    closed_loop,
 )
-from rtctl.kernels.layout import O_SIZE
-from rtctl.model import modal_model
+from rtctl.metrics import Metrics, steady_window, tracking_metrics
+from rtctl.model import ModalModel, modal_model
 from rtctl.reference import Trajectory, reference_array
 from rtctl.schema import num, to_dict
 
 __all__ = [
     "DisturbanceConfig",
-    "Metrics",
     "SensorConfig",
     "SimConfig",
     "SimResult",
+    "environment_array",
+    "json_safe",
     "simulate",
-    "steady_window",
-    "tracking_metrics",
 ]
 
-MIN_STEADY_PERIODS = 10  # PAPER.md point 9
-MAX_STEADY_PERIODS = 40
-SETTLE_S = 0.005  # after the ramp, before the window may start
+_MAX_SUBSTEP_RAD = 0.5  # wn * (dt / substeps): RK4 is accurate and stable well below 2.8
 
 
 @dataclass(frozen=True)
@@ -84,25 +81,6 @@ class SimConfig:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
-@dataclass(frozen=True)
-class Metrics:
-    """Steady-state figures of a run; errors in % of the trajectory amplitude."""
-
-    peak_error_pct: float
-    rms_error_pct: float
-    peak_velocity_error_pct: float  # peak |x' - x2_hat| / peak |x'|
-    rms_velocity_error_pct: float
-    peak_voltage_v: float  # whole run
-    peak_voltage_steady_v: float
-    max_step_v: float  # largest |u_k - u_k-1| in the window (chattering shows here)
-    window_start_s: float
-    window_end_s: float
-    window_periods: float
-
-    def as_dict(self) -> dict[str, float]:
-        return dict(self.__dict__)
-
-
 @dataclass
 class SimResult:
     """A finished run: the trace (TRACE_COLUMNS) and its metrics."""
@@ -118,62 +96,8 @@ class SimResult:
         """Write the trace as .npz, one array per column plus the run's metadata as JSON."""
         meta = dict(self.meta, metrics=self.metrics.as_dict(), columns=list(TRACE_COLUMNS))
         arrays: dict[str, Any] = {name: self.column(name) for name in TRACE_COLUMNS}
-        arrays["meta_json"] = np.array(json.dumps(meta))
+        arrays["meta_json"] = np.array(json.dumps(json_safe(meta), allow_nan=False))
         np.savez_compressed(Path(path), **arrays)
-
-
-def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float]:
-    """(start, end, periods) of the steady-state window: after ramp and settling, the last
-    up to 40 periods, at least 10 (PAPER.md point 9)."""
-    earliest = traj.start_s + traj.ramp_s + SETTLE_S
-    w = traj.fundamental_rad_s()
-    if w is None:
-        if seconds - earliest < 1e-3:
-            raise SimulationError(
-                f"seconds: {seconds:g} s leaves no steady state; "
-                f"need at least {earliest + 1e-3:g} s"
-            )
-        return earliest, seconds, 0.0
-    period = 2 * math.pi / w
-    start = max(earliest, seconds - MAX_STEADY_PERIODS * period)
-    periods = (seconds - start) / period
-    if periods < MIN_STEADY_PERIODS:
-        need = earliest + MIN_STEADY_PERIODS * period
-        raise SimulationError(
-            f"seconds: {seconds:g} s holds only {max(periods, 0.0):.1f} steady-state periods "
-            f"after the ramp; need at least {MIN_STEADY_PERIODS}: use seconds >= {need:.4g}"
-        )
-    return start, seconds, periods
-
-
-def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Metrics:
-    """The metrics of PAPER.md point 9 over the steady-state window of a trace."""
-    start, end, periods = steady_window(traj, seconds)
-    col = TRACE_COLUMNS.index
-    t = trace[:, col("t_s")]
-    win = t >= start
-    err = trace[win, col("x_m")] - trace[win, col("xd_m")]
-    amp_m = traj.amplitude_for_metric_um() * 1e-6
-    scale = 100.0 / amp_m if amp_m > 0 else math.nan
-    v = trace[win, col("v_m_s")]
-    dv = v - trace[win, col("v_hat_m_s")]
-    v_peak = float(np.max(np.abs(v))) if v.size else 0.0
-    u = trace[:, col("u_v")]
-    u_win = u[win]
-    return Metrics(
-        peak_error_pct=float(np.max(np.abs(err))) * scale,
-        rms_error_pct=float(np.sqrt(np.mean(err**2))) * scale,
-        peak_velocity_error_pct=100.0 * float(np.max(np.abs(dv))) / v_peak if v_peak else math.nan,
-        rms_velocity_error_pct=100.0 * float(np.sqrt(np.mean(dv**2))) / v_peak
-        if v_peak
-        else math.nan,
-        peak_voltage_v=float(np.max(np.abs(u))),
-        peak_voltage_steady_v=float(np.max(np.abs(u_win))),
-        max_step_v=float(np.max(np.abs(np.diff(u_win)))) if u_win.size > 1 else 0.0,
-        window_start_s=start,
-        window_end_s=end,
-        window_periods=periods,
-    )
 
 
 def environment_array(cfg: RtctlConfig, sim: SimConfig) -> np.ndarray:
@@ -200,10 +124,13 @@ def simulate(
     """Run the closed loop unpaced; ``plant`` defaults to the controller's own model."""
     sim = sim or SimConfig()
     plant = plant or cfg.model
-    steady_window(traj, sim.seconds)  # refuse an unevaluable run before computing it
+    # Refuse what cannot be evaluated or would be meaningless before computing anything.
+    steady_window(traj, sim.seconds)
     ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
     model = modal_model(cfg.model)
+    _check_excursion(traj, model)
     plant_model = modal_model(plant)
+    _check_substeps(plant_model, cfg.loop.dt_s, sim.substeps)
     n = round(sim.seconds * cfg.loop.rate_hz)
     trace = np.zeros((n, len(TRACE_COLUMNS)))
     state = np.array([traj.offset_um * 1e-6, 0.0])  # at rest where the reference starts
@@ -219,21 +146,47 @@ def simulate(
         sim.seed,
         trace,
     )
+    if not np.all(np.isfinite(trace[:, TRACE_COLUMNS.index("x_m")])):
+        raise SimulationError("the simulated plant diverged (non-finite position)")
     meta = {
         "config": to_dict(cfg),
         "trajectory": to_dict(traj),
         "sim": to_dict(sim),
         "plant": to_dict(plant),
-        "units": {
-            "t_s": "s",
-            "x_m": "m",
-            "v_m_s": "m/s",
-            "y_m": "m",
-            "xd_m": "m",
-            "v_hat_m_s": "m/s",
-            "u_v": "V",
-            "s_m_s": "m/s",
-            "applied_v": "V",
-        },
+        "units": dict(TRACE_UNITS),
     }
     return SimResult(trace=trace, metrics=tracking_metrics(trace, traj, sim.seconds), meta=meta)
+
+
+def _check_excursion(traj: Trajectory, model: ModalModel) -> None:
+    """The trajectory must stay where the controller's model means something."""
+    limit_um = model.valid_excursion_um
+    if traj.peak_um() > limit_um:
+        raise ConfigError(
+            f"trajectory.{traj.peak_field()}",
+            f"peak excursion {traj.peak_um():g} um is outside the model's valid range: allowed "
+            f"up to {limit_um:.4g} um (80 % of {model.fold_tip_um:.4g} um, where the model's "
+            "tangent stiffness wn^2 + 3 k1 x^2 + 5 k2 x^4 vanishes)",
+        )
+
+
+def _check_substeps(plant: ModalModel, dt_s: float, substeps: int) -> None:
+    """The plant's RK4 substep must resolve its natural frequency."""
+    if plant.wn_rad_s * dt_s / substeps > _MAX_SUBSTEP_RAD:
+        need = math.ceil(plant.wn_rad_s * dt_s / _MAX_SUBSTEP_RAD)
+        raise ConfigError(
+            "sim.substeps",
+            f"{substeps} RK4 substeps of {dt_s / substeps:.3g} s do not resolve wn = "
+            f"{plant.wn_rad_s:g} rad/s: allowed substeps >= {need}",
+        )
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with every NaN or infinity replaced by None, so JSON output stays JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value

@@ -88,12 +88,18 @@ def test_save_writes_the_trace_with_units(
         (["--freq-rad-s", "30000"], "freq_rad_s (--freq-rad-s): 30000 rad/s is too fast"),
         (["--delay-samples", "2"], "loop.computation_delay_samples (--delay-samples)"),
         (["--noise-nm", "nan"], "sim.sensor.noise_nm_rms (--noise-nm)"),
-        (["--seconds", "0.01"], "seconds: 0.01 s holds only 0.0 steady-state periods"),
+        (["--seconds", "0.01"], "sim.seconds (--seconds): 0.01 s holds only 0.0 steady-state"),
+        (["--kind", "hold", "--offset-um", "300"], "trajectory.offset_um (--offset-um): peak"),
+        (["--amplitude-um", "120"], "allowed up to 109.6 um"),
+        (["--substeps", "1", "--delay-samples", "0"], None),
     ],
 )
 def test_bad_options_exit_2_naming_the_field(
-    args: list[str], words: str, capsys: pytest.CaptureFixture[str]
+    args: list[str], words: str | None, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    if words is None:  # a valid corner: one substep of 50 us still resolves wn
+        assert main(["sim", *args, "--seconds", "0.05"]) == 0
+        return
     assert main(["sim", *args]) == 2
     err = capsys.readouterr().err
     assert words in err

@@ -7,10 +7,25 @@ import pytest
 
 from rtctl.config import RtctlConfig
 from rtctl.controller import gain_array
-from rtctl.errors import SimulationError
+from rtctl.errors import ConfigError
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
-from rtctl.kernels.layout import C_DELAY, C_DV, C_PHI, C_SIZE, C_VMAX, C_VMIN, O_SIZE
+from rtctl.kernels.layout import (
+    C_DELAY,
+    C_DV,
+    C_PHI,
+    C_SIZE,
+    C_VMAX,
+    C_VMIN,
+    F_BAD_SAMPLE,
+    F_BAD_STATE,
+    F_CLAMPED,
+    F_SLEWED,
+    O_READY,
+    O_SIZE,
+)
+from rtctl.kernels.plant import plant_step
 from rtctl.kernels.smc import limit_voltage
+from rtctl.kernels.tick import control_tick
 from rtctl.mismatch import DECLARED, mismatched_plant
 from rtctl.model import modal_model
 from rtctl.reference import SineComponent, Trajectory, reference_array
@@ -44,7 +59,9 @@ def test_declared_mismatch_is_at_or_below_the_papers_error(
     plant = mismatched_plant(cfg.model, DECLARED)
     m = simulate(cfg, Trajectory(amplitude_um=amp, freq_rad_s=w), sim, plant).metrics
     assert m.peak_error_pct <= paper
-    assert m.peak_voltage_v <= cfg.limits.voltage_max_v
+    # The limits never acted: the law asked for no more than the actuator may get.
+    assert (m.clamped_samples, m.slewed_samples, m.fault_samples) == (0, 0, 0)
+    assert m.peak_voltage_v < 0.5 * cfg.limits.voltage_max_v
 
 
 def test_paper_gains_let_a_wn_error_through() -> None:
@@ -121,6 +138,7 @@ def test_voltage_and_slew_limits_always_hold() -> None:
     u = r.column("u_v")
     assert np.max(u) <= 3.0 and np.min(u) >= -3.0
     assert np.max(u) == pytest.approx(3.0)  # it did saturate
+    assert r.metrics.clamped_samples > 100 and r.metrics.slewed_samples > 0
     assert np.max(np.abs(np.diff(u))) <= 10000.0 * 5e-5 + 1e-12
     assert r.metrics.peak_error_pct > 10.0  # and could not track: the limit won
 
@@ -128,11 +146,51 @@ def test_voltage_and_slew_limits_always_hold() -> None:
 def test_limit_voltage_never_passes_nan_or_out_of_range() -> None:
     c = np.zeros(C_SIZE)
     c[C_VMIN], c[C_VMAX], c[C_DV] = -5.0, 5.0, 1.0
-    assert limit_voltage(np.nan, 2.0, c) == 2.0
-    assert limit_voltage(np.inf, 2.0, c) == 3.0
-    assert limit_voltage(-np.inf, -4.5, c) == -5.0
-    assert limit_voltage(100.0, 4.9, c) == 5.0
-    assert limit_voltage(0.3, 0.0, c) == 0.3
+    assert limit_voltage(np.nan, 2.0, c) == (2.0, 0)
+    assert limit_voltage(np.inf, 2.0, c) == (3.0, F_SLEWED)
+    assert limit_voltage(-np.inf, -4.5, c) == (-5.0, F_SLEWED | F_CLAMPED)
+    assert limit_voltage(100.0, 4.9, c) == (5.0, F_SLEWED | F_CLAMPED)
+    assert limit_voltage(0.3, 0.0, c) == (0.3, 0)
+
+
+def _tick_loop(inject: dict[int, tuple[float, float]], ticks: int = 600) -> list[tuple]:
+    """control_tick against the plant in a Python loop; ``inject`` maps a tick to a
+    (sample, applied voltage) pair to feed instead of the true ones."""
+    cfg = RtctlConfig()
+    model = modal_model(cfg.model)
+    m, c = model.kernel_array(), gain_array(cfg, model)
+    ref = reference_array(Trajectory(kind="hold", offset_um=30.0, ramp_s=0.001), 20000.0)
+    obs, state = np.zeros(O_SIZE), np.array([30e-6, 0.0])
+    out, u_prev = [], 0.0
+    for k in range(ticks):
+        y, applied = inject.get(k, (state[0], u_prev))
+        row = control_tick(k * 5e-5, y, applied, u_prev, obs, ref, c, m)
+        out.append((*row, obs[O_READY]))
+        u_prev = row[0]
+        plant_step(state, u_prev, 5e-5, 4, m)
+    return out
+
+
+def test_a_non_finite_sample_gives_zero_volts_and_a_clean_restart() -> None:
+    rows = _tick_loop({300: (np.nan, 0.0)})
+    u_before = rows[299][0]
+    assert abs(u_before) > 10.0  # holding 30 um takes ~22 V
+    volts, _, _, v_hat, flags, ready = rows[300]
+    assert (volts, flags, ready) == (0.0, F_BAD_SAMPLE, 0.0)  # safe at once, observer reset
+    assert np.isnan(v_hat)
+    # The next good sample is used at once; the output climbs back under the slew limit.
+    assert rows[301][4] == F_SLEWED and rows[301][0] == pytest.approx(20.0)
+    assert all(np.isfinite(r[0]) for r in rows)
+    # Back on the hold within 10 ms: the observer restarted from the next good sample.
+    assert rows[-1][0] == pytest.approx(u_before, rel=0.02)
+
+
+def test_a_non_finite_state_gives_zero_volts() -> None:
+    rows = _tick_loop({300: (30e-6, np.inf)})  # an infinite voltage poisons the observer
+    assert rows[300][0] == 0.0
+    assert rows[300][4] == F_BAD_STATE
+    assert rows[300][5] == 0.0  # reset
+    assert rows[-1][0] == pytest.approx(rows[299][0], rel=0.02)
 
 
 def test_one_sample_delay_is_modelled_and_compensated() -> None:
@@ -173,8 +231,9 @@ def test_multisine_step_and_hold_track() -> None:
 
 
 def test_a_run_too_short_for_a_steady_state_is_refused_before_running() -> None:
-    with pytest.raises(SimulationError, match="seconds"):
+    with pytest.raises(ConfigError) as info:
         simulate(RtctlConfig(), Trajectory(), SimConfig(seconds=0.02))
+    assert info.value.field == "sim.seconds"
 
 
 def test_noise_is_seeded_and_reproducible() -> None:

@@ -63,6 +63,12 @@ def test_defaults_are_the_papers_values() -> None:
         ({"loop": {"computation_delay_samples": 0.5}}, "loop.computation_delay_samples", "integer"),
         ({"loop": 3}, "loop", "expected a table"),
         ({"amplifier": {"gain_v_per_v": 5.0}}, "limits.voltage_min_v", "[-50, 0] V"),
+        (
+            {"controller": {"b_min_ratio": 0.25}},
+            "controller.boundary_layer_mm_s",
+            "allowed Phi >= 7.5 mm/s",
+        ),
+        ({"loop": {"rate_hz": 2000.0}}, "loop.rate_hz", "allowed rate_hz >= 5274"),
     ],
 )
 def test_bad_values_are_refused_with_the_field_and_range(

@@ -13,39 +13,37 @@ import numpy as np
 
 from rtctl.kernels.frozen import freeze_gains, freeze_model
 from rtctl.kernels.jit import inline_kernel, kernel
-from rtctl.kernels.layout import C_DT
+from rtctl.kernels.layout import (
+    C_DT,
+    S_DELAY,
+    S_DIST_AMP,
+    S_DIST_FREQ,
+    S_DIST_OFFSET,
+    S_GAIN_RATIO,
+    S_NOISE,
+    S_OUT_LIMIT,
+    S_RESOLUTION,
+    S_SUBSTEPS,
+)
 from rtctl.kernels.plant import plant_step
 from rtctl.kernels.tick import control_tick
 
-__all__ = [
-    "S_DELAY",
-    "S_DIST_AMP",
-    "S_DIST_FREQ",
-    "S_DIST_OFFSET",
-    "S_GAIN_RATIO",
-    "S_NOISE",
-    "S_OUT_LIMIT",
-    "S_RESOLUTION",
-    "S_SIZE",
-    "S_SUBSTEPS",
-    "TRACE_COLUMNS",
-    "closed_loop",
-    "quantize",
-]
+__all__ = ["TRACE_COLUMNS", "TRACE_UNITS", "closed_loop", "quantize"]
 
-# Simulation environment array.
-S_RESOLUTION = 0  # sensor quantum, m (0: none)
-S_NOISE = 1  # sensor noise standard deviation, m
-S_GAIN_RATIO = 2  # actual / nominal amplifier gain
-S_OUT_LIMIT = 3  # amplifier output saturation, V
-S_DIST_AMP = 4  # matched disturbance amplitude, equivalent plant volts
-S_DIST_FREQ = 5  # its frequency, rad/s
-S_DIST_OFFSET = 6  # its constant part, V
-S_DELAY = 7  # computation delay, samples (0 or 1)
-S_SUBSTEPS = 8  # RK4 substeps per sample
-S_SIZE = 9
-
-TRACE_COLUMNS = ("t_s", "x_m", "v_m_s", "y_m", "xd_m", "v_hat_m_s", "u_v", "s_m_s", "applied_v")
+# Trace columns and their units (the order is the kernel's row layout).
+TRACE_UNITS = {
+    "t_s": "s",
+    "x_m": "m",
+    "v_m_s": "m/s",
+    "y_m": "m",
+    "xd_m": "m",
+    "v_hat_m_s": "m/s",
+    "u_v": "V",
+    "s_m_s": "m/s",
+    "applied_v": "V",
+    "flags": "F_* bits of rtctl.kernels.layout",
+}
+TRACE_COLUMNS = tuple(TRACE_UNITS)
 
 
 @inline_kernel
@@ -87,7 +85,7 @@ def closed_loop(
         if env[S_NOISE] > 0.0:
             y += env[S_NOISE] * np.random.standard_normal()
         y = quantize(y, env[S_RESOLUTION])
-        u, s, xd, v_hat = control_tick(t, y, applied, u_prev, obs, ref, cc, mm)
+        u, s, xd, v_hat, flags = control_tick(t, y, applied, u_prev, obs, ref, cc, mm)
         if delay == 0:
             applied = u
         else:
@@ -111,4 +109,5 @@ def closed_loop(
         row[6] = u
         row[7] = s
         row[8] = applied
+        row[9] = flags
         plant_step(plant_state, volts, dt, substeps, pm)

@@ -1,10 +1,17 @@
 """Index layout of the float64 arrays the compiled kernels take instead of Python objects.
 
+Read-only parameters (model M_*, gains C_*) may also be passed as tuples of the same
+layout (rtctl.kernels.frozen): the kernels index both alike. ``Params`` names that type.
+
 Numba freezes module-level integers as compile-time constants, so ``m[M_WN2]`` costs the
 same as a local variable. Each array is built in exactly one place (the ``*_array``
 helpers of rtctl.model, rtctl.controller, rtctl.reference) and read only through these
 names.
 """
+
+from typing import Any
+
+Params = Any  # a float64 array or a tuple of floats laid out as below
 
 # Model in tip coordinates (SI, tip metres): x'' = f(x, x') + b*V.
 M_MU = 0  # linear damping mu = 2 xi wn, 1/s
@@ -50,3 +57,21 @@ R_SIZE = R_HEADER + 3 * R_MAX_COMPONENTS  # (amplitude m, freq rad/s, phase rad)
 REF_HOLD = 0.0
 REF_SINES = 1.0
 REF_STEP = 2.0
+
+# Flags a control tick returns (bits; the trace stores them as a float column).
+F_BAD_SAMPLE = 1  # the position sample was NaN or infinite: output safe, observer reset
+F_BAD_STATE = 2  # the observer or the law produced a non-finite value: same response
+F_CLAMPED = 4  # the voltage was clamped to its range
+F_SLEWED = 8  # the voltage change was slew-limited
+
+# Offline-simulation environment (what sits between controller and plant in closed_loop).
+S_RESOLUTION = 0  # sensor quantum, m (0: none)
+S_NOISE = 1  # sensor noise standard deviation, m
+S_GAIN_RATIO = 2  # actual / nominal amplifier gain
+S_OUT_LIMIT = 3  # amplifier output saturation, V
+S_DIST_AMP = 4  # matched disturbance amplitude, equivalent plant volts
+S_DIST_FREQ = 5  # its frequency, rad/s
+S_DIST_OFFSET = 6  # its constant part, V
+S_DELAY = 7  # computation delay, samples (0 or 1)
+S_SUBSTEPS = 8  # RK4 substeps per sample
+S_SIZE = 9

@@ -7,9 +7,9 @@ integrates eq. (38) from the previous sample to this one with RK4, the voltage t
 actually applied over that interval held, and the measurement interpolated between samples
 already taken. The interpolation must be better than linear: eq. (38) feeds y in with gain
 h^2, so an interpolation error dy shows in the velocity amplified by about h/w. Linear
-interpolation (error ~ (w dt)^2/12) costs 0.4 % at h = 8,000 rad/s; the quadratic through
-the last three samples used here (error ~ (w dt)^3/16) costs under 0.1 % at 2.5-2.8 krad/s
-(tests/test_observer.py measures both).
+interpolation (error ~ (w dt)^2/12) cost 0.4 % at h = 8,000 rad/s when measured; the
+quadratic through the last three samples used here (error ~ (w dt)^3/16) costs under 0.1 %
+at 2.5-2.8 krad/s (tests/test_observer.py asserts that bound and the Euler baseline's).
 """
 
 from __future__ import annotations
@@ -17,20 +17,31 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel, kernel
-from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y, O_Y2
+from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y, O_Y2, Params
 from rtctl.kernels.plant import drift
 
 __all__ = ["observer_reset", "observer_step", "observer_step_euler"]
 
 
-@kernel
+@inline_kernel
 def observer_reset(o: np.ndarray) -> None:
     """Forget the past: the next sample re-initialises the observer at zero velocity."""
     o[:] = 0.0
 
 
 @inline_kernel
-def _w_dot(w: float, y: float, volts: float, h: float, m: np.ndarray) -> float:
+def _start(o: np.ndarray, y: float, h: float) -> float:
+    """First sample: no velocity information yet, so start at x2_hat = 0 (w = -h y)."""
+    o[O_W] = -h * y
+    o[O_Y] = y
+    o[O_Y2] = y
+    o[O_V] = 0.0
+    o[O_READY] = 1.0
+    return 0.0
+
+
+@inline_kernel
+def _w_dot(w: float, y: float, volts: float, h: float, m: Params) -> float:
     """Eq. (38): w' = -h (w + h y) + f0(y, w + h y, u)."""
     v_hat = w + h * y
     return -h * v_hat + drift(y, v_hat, m) + m[M_B] * volts
@@ -38,19 +49,14 @@ def _w_dot(w: float, y: float, volts: float, h: float, m: np.ndarray) -> float:
 
 @inline_kernel
 def observer_step(
-    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: np.ndarray
+    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: Params
 ) -> float:
     """Take the sample ``y`` (tip m) and return the velocity estimate x2_hat (m/s).
 
     ``applied_volts`` is the plant voltage that was in effect since the previous sample.
     """
     if o[O_READY] == 0.0:
-        o[O_W] = -h * y  # x2_hat = 0 at start
-        o[O_Y] = y
-        o[O_Y2] = y
-        o[O_V] = 0.0
-        o[O_READY] = 1.0
-        return 0.0
+        return _start(o, y, h)
     y1 = o[O_Y]
     # Quadratic through y(-dt), y(0), y(dt), evaluated at dt/2.
     y_half = 0.125 * (3.0 * y + 6.0 * y1 - o[O_Y2])
@@ -70,16 +76,11 @@ def observer_step(
 
 @kernel
 def observer_step_euler(
-    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: np.ndarray
+    o: np.ndarray, y: float, applied_volts: float, dt: float, h: float, m: Params
 ) -> float:
     """The naive forward-Euler discretisation with y held, kept as the documented baseline."""
     if o[O_READY] == 0.0:
-        o[O_W] = -h * y
-        o[O_Y] = y
-        o[O_Y2] = y
-        o[O_V] = 0.0
-        o[O_READY] = 1.0
-        return 0.0
+        return _start(o, y, h)
     w = o[O_W] + dt * _w_dot(o[O_W], o[O_Y], applied_volts, h, m)
     o[O_W] = w
     o[O_Y] = y

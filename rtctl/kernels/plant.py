@@ -9,26 +9,26 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel, kernel
-from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
+from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2, Params
 
 __all__ = ["acceleration", "drift", "plant_step", "rk4_step"]
 
 
 @inline_kernel
-def drift(x: float, v: float, m: np.ndarray) -> float:
+def drift(x: float, v: float, m: Params) -> float:
     """f(x, x') = -(mu + mu1 x^2) x' - wn^2 x - k1 x^3 - k2 x^5 (tip metres, m/s^2)."""
     x2 = x * x
     return -(m[M_MU] + m[M_MU1] * x2) * v - x * (m[M_WN2] + x2 * (m[M_K1] + m[M_K2] * x2))
 
 
 @inline_kernel
-def acceleration(x: float, v: float, volts: float, m: np.ndarray) -> float:
+def acceleration(x: float, v: float, volts: float, m: Params) -> float:
     """x'' of the plant for an input voltage (the amplifier's output)."""
     return drift(x, v, m) + m[M_B] * volts
 
 
 @inline_kernel
-def rk4_step(x: float, v: float, volts: float, h: float, m: np.ndarray) -> tuple[float, float]:
+def rk4_step(x: float, v: float, volts: float, h: float, m: Params) -> tuple[float, float]:
     """One classical Runge-Kutta step of length ``h`` with the voltage held."""
     a1 = acceleration(x, v, volts, m)
     x2 = x + 0.5 * h * v
@@ -47,7 +47,7 @@ def rk4_step(x: float, v: float, volts: float, h: float, m: np.ndarray) -> tuple
 
 
 @kernel
-def plant_step(state: np.ndarray, volts: float, dt: float, substeps: int, m: np.ndarray) -> None:
+def plant_step(state: np.ndarray, volts: float, dt: float, substeps: int, m: Params) -> None:
     """Advance ``state`` = [x, x'] by ``dt`` with the voltage held, in RK4 substeps."""
     h = dt / substeps
     x = state[0]

@@ -7,10 +7,19 @@ changes smoothly from sample to sample instead of chattering at the sample rate.
 
 from __future__ import annotations
 
-import numpy as np
-
 from rtctl.kernels.jit import inline_kernel
-from rtctl.kernels.layout import C_BHAT, C_DV, C_K, C_LAMBDA, C_PHI, C_VMAX, C_VMIN
+from rtctl.kernels.layout import (
+    C_BHAT,
+    C_DV,
+    C_K,
+    C_LAMBDA,
+    C_PHI,
+    C_VMAX,
+    C_VMIN,
+    F_CLAMPED,
+    F_SLEWED,
+    Params,
+)
 from rtctl.kernels.plant import drift
 
 __all__ = ["limit_voltage", "smc_voltage"]
@@ -18,7 +27,7 @@ __all__ = ["limit_voltage", "smc_voltage"]
 
 @inline_kernel
 def smc_voltage(
-    y: float, v_hat: float, xd: float, vd: float, ad: float, c: np.ndarray, m: np.ndarray
+    y: float, v_hat: float, xd: float, vd: float, ad: float, c: Params, m: Params
 ) -> tuple[float, float]:
     """Unlimited plant voltage and sliding variable s (m/s) for one sample."""
     lam = c[C_LAMBDA]
@@ -35,20 +44,27 @@ def smc_voltage(
 
 
 @inline_kernel
-def limit_voltage(u: float, u_prev: float, c: np.ndarray) -> float:
-    """Slew-limit against the previous output, then clamp to the range (last, so it always holds).
+def limit_voltage(u: float, u_prev: float, c: Params) -> tuple[float, int]:
+    """Slew-limit against the previous output, then clamp to the range (last, so it always
+    holds). Returns the voltage and the F_SLEWED / F_CLAMPED flags that acted.
 
-    A NaN request yields the previous output clamped: a NaN never reaches the amplifier.
+    A NaN request yields the previous output clamped: a NaN never reaches the amplifier
+    (control_tick flags and handles non-finite values before they get here).
     """
     du = c[C_DV]
+    flags = 0
     if u != u:  # NaN
         u = u_prev
     elif u > u_prev + du:
         u = u_prev + du
+        flags |= F_SLEWED
     elif u < u_prev - du:
         u = u_prev - du
+        flags |= F_SLEWED
     if u > c[C_VMAX]:
         u = c[C_VMAX]
+        flags |= F_CLAMPED
     elif u < c[C_VMIN]:
         u = c[C_VMIN]
-    return u
+        flags |= F_CLAMPED
+    return u, flags

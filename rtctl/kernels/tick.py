@@ -8,15 +8,22 @@ sample on, while the previous output acts until then. The law is then evaluated 
 state predicted one sample ahead (the model integrated over that interval with the
 previous output) against the reference at that time: a model-based predictor that removes
 most of the delay's cost (docs/controller.md).
+
+A non-finite sample, or a non-finite observer state or law output, never reaches the
+amplifier and never poisons the observer: the tick outputs 0 V at once (the amplifier's
+neutral input; 0 is inside every accepted voltage range), resets the observer so the next
+good sample starts it afresh, and flags why. Tripping on it is the caller's policy.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
-from rtctl.kernels.layout import C_DELAY, C_DT, C_H
-from rtctl.kernels.observer import observer_step
+from rtctl.kernels.layout import C_DELAY, C_DT, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
+from rtctl.kernels.observer import observer_reset, observer_step
 from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_eval
 from rtctl.kernels.smc import limit_voltage, smc_voltage
@@ -32,16 +39,19 @@ def control_tick(
     u_prev: float,
     obs: np.ndarray,
     ref: np.ndarray,
-    c: np.ndarray,
-    m: np.ndarray,
-) -> tuple[float, float, float, float]:
+    c: Params,
+    m: Params,
+) -> tuple[float, float, float, float, int]:
     """Voltage to output now, given the sample ``y`` (tip m) taken at time ``t`` (s).
 
     ``applied_volts`` is what the plant received since the previous sample (the observer's
     input); ``u_prev`` is the last output (the slew limit's anchor).
-    Returns (volts, s, xd, x2_hat), xd being the reference at ``t``.
+    Returns (volts, s, xd, x2_hat, flags), xd being the reference at ``t``, flags F_*.
     """
     dt = c[C_DT]
+    if not math.isfinite(y):
+        observer_reset(obs)
+        return 0.0, math.nan, reference_eval(t, ref)[0], math.nan, F_BAD_SAMPLE
     v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m)
     if c[C_DELAY] == 0.0:
         xd, vd, ad = reference_eval(t, ref)
@@ -51,4 +61,8 @@ def control_tick(
         xd1, vd1, ad1 = reference_eval(t + dt, ref)
         u, s = smc_voltage(x_next, v_next, xd1, vd1, ad1, c, m)
         xd = reference_eval(t, ref)[0]  # report the reference of this sample, not the next
-    return limit_voltage(u, u_prev, c), s, xd, v_hat
+    if not (math.isfinite(u) and math.isfinite(v_hat)):
+        observer_reset(obs)
+        return 0.0, s, xd, v_hat, F_BAD_STATE
+    volts, flags = limit_voltage(u, u_prev, c)
+    return volts, s, xd, v_hat, flags
