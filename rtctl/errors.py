@@ -6,7 +6,7 @@ client) can catch one type and print a message that already says what to fix.
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "RtctlError", "SimulationError"]
+__all__ = ["ConfigError", "DriverError", "EngineError", "RtctlError", "SimulationError"]
 
 
 class RtctlError(Exception):
@@ -28,3 +28,16 @@ class ConfigError(RtctlError, ValueError):
 
 class SimulationError(RtctlError):
     """A run cannot be evaluated as asked (for example too short for a steady state)."""
+
+
+class DriverError(RtctlError):
+    """A driver cannot open, arm or drive its hardware; ``hint`` says what to check."""
+
+    def __init__(self, backend: str, message: str, hint: str = "") -> None:
+        self.backend = backend
+        self.hint = hint
+        super().__init__(f"{backend}: {message}" + (f" ({hint})" if hint else ""))
+
+
+class EngineError(RtctlError):
+    """The real-time engine was used out of order (started twice, read before start...)."""

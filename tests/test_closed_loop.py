@@ -164,7 +164,7 @@ def _tick_loop(inject: dict[int, tuple[float, float]], ticks: int = 600) -> list
     out, u_prev = [], 0.0
     for k in range(ticks):
         y, applied = inject.get(k, (state[0], u_prev))
-        row = control_tick(k * 5e-5, y, applied, u_prev, obs, ref, c, m)
+        row = control_tick(k * 5e-5, 5e-5, y, applied, u_prev, obs, ref, c, m)
         out.append((*row, obs[O_READY]))
         u_prev = row[0]
         plant_step(state, u_prev, 5e-5, 4, m)

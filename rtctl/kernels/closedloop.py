@@ -7,12 +7,10 @@ them, so the same control_tick sees the same kind of signals.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from rtctl.kernels.frozen import freeze_gains, freeze_model
-from rtctl.kernels.jit import inline_kernel, kernel
+from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import (
     C_DT,
     S_DELAY,
@@ -26,9 +24,10 @@ from rtctl.kernels.layout import (
     S_SUBSTEPS,
 )
 from rtctl.kernels.plant import plant_step
+from rtctl.kernels.simplant import plant_volts, sensor_sample
 from rtctl.kernels.tick import control_tick
 
-__all__ = ["TRACE_COLUMNS", "TRACE_UNITS", "closed_loop", "quantize"]
+__all__ = ["TRACE_COLUMNS", "TRACE_UNITS", "closed_loop"]
 
 # Trace columns and their units (the order is the kernel's row layout).
 TRACE_UNITS = {
@@ -44,14 +43,6 @@ TRACE_UNITS = {
     "flags": "F_* bits of rtctl.kernels.layout",
 }
 TRACE_COLUMNS = tuple(TRACE_UNITS)
-
-
-@inline_kernel
-def quantize(x: float, quantum: float) -> float:
-    """Round to the sensor's resolution (no-op for quantum 0)."""
-    if quantum <= 0.0:
-        return x
-    return quantum * math.floor(x / quantum + 0.5)
 
 
 @kernel
@@ -81,24 +72,23 @@ def closed_loop(
     for k in range(n_ticks):
         t = k * dt
         x = plant_state[0]
-        y = x
-        if env[S_NOISE] > 0.0:
-            y += env[S_NOISE] * np.random.standard_normal()
-        y = quantize(y, env[S_RESOLUTION])
-        u, s, xd, v_hat, flags = control_tick(t, y, applied, u_prev, obs, ref, cc, mm)
+        y = sensor_sample(x, env[S_NOISE], env[S_RESOLUTION])
+        u, s, xd, v_hat, flags = control_tick(t, dt, y, applied, u_prev, obs, ref, cc, mm)
         if delay == 0:
             applied = u
         else:
             applied = pending
             pending = u
         u_prev = u
-        volts = applied * env[S_GAIN_RATIO]
-        lim = env[S_OUT_LIMIT]
-        if volts > lim:
-            volts = lim
-        elif volts < -lim:
-            volts = -lim
-        volts += env[S_DIST_OFFSET] + env[S_DIST_AMP] * math.sin(env[S_DIST_FREQ] * (t + 0.5 * dt))
+        volts = plant_volts(
+            applied,
+            env[S_GAIN_RATIO],
+            env[S_OUT_LIMIT],
+            env[S_DIST_AMP],
+            env[S_DIST_FREQ],
+            env[S_DIST_OFFSET],
+            t + 0.5 * dt,
+        )
         row = trace[k]
         row[0] = t
         row[1] = x

@@ -64,6 +64,30 @@ F_BAD_STATE = 2  # the observer or the law produced a non-finite value: same res
 F_CLAMPED = 4  # the voltage was clamped to its range
 F_SLEWED = 8  # the voltage change was slew-limited
 
+# Driver status codes a compiled read/write returns (the loop's sensor and output checks).
+DS_OK = 0
+DS_NO_DATA = 1  # no new sample this tick (dropout, stalled stream)
+DS_SENSOR_ERROR = 2  # the sensor reported an error value (no peak, out of range...)
+DS_WRITE_FAILED = 3  # the output could not be written
+
+# Trip reasons (why the loop put the output at its safe value).
+TRIP_NONE = 0
+TRIP_POSITION = 1  # |position| beyond the configured limit
+TRIP_SENSOR = 2  # sensor error or missing samples for too many consecutive ticks
+TRIP_NAN = 3  # a non-finite position sample
+TRIP_STATE = 4  # the observer or the law produced a non-finite value
+TRIP_OVERRUN = 5  # too many consecutive missed deadlines, or too many in a window
+TRIP_WRITE = 6  # the output write failed
+TRIP_NAMES = (
+    "none",
+    "position limit",
+    "sensor fault",
+    "NaN sample",
+    "non-finite state",
+    "overrun",
+    "output write failed",
+)
+
 # Offline-simulation environment (what sits between controller and plant in closed_loop).
 S_RESOLUTION = 0  # sensor quantum, m (0: none)
 S_NOISE = 1  # sensor noise standard deviation, m

@@ -22,7 +22,7 @@ import math
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
-from rtctl.kernels.layout import C_DELAY, C_DT, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
+from rtctl.kernels.layout import C_DELAY, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
 from rtctl.kernels.observer import observer_reset, observer_step
 from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_eval
@@ -34,6 +34,7 @@ __all__ = ["control_tick"]
 @inline_kernel
 def control_tick(
     t: float,
+    dt: float,
     y: float,
     applied_volts: float,
     u_prev: float,
@@ -44,11 +45,12 @@ def control_tick(
 ) -> tuple[float, float, float, float, int]:
     """Voltage to output now, given the sample ``y`` (tip m) taken at time ``t`` (s).
 
-    ``applied_volts`` is what the plant received since the previous sample (the observer's
-    input); ``u_prev`` is the last output (the slew limit's anchor).
+    ``dt`` is the time since the previous sample: the sample period, or a multiple of it
+    when the paced loop skipped slots. ``applied_volts`` is what the plant received since
+    the previous sample (the observer's input); ``u_prev`` is the last output (the slew
+    limit's anchor).
     Returns (volts, s, xd, x2_hat, flags), xd being the reference at ``t``, flags F_*.
     """
-    dt = c[C_DT]
     if not math.isfinite(y):
         observer_reset(obs)
         return 0.0, math.nan, reference_eval(t, ref)[0], math.nan, F_BAD_SAMPLE

@@ -1,0 +1,111 @@
+"""The driver contract: the one interface at rtctl's hardware boundary.
+
+A driver has two faces.
+
+* The Python face manages its lifecycle: ``open`` (with errors that say what is missing:
+  device, permission, wrong board), ``describe``, ``arm``, ``safe`` (output to its safe
+  value), ``close``. A driver is a context manager; leaving the block makes it safe and
+  closes it, whatever happened inside.
+* The compiled face runs inside the 20 kHz tick. ``read_position`` and ``write_voltage``
+  are numba kernels that work on the driver-owned state arrays ``fstate`` (float64) and
+  ``istate`` (int64): a simulated plant's state, a device handle and its scaling, a
+  socket's parse buffer. The paced loop is compiled against the driver's two kernels, so
+  a tick calls no Python.
+
+Compiled signatures (status codes DS_* and the slot index are from rtctl.kernels.layout):
+
+    read_position(fstate, istate, slot: int64) -> (position_m: float64, status: int64)
+    write_voltage(fstate, istate, slot: int64, volts: float64) -> status: int64
+
+``slot`` counts sample periods since the loop started, so a driver can tell how much time
+passed (the simulated plant integrates over exactly that many periods). ``volts`` is the
+voltage the actuator should get (the amplifier's output); a hardware driver converts it to
+its DAQ's units.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, ClassVar
+
+import numpy as np
+
+__all__ = ["Driver", "DriverInfo"]
+
+
+@dataclass(frozen=True)
+class DriverInfo:
+    """What a driver can do, for the engine's checks and the operator's status view."""
+
+    backend: str
+    description: str
+    position_range_m: tuple[float, float]  # what the sensor can report
+    voltage_range_v: tuple[float, float]  # what the output can produce (actuator volts)
+    safe_voltage_v: float  # what ``safe`` writes
+    channels: dict[str, str] = field(default_factory=dict)  # role -> device channel
+
+
+class Driver(ABC):
+    """Base of every backend. Subclasses set ``backend`` and the two compiled kernels."""
+
+    backend: ClassVar[str]
+    read_position: ClassVar[Any]  # numba dispatcher, see the module docstring
+    write_voltage: ClassVar[Any]
+
+    def __init__(self) -> None:
+        self.fstate: np.ndarray = np.zeros(0)
+        self.istate: np.ndarray = np.zeros(0, dtype=np.int64)
+        self._opened = False
+        self._armed = False
+
+    # -- lifecycle ---------------------------------------------------------------------
+    @abstractmethod
+    def open(self) -> None:
+        """Acquire the hardware (or build the simulation) and fill the state arrays.
+        Raises DriverError saying what is missing; drives nothing."""
+
+    @abstractmethod
+    def describe(self) -> DriverInfo:
+        """Channels, ranges and the safe value."""
+
+    def arm(self) -> None:
+        """Allow the loop to drive the output (after ``open``)."""
+        if not self._opened:
+            from rtctl.errors import DriverError
+
+            raise DriverError(self.backend, "arm() before open()")
+        self._armed = True
+
+    @abstractmethod
+    def safe(self) -> None:
+        """Put the output at its safe value now, from Python (also after a crash of the loop)."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Release the hardware. Idempotent."""
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def is_open(self) -> bool:
+        return self._opened
+
+    def __enter__(self) -> Driver:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            if self._opened:
+                self.safe()
+        finally:
+            self.close()
