@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rtctl.errors import ConfigError
+from rtctl.realtime import RealtimeConfig
 from rtctl.schema import build, num
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "LimitsConfig",
     "LoopConfig",
     "ModelConfig",
+    "RealtimeConfig",
     "RtctlConfig",
     "load_config",
     "load_model",
@@ -118,6 +120,9 @@ class LimitsConfig:
     slew_v_per_s: float = num(
         4e5, unit="V/s", gt=0, le=1e9, doc="largest voltage change rate (20 V per 50 us sample)"
     )
+    position_limit_um: float = num(
+        130.0, unit="um", gt=0, le=5000, doc="the paced loop trips beyond |tip position|"
+    )
 
     def __post_init__(self) -> None:
         if self.voltage_max_v <= self.voltage_min_v:
@@ -142,6 +147,29 @@ class LoopConfig:
     computation_delay_samples: int = num(
         0, integer=True, ge=0, le=1, doc="0: the new voltage applies at once; 1: a sample later"
     )
+    spin_margin_us: float = num(
+        20.0, unit="us", ge=0, le=1000, doc="sleep until this long before a deadline, then spin"
+    )
+    trip_consecutive_misses: int = num(
+        10,
+        integer=True,
+        ge=0,
+        le=10**9,
+        doc="trip after this many missed deadlines in a row (0: never)",
+    )
+    miss_window_s: float = num(1.0, unit="s", gt=0, le=3600, doc="miss-rate window")
+    max_miss_fraction: float = num(
+        0.05,
+        ge=0,
+        le=1,
+        doc="trip when more than this fraction of a window's ticks miss (1: never)",
+    )
+    sensor_fault_ticks: int = num(
+        1, integer=True, ge=1, le=10**6, doc="trip after this many consecutive sensor faults"
+    )
+    telemetry_ring_rows: int = num(
+        65536, integer=True, ge=16, le=2**24, doc="telemetry ring capacity (a power of two)"
+    )
 
     @property
     def dt_s(self) -> float:
@@ -157,6 +185,7 @@ class RtctlConfig:
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     amplifier: AmplifierConfig = field(default_factory=AmplifierConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def __post_init__(self) -> None:
         amp = self.amplifier
@@ -176,6 +205,12 @@ class RtctlConfig:
             )
         dt = self.loop.dt_s
         c = self.controller
+        if self.loop.spin_margin_us * 1e-6 >= dt:
+            raise ConfigError(
+                "loop.spin_margin_us",
+                f"{self.loop.spin_margin_us:g} us would spin through the whole "
+                f"{dt * 1e6:g} us period: allowed [0, {dt * 1e6:g}) us",
+            )
         wn = self.model.dynamics.natural_freq_rad_s
         if wn * dt > 0.5:
             raise ConfigError(

@@ -20,7 +20,7 @@ from typing import Any, TypeVar
 
 from rtctl.errors import ConfigError
 
-__all__ = ["Record", "build", "choice", "describe", "num", "replace", "to_dict"]
+__all__ = ["Record", "build", "choice", "describe", "flag", "int_list", "num", "replace", "to_dict"]
 
 Record = Any  # a frozen dataclass instance declared with num()/choice()
 T = TypeVar("T")
@@ -79,6 +79,54 @@ class _ChoiceSpec:
         if value not in self.options or not isinstance(value, str):
             raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
         return str(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class _FlagSpec:
+    doc: str
+
+    def allowed(self) -> str:
+        return "true or false"
+
+    def check(self, path: str, value: Any) -> bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        return value
+
+
+@dataclasses.dataclass(frozen=True)
+class _IntListSpec:
+    lo: int
+    hi: int
+    unique: bool
+    doc: str
+
+    def allowed(self) -> str:
+        kind = "distinct integers" if self.unique else "integers"
+        return f"a list of {kind} in [{self.lo}, {self.hi}]"
+
+    def check(self, path: str, value: Any) -> tuple[int, ...]:
+        ok = isinstance(value, list | tuple) and all(
+            isinstance(v, int) and not isinstance(v, bool) and self.lo <= v <= self.hi
+            for v in value
+        )
+        if not ok or (self.unique and len(set(value)) != len(value)):
+            raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        return tuple(value)
+
+
+def flag(default: bool, *, doc: str = "") -> Any:
+    """A boolean field (TOML true/false; 1 and 0 are refused)."""
+    return dataclasses.field(default=default, metadata={_META: _FlagSpec(doc)})
+
+
+def int_list(
+    default: tuple[int, ...], *, lo: int, hi: int, unique: bool = True, doc: str = ""
+) -> Any:
+    """A list of bounded integers, stored as a tuple."""
+    spec = _IntListSpec(lo, hi, unique, doc)
+    spec.check("<default>", default)
+    return dataclasses.field(default=default, metadata={_META: spec})
 
 
 def num(

@@ -30,16 +30,22 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import errno
+import importlib
 import time
+from collections.abc import Callable
 from typing import Any
 
-import llvmlite.binding as llvm_binding
-from llvmlite import ir
 from numba import types
-from numba.core import cgutils
-from numba.extending import intrinsic, overload
 
 from rtctl.kernels.jit import kernel
+
+# Untyped for mypy (llvmlite has no stubs; numba's partial annotations get in the way).
+llvm_binding: Any = importlib.import_module("llvmlite.binding")
+ir: Any = importlib.import_module("llvmlite.ir")
+cgutils: Any = importlib.import_module("numba.core.cgutils")
+_extending: Any = importlib.import_module("numba.extending")
+intrinsic: Callable[[Any], Any] = _extending.intrinsic
+overload: Callable[[Any], Callable[[Any], Any]] = _extending.overload
 
 __all__ = ["now_ns", "sleep_until_ns", "spin_until_ns", "wait_until_ns"]
 
@@ -83,7 +89,7 @@ def _timespec_field(builder: Any, ts: Any, index: int) -> Any:
     return builder.gep(ts, [_I32(0), _I32(index)], inbounds=True)
 
 
-@intrinsic  # type: ignore[misc]
+@intrinsic
 def _clock_gettime_monotonic_ns(typingctx: Any) -> Any:
     """CLOCK_MONOTONIC as int64 ns (it cannot fail for a valid clock and a valid pointer)."""
 
@@ -99,7 +105,7 @@ def _clock_gettime_monotonic_ns(typingctx: Any) -> Any:
     return types.int64(), codegen
 
 
-@intrinsic  # type: ignore[misc]
+@intrinsic
 def _clock_nanosleep_abs(typingctx: Any, sec: Any, nsec: Any) -> Any:
     """One clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME) call; its return code (0/errno)."""
 
@@ -126,7 +132,7 @@ def _nanosleep_abs(sec: int, nsec: int) -> int:
     return int(_c_clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, _Timespec(sec, nsec), None))
 
 
-@overload(_monotonic_ns)  # type: ignore[misc]
+@overload(_monotonic_ns)
 def _monotonic_ns_nopython() -> Any:
     def impl() -> int:
         return _clock_gettime_monotonic_ns()
@@ -134,9 +140,9 @@ def _monotonic_ns_nopython() -> Any:
     return impl
 
 
-@overload(_nanosleep_abs)  # type: ignore[misc]
+@overload(_nanosleep_abs)
 def _nanosleep_abs_nopython(sec: Any, nsec: Any) -> Any:
-    def impl(sec: int, nsec: int) -> int:
+    def impl(sec: Any, nsec: Any) -> Any:  # numba wants the overload's own annotations
         return _clock_nanosleep_abs(sec, nsec)
 
     return impl
