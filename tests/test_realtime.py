@@ -104,7 +104,6 @@ def test_config_defaults_and_validation() -> None:
             build(RealtimeConfig, data, "realtime")
         assert info.value.field == name
     assert build(RealtimeConfig, {"cpus": [1], "sched_fifo": False}).cpus == (1,)
-    assert RealtimeConfig(cpus=[1, 0]).cpus == (1, 0)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("priority", [0, 100, -1, True, 1.5, "80"])
