@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 from drivers.base import Driver
 from rtctl.errors import ConfigError
 
-__all__ = ["register_backend", "backend_names", "backend_class", "create_driver"]
+__all__ = ["backend_class", "backend_names", "create_driver", "register_backend"]
 
 D = TypeVar("D", bound=type[Driver])
 
@@ -64,4 +64,3 @@ def create_driver(name: str, *args: Any, **kwargs: Any) -> Driver:
     cls = backend_class(name)
     factory: Callable[..., Driver] = getattr(cls, "from_config", cls)
     return factory(*args, **kwargs)
-

@@ -16,8 +16,8 @@ from typing import Any
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
 from rtctl.errors import ConfigError, RtctlError
 from rtctl.reference import Trajectory
-from rtctl.report import format_model, format_sim
-from rtctl.schema import build, describe, replace
+from rtctl.report import format_model, format_run, format_sim
+from rtctl.schema import build, describe, replace, to_dict
 from rtctl.sim import SimConfig, json_safe, simulate
 
 __all__ = ["main"]
@@ -61,6 +61,17 @@ def _parser() -> argparse.ArgumentParser:
         s.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--save", type=Path, help="write the trace to this .npz file")
+
+    r = sub.add_parser("run", help="the paced 20 kHz loop in the foreground on a driver")
+    r.add_argument("--driver", default="sim", help="driver backend (default: sim)")
+    r.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
+    r.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
+    r.add_argument("--plant", type=Path, help="sim driver: plant TOML in the model schema")
+    for opt, (path, typ) in _SIM_OPTIONS.items():
+        r.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    r.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
+    r.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
+    r.add_argument("--json", action="store_true", help="machine-readable output")
 
     sub.add_parser("config-schema", help="list every configuration field and its range")
     return p
@@ -146,6 +157,32 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from drivers.registry import create_driver
+    from rtctl.runner import run_paced
+
+    cfg, traj, sim, plant = _sim_inputs(args)
+    rt = cfg.realtime
+    if args.no_realtime:
+        rt = replace(rt, {"sched_fifo": False, "lock_memory": False, "cpu_dma_latency": False})
+    if args.cpu:
+        rt = replace(rt, {"cpus": args.cpu}, "realtime")
+    if args.driver == "sim":
+        from drivers.sim import SimDriverConfig
+
+        env = {k: v for k, v in to_dict(sim).items() if k != "seconds"}
+        driver = create_driver("sim", cfg, build(SimDriverConfig, env, "sim"), plant)
+    else:
+        driver = create_driver(args.driver, cfg)
+    with driver:
+        report, _ = run_paced(cfg, driver, traj, sim.seconds, rt)
+    if args.json:
+        print(json.dumps(json_safe(report.as_dict()), indent=2, allow_nan=False))
+    else:
+        print(format_run(cfg, traj, sim.seconds, args.driver, report))
+    return 0 if report.status.trip_reason == "none" else 3
+
+
 def _cmd_schema(_: argparse.Namespace) -> int:
     for title, cls in (("config", RtctlConfig), ("trajectory", Trajectory), ("sim", SimConfig)):
         print(f"[{title}]")
@@ -157,7 +194,12 @@ def _cmd_schema(_: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code."""
     args = _parser().parse_args(argv)
-    handlers = {"model": _cmd_model, "sim": _cmd_sim, "config-schema": _cmd_schema}
+    handlers = {
+        "model": _cmd_model,
+        "sim": _cmd_sim,
+        "run": _cmd_run,
+        "config-schema": _cmd_schema,
+    }
     try:
         return handlers[args.command](args)
     except ConfigError as exc:

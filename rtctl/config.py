@@ -151,7 +151,7 @@ class LoopConfig:
         20.0, unit="us", ge=0, le=1000, doc="sleep until this long before a deadline, then spin"
     )
     trip_consecutive_misses: int = num(
-        10,
+        20,
         integer=True,
         ge=0,
         le=10**9,

@@ -17,7 +17,7 @@ from rtctl.kernels.closedloop import TRACE_COLUMNS
 from rtctl.kernels.layout import F_BAD_SAMPLE, F_BAD_STATE, F_CLAMPED, F_SLEWED
 from rtctl.reference import Trajectory
 
-__all__ = ["Metrics", "steady_window", "tracking_metrics"]
+__all__ = ["ErrorFigures", "Metrics", "error_figures", "steady_window", "tracking_metrics"]
 
 MIN_STEADY_PERIODS = 10
 MAX_STEADY_PERIODS = 40
@@ -75,20 +75,47 @@ def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float
     return start, seconds, periods
 
 
+@dataclass(frozen=True)
+class ErrorFigures:
+    """Peak and RMS tracking error over the steady-state window, in % and nm."""
+
+    peak_pct: float
+    rms_pct: float
+    peak_nm: float
+    rms_nm: float
+    window_start_s: float
+    window_end_s: float
+    window_periods: float
+    samples: int
+
+
+def error_figures(
+    t_s: np.ndarray, error_m: np.ndarray, traj: Trajectory, seconds: float
+) -> ErrorFigures:
+    """The paper's error metric for any record of (time, error), a trace or telemetry."""
+    start, end, periods = steady_window(traj, seconds)
+    err = error_m[t_s >= start]
+    if err.size == 0:
+        raise ConfigError("sim.seconds", "no sample falls in the steady-state window")
+    peak = float(np.max(np.abs(err)))
+    rms = float(np.sqrt(np.mean(err**2)))
+    amp_m = traj.amplitude_for_metric_um() * 1e-6
+    scale = 100.0 / amp_m if amp_m > 0 else math.nan
+    return ErrorFigures(
+        peak * scale, rms * scale, peak * 1e9, rms * 1e9, start, end, periods, int(err.size)
+    )
+
+
 def _count(flags: np.ndarray, bit: int) -> int:
     return int(np.count_nonzero(flags.astype(np.int64) & bit))
 
 
 def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Metrics:
     """The metrics over the steady-state window of a closed_loop trace."""
-    start, end, periods = steady_window(traj, seconds)
     col = TRACE_COLUMNS.index
-    win = trace[:, col("t_s")] >= start
-    err = trace[win, col("x_m")] - trace[win, col("xd_m")]
-    peak_err = float(np.max(np.abs(err)))
-    rms_err = float(np.sqrt(np.mean(err**2)))
-    amp_m = traj.amplitude_for_metric_um() * 1e-6
-    scale = 100.0 / amp_m if amp_m > 0 else math.nan
+    t = trace[:, col("t_s")]
+    e = error_figures(t, trace[:, col("x_m")] - trace[:, col("xd_m")], traj, seconds)
+    win = t >= e.window_start_s
     v = trace[win, col("v_m_s")]
     dv = v - trace[win, col("v_hat_m_s")]
     v_peak = float(np.max(np.abs(v)))
@@ -97,10 +124,10 @@ def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Met
     u_win = u[win]
     flags = trace[:, col("flags")]
     return Metrics(
-        peak_error_pct=peak_err * scale,
-        rms_error_pct=rms_err * scale,
-        peak_error_nm=peak_err * 1e9,
-        rms_error_nm=rms_err * 1e9,
+        peak_error_pct=e.peak_pct,
+        rms_error_pct=e.rms_pct,
+        peak_error_nm=e.peak_nm,
+        rms_error_nm=e.rms_nm,
         peak_velocity_error_pct=float(np.max(np.abs(dv))) * v_scale,
         rms_velocity_error_pct=float(np.sqrt(np.mean(dv**2))) * v_scale,
         peak_voltage_v=float(np.max(np.abs(u))),
@@ -109,7 +136,7 @@ def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Met
         clamped_samples=_count(flags, F_CLAMPED),
         slewed_samples=_count(flags, F_SLEWED),
         fault_samples=_count(flags, F_BAD_SAMPLE | F_BAD_STATE),
-        window_start_s=start,
-        window_end_s=end,
-        window_periods=periods,
+        window_start_s=e.window_start_s,
+        window_end_s=e.window_end_s,
+        window_periods=e.window_periods,
     )

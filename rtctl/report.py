@@ -7,9 +7,10 @@ from pathlib import Path
 from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.model import ModalModel
 from rtctl.reference import Trajectory
+from rtctl.runner import RunReport
 from rtctl.sim import SimConfig, SimResult
 
-__all__ = ["format_model", "format_sim"]
+__all__ = ["format_model", "format_run", "format_sim"]
 
 
 def format_model(cfg: ModelConfig, m: ModalModel) -> str:
@@ -87,4 +88,37 @@ def format_sim(
         f"limits acted       clamped {m.clamped_samples}, slew-limited {m.slewed_samples}, "
         f"non-finite input or state {m.fault_samples} of {ticks} samples",
     ]
+    return "\n".join(rows)
+
+
+def format_run(
+    cfg: RtctlConfig, traj: Trajectory, seconds: float, driver: str, r: RunReport
+) -> str:
+    """One screen: the RT setup obtained, the loop's timing, trips and the tracking."""
+    st = r.stats
+    period_us = 1e6 / cfg.loop.rate_hz
+    got = [d["name"] for d in r.realtime if d["ok"]]
+    rows = [
+        f"rtctl run: {traj.kind} on driver {driver!r}, {seconds:g} s at {cfg.loop.rate_hz:g} Hz "
+        f"({st.ticks} ticks in {st.elapsed_s:.3f} s; loop compiled in {r.compile_s:.1f} s)",
+        "realtime: got " + (", ".join(got) if got else "nothing"),
+        *[f"  lacks {lack}" for lack in r.realtime_lacks],
+        f"lateness (wake - slot start)  p50 {st.late_p50_us:.1f}  p99 {st.late_p99_us:.1f}  "
+        f"p99.9 {st.late_p999_us:.1f}  max {st.late_max_us:.1f} us",
+        f"compute per tick              p50 {st.compute_p50_us:.2f}  p99 {st.compute_p99_us:.2f}"
+        f"  max {st.compute_max_us:.1f} us (budget {period_us:g} us)",
+        f"deadlines   missed {st.missed} ticks ({100 * st.missed_fraction:.3f} % of slots), "
+        f"skipped {st.skipped_slots} slots, longest run {st.max_consecutive_missed}",
+        f"telemetry   {r.telemetry_rows} rows, {r.telemetry_gaps} gaps, "
+        f"{st.telemetry_dropped} dropped",
+        f"state       {r.status.state}; trip: {r.status.trip_reason}"
+        + (f" at tick {r.status.trip_tick}" if r.status.trip_reason != "none" else ""),
+    ]
+    if r.tracking is not None:
+        t = r.tracking
+        rows.append(
+            f"tracking    peak {t.peak_pct:.3f} %  rms {t.rms_pct:.3f} % of "
+            f"{traj.amplitude_for_metric_um():g} um (measured position, last "
+            f"{t.window_periods:.0f} periods; peak {t.peak_nm:.0f} nm)"
+        )
     return "\n".join(rows)

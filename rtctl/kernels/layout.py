@@ -99,3 +99,63 @@ S_DIST_OFFSET = 6  # its constant part, V
 S_DELAY = 7  # computation delay, samples (0 or 1)
 S_SUBSTEPS = 8  # RK4 substeps per sample
 S_SIZE = 9
+
+# Paced loop: timing settings (int64 array).
+TM_PERIOD_NS = 0  # sample period
+TM_SPIN_NS = 1  # sleep until this long before the deadline, then spin
+TM_MAX_TICKS = 2  # stop after this many ticks (0: run until stopped)
+TM_TRIP_CONSECUTIVE = 3  # trip after this many consecutive missed deadlines (0: never)
+TM_WINDOW_TICKS = 4  # miss-rate window length, ticks
+TM_WINDOW_MAX = 5  # trip when more misses than this fall in one window (< 0: never)
+TM_SENSOR_TICKS = 6  # trip after this many consecutive sensor faults
+TM_LATE_BIN_NS = 7  # lateness histogram bin width
+TM_COMPUTE_BIN_NS = 8  # compute-time histogram bin width
+TM_SIZE = 9
+
+# Paced loop: float settings.
+LP_POSITION_LIMIT_M = 0  # trip beyond |position|
+LP_SAFE_V = 1  # the output's safe value
+LP_SIZE = 2
+
+# Paced loop: control words shared with Python (int64; atomics where noted in paced.py).
+CTL_STOP = 0  # Python sets 1: the loop finishes its tick, outputs the safe value, exits
+CTL_STATE = 1  # one of LOOP_*
+CTL_TRIP_REASON = 2  # TRIP_*
+CTL_TRIP_TICK = 3
+CTL_TICK = 4  # ticks run so far (the watchdog's heartbeat)
+CTL_PARAM_SEQ = 5  # sequence number of the parameter set in use
+CTL_PARAM_TICK = 6  # the tick it took effect at
+CTL_SIZE = 7
+LOOP_IDLE = 0
+LOOP_RUNNING = 1
+LOOP_TRIPPED = 2  # still ticking, output held at its safe value
+LOOP_STOPPED = 3
+
+# Paced loop: statistics (int64, written by the loop only, read live by anyone).
+ST_TICKS = 0
+ST_MISSED = 1  # ticks that skipped slots or wrote their output after their slot ended
+ST_SKIPPED = 2  # slots in which no tick ran
+ST_MAX_LATE_NS = 3  # largest wake-up lateness
+ST_MAX_COMPUTE_NS = 4  # largest read-to-write-done time
+ST_SUM_COMPUTE_NS = 5
+ST_CONSECUTIVE = 6  # current run of missed slots
+ST_MAX_CONSECUTIVE = 7
+ST_WINDOW_MISSES = 8  # missed slots in the current window
+ST_SENSOR_FAULTS = 9
+ST_WRITE_FAILS = 10
+ST_LIMITED = 11  # ticks where the clamp or the slew limit acted
+ST_SUM_LATE_NS = 12
+ST_SIZE = 13
+
+# Telemetry row (one per tick, in the ring).
+TEL_SEQ = 0  # tick number
+TEL_SLOT = 1
+TEL_T = 2  # s, slot time
+TEL_Y = 3  # measured position, m
+TEL_XD = 4  # reference, m
+TEL_V_HAT = 5  # velocity estimate, m/s
+TEL_U = 6  # output voltage, V
+TEL_S = 7  # sliding variable, m/s
+TEL_LATE_NS = 8  # wake-up lateness, ns
+TEL_FLAGS = 9  # F_* | status << 8 | trip reason << 16
+TEL_SIZE = 10

@@ -18,9 +18,9 @@ import numpy as np
 
 from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import M_B, O_READY, O_V, O_W, O_Y, O_Y2, Params
-from rtctl.kernels.plant import drift
+from rtctl.kernels.plant import drift, rk4_step
 
-__all__ = ["observer_reset", "observer_step", "observer_step_euler"]
+__all__ = ["observer_coast", "observer_reset", "observer_step", "observer_step_euler"]
 
 
 @inline_kernel
@@ -86,3 +86,27 @@ def observer_step_euler(
     o[O_Y] = y
     o[O_V] = w + h * y
     return o[O_V]
+
+
+@inline_kernel
+def observer_coast(
+    o: np.ndarray, y: float, applied_volts: float, elapsed: float, dt: float, h: float, m: Params
+) -> float:
+    """Take the sample ``y`` after a gap of ``elapsed`` > dt (the paced loop skipped slots).
+
+    One RK4 step over the gap would be unstable (h * elapsed >> 2.8), and interpolating y
+    across it is meaningless. Instead the state estimate coasts through the gap on the
+    model alone, with the voltage the output held, in steps of dt; the observer then
+    restarts from the predicted velocity at the new sample.
+    """
+    if o[O_READY] == 0.0:
+        return _start(o, y, h)
+    x = o[O_Y]
+    v = o[O_V]
+    for _ in range(int(elapsed / dt + 0.5)):
+        x, v = rk4_step(x, v, applied_volts, dt, m)
+    o[O_W] = v - h * y
+    o[O_Y] = y
+    o[O_Y2] = y
+    o[O_V] = v
+    return v

@@ -22,8 +22,8 @@ import math
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
-from rtctl.kernels.layout import C_DELAY, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
-from rtctl.kernels.observer import observer_reset, observer_step
+from rtctl.kernels.layout import C_DELAY, C_DT, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
+from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
 from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_eval
 from rtctl.kernels.smc import limit_voltage, smc_voltage
@@ -54,7 +54,10 @@ def control_tick(
     if not math.isfinite(y):
         observer_reset(obs)
         return 0.0, math.nan, reference_eval(t, ref)[0], math.nan, F_BAD_SAMPLE
-    v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m)
+    if dt > 1.5 * c[C_DT]:  # slots were skipped: coast through the gap
+        v_hat = observer_coast(obs, y, applied_volts, dt, c[C_DT], c[C_H], m)
+    else:
+        v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m)
     if c[C_DELAY] == 0.0:
         xd, vd, ad = reference_eval(t, ref)
         u, s = smc_voltage(y, v_hat, xd, vd, ad, c, m)

@@ -1,0 +1,264 @@
+"""The ``sim`` backend: the paper's plant behind the driver contract, with injectable faults.
+
+The plant advances by the real elapsed slots: a read at slot k first integrates the beam
+from the last slot it reached to k, with the voltage the output held over each of those
+periods. A missed deadline therefore acts on the simulated actuator as it would on the
+real one (the amplifier keeps the last voltage while the loop is late).
+
+Faults (``inject``), each active for ``length`` ticks from tick ``at_tick`` (ticks count
+reads since the loop started):
+
+* ``dropout``: no new sample (DS_NO_DATA, the previous value repeated);
+* ``error_value``: the sensor reports an error (DS_SENSOR_ERROR);
+* ``nan``: the sample is NaN (a broken scaling, a corrupt frame);
+* ``stuck``: the sample freezes at the value it had when the fault began;
+* ``write_fail``: the output write fails (DS_WRITE_FAILED; the output keeps its value);
+* ``stall``: the read busy-waits ``value_us`` microseconds (a slow device, a bus hiccup).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.base import Driver, DriverInfo
+from drivers.registry import register_backend
+from rtctl.config import ModelConfig, RtctlConfig
+from rtctl.errors import ConfigError, DriverError
+from rtctl.kernels.clock import now_ns, spin_until_ns
+from rtctl.kernels.jit import kernel
+from rtctl.kernels.layout import (
+    DS_NO_DATA,
+    DS_OK,
+    DS_SENSOR_ERROR,
+    DS_WRITE_FAILED,
+    M_SIZE,
+    S_DELAY,
+    S_DIST_AMP,
+    S_DIST_FREQ,
+    S_DIST_OFFSET,
+    S_GAIN_RATIO,
+    S_NOISE,
+    S_OUT_LIMIT,
+    S_RESOLUTION,
+    S_SIZE,
+    S_SUBSTEPS,
+)
+from rtctl.kernels.plant import rk4_step
+from rtctl.kernels.simplant import plant_volts, sensor_sample
+from rtctl.model import modal_model
+from rtctl.schema import num
+from rtctl.simenv import PlantEnvironment, check_substeps, environment_array
+
+__all__ = ["FAULT_KINDS", "SimDriver", "SimDriverConfig"]
+
+FAULT_KINDS = ("dropout", "error_value", "nan", "stuck", "write_fail", "stall")
+_DROPOUT, _ERROR, _NAN, _STUCK, _WRITE_FAIL, _STALL = range(len(FAULT_KINDS))
+
+# fstate layout: beam state, output, then the environment (S_*), the plant model (M_*),
+# then one (start tick, length, value) triple per fault kind.
+F_X = 0  # tip position, m
+F_V = 1  # tip velocity, m/s
+F_V_NOW = 2  # commanded voltage acting over the current period
+F_V_NEXT = 3  # commanded voltage for the next period (one-sample delay)
+F_LAST_Y = 4  # last reported sample, m
+F_STUCK_Y = 5  # the frozen sample of a stuck fault
+F_DT = 6  # sample period, s
+F_ENV = 8
+F_MODEL = F_ENV + S_SIZE
+F_FAULTS = F_MODEL + M_SIZE
+F_SIZE = F_FAULTS + 3 * len(FAULT_KINDS)
+# istate layout
+I_SLOT = 0  # the slot the beam has been integrated to
+I_TICK = 1  # reads so far (the tick the faults are scheduled in)
+I_SEEDED = 2  # the noise generator was seeded in the loop's thread
+I_SEED = 3
+I_SIZE = 4
+
+_NEVER = -1.0
+
+
+@kernel
+def _fault_active(fs: np.ndarray, kind: int, tick: int) -> bool:
+    j = F_FAULTS + 3 * kind
+    start = fs[j]
+    return bool(start >= 0.0 and start <= tick < start + fs[j + 1])
+
+
+@kernel
+def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
+    """Integrate the beam from its last slot to ``slot`` with the held voltage."""
+    dt = fs[F_DT]
+    substeps = int(fs[F_ENV + S_SUBSTEPS])
+    h = dt / substeps
+    m = (
+        fs[F_MODEL],
+        fs[F_MODEL + 1],
+        fs[F_MODEL + 2],
+        fs[F_MODEL + 3],
+        fs[F_MODEL + 4],
+        fs[F_MODEL + 5],
+    )
+    x = fs[F_X]
+    v = fs[F_V]
+    for s in range(is_[I_SLOT], slot):
+        volts = plant_volts(
+            fs[F_V_NOW],
+            fs[F_ENV + S_GAIN_RATIO],
+            fs[F_ENV + S_OUT_LIMIT],
+            fs[F_ENV + S_DIST_AMP],
+            fs[F_ENV + S_DIST_FREQ],
+            fs[F_ENV + S_DIST_OFFSET],
+            (s + 0.5) * dt,
+        )
+        for _ in range(substeps):
+            x, v = rk4_step(x, v, volts, h, m)
+        if fs[F_ENV + S_DELAY] != 0.0:
+            fs[F_V_NOW] = fs[F_V_NEXT]
+    fs[F_X] = x
+    fs[F_V] = v
+    if slot > is_[I_SLOT]:
+        is_[I_SLOT] = slot
+
+
+@kernel
+def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int]:
+    """The driver contract's read: advance the beam to ``slot``, then sample it."""
+    if is_[I_SEEDED] == 0:  # numba's generator is per thread: seed it in the loop's
+        np.random.seed(is_[I_SEED])
+        is_[I_SEEDED] = 1
+    _advance(fs, is_, slot)
+    tick = is_[I_TICK]
+    is_[I_TICK] = tick + 1
+    if _fault_active(fs, _STALL, tick):
+        spin_until_ns(now_ns() + int(fs[F_FAULTS + 3 * _STALL + 2] * 1000.0))
+    if _fault_active(fs, _DROPOUT, tick):
+        return fs[F_LAST_Y], DS_NO_DATA
+    if _fault_active(fs, _ERROR, tick):
+        return math.nan, DS_SENSOR_ERROR
+    y = sensor_sample(fs[F_X], fs[F_ENV + S_NOISE], fs[F_ENV + S_RESOLUTION])
+    if _fault_active(fs, _NAN, tick):
+        y = math.nan
+    if _fault_active(fs, _STUCK, tick):
+        if tick == int(fs[F_FAULTS + 3 * _STUCK]):
+            fs[F_STUCK_Y] = fs[F_LAST_Y]
+        y = fs[F_STUCK_Y]
+    fs[F_LAST_Y] = y
+    return y, DS_OK
+
+
+@kernel
+def sim_write_voltage(fs: np.ndarray, is_: np.ndarray, slot: int, volts: float) -> int:
+    """The driver contract's write: the voltage acts from now (delay 0) or the next slot."""
+    if _fault_active(fs, _WRITE_FAIL, is_[I_TICK] - 1):
+        return DS_WRITE_FAILED
+    if fs[F_ENV + S_DELAY] == 0.0:
+        fs[F_V_NOW] = volts
+    else:
+        fs[F_V_NEXT] = volts
+    return DS_OK
+
+
+@dataclass(frozen=True)
+class SimDriverConfig(PlantEnvironment):
+    """The ``[driver.sim]`` section: the plant's surroundings and where the beam starts."""
+
+    start_um: float = num(0.0, unit="um", ge=-500, le=500, doc="initial tip position")
+    sensor_range_um: float = num(
+        1000.0, unit="um", gt=0, le=1e5, doc="+- range the simulated sensor reports"
+    )
+
+
+@register_backend
+class SimDriver(Driver):
+    """The simulated plant (PAPER.md's model) as a driver."""
+
+    backend = "sim"
+    read_position = sim_read_position
+    write_voltage = sim_write_voltage
+
+    def __init__(
+        self,
+        cfg: RtctlConfig,
+        options: SimDriverConfig | None = None,
+        plant: ModelConfig | None = None,
+    ) -> None:
+        super().__init__()
+        self._cfg = cfg
+        self._options = options or SimDriverConfig()
+        self._plant = plant or cfg.model
+
+    @classmethod
+    def from_config(
+        cls,
+        cfg: RtctlConfig,
+        options: SimDriverConfig | None = None,
+        plant: ModelConfig | None = None,
+    ) -> SimDriver:
+        return cls(cfg, options, plant)
+
+    def open(self) -> None:
+        plant = modal_model(self._plant)
+        check_substeps(plant, self._cfg.loop.dt_s, self._options.substeps)
+        fs = np.zeros(F_SIZE)
+        fs[F_X] = self._options.start_um * 1e-6
+        fs[F_LAST_Y] = fs[F_X]
+        fs[F_DT] = self._cfg.loop.dt_s
+        fs[F_ENV : F_ENV + S_SIZE] = environment_array(self._cfg, self._options)
+        fs[F_MODEL : F_MODEL + M_SIZE] = plant.kernel_array()
+        fs[F_FAULTS::3][: len(FAULT_KINDS)] = _NEVER
+        istate = np.zeros(I_SIZE, dtype=np.int64)
+        istate[I_SEED] = self._options.seed
+        self.fstate, self.istate = fs, istate
+        self._opened = True
+
+    def describe(self) -> DriverInfo:
+        r = self._options.sensor_range_um * 1e-6
+        lim = self._cfg.amplifier.output_limit_v
+        return DriverInfo(
+            backend=self.backend,
+            description="simulated bimorph (PAPER.md model), sensor "
+            f"{self._options.sensor.resolution_nm:g} nm, noise "
+            f"{self._options.sensor.noise_nm_rms:g} nm rms",
+            position_range_m=(-r, r),
+            voltage_range_v=(-lim, lim),
+            safe_voltage_v=0.0,
+            channels={"position": "simulated sensor", "voltage": "simulated amplifier"},
+        )
+
+    def safe(self) -> None:
+        self._require_open()
+        self.fstate[F_V_NOW] = 0.0
+        self.fstate[F_V_NEXT] = 0.0
+
+    def close(self) -> None:
+        self._opened = False
+        self._armed = False
+
+    def inject(self, kind: str, at_tick: int, length: int = 1, value_us: float = 0.0) -> None:
+        """Schedule a fault (see the module docstring); takes effect from ``at_tick``."""
+        self._require_open()
+        if kind not in FAULT_KINDS:
+            raise ConfigError("fault.kind", f"{kind!r}; allowed: {', '.join(FAULT_KINDS)}")
+        if at_tick < 0 or length < 1:
+            raise ConfigError("fault.at_tick", "at_tick must be >= 0 and length >= 1")
+        j = F_FAULTS + 3 * FAULT_KINDS.index(kind)
+        self.fstate[j + 1] = length
+        self.fstate[j + 2] = value_us
+        self.fstate[j] = at_tick  # last: the loop sees a complete fault or none
+
+    @property
+    def position_m(self) -> float:
+        """The true tip position (what the sensor would see without noise)."""
+        return float(self.fstate[F_X])
+
+    @property
+    def output_v(self) -> float:
+        """The commanded voltage the simulated amplifier holds now."""
+        return float(self.fstate[F_V_NOW])
+
+    def _require_open(self) -> None:
+        if not self._opened:
+            raise DriverError(self.backend, "driver is not open", "call open() first")

@@ -1,0 +1,317 @@
+"""The paced 20 kHz loop: the whole tick in compiled code, with the GIL released.
+
+Each tick: wait for the slot's absolute deadline (sleep, then spin), take a new parameter
+set if one was published, read the position, run the control tick, check limits, write
+the voltage, account timing, push a telemetry row. Python never runs inside it; other
+threads talk to it through the arrays it was given (layouts in rtctl.kernels.layout).
+
+Deadlines are absolute on CLOCK_MONOTONIC: slot k starts at start + k period, so lateness
+never accumulates. Overrun policy:
+
+* a tick that wakes a whole period or more late skips the slots it missed (counted as
+  ``skipped``: no tick ran in them) and runs in the current slot, with the observer told
+  how much time really passed;
+* a tick whose output is written after the end of its slot, or that skipped slots, is
+  ``missed``; the slots without a timely output (skipped ones, and a late tick's own) are
+  the missed slots;
+* the loop trips (safe output in the same tick) after ``TM_TRIP_CONSECUTIVE`` consecutive
+  missed slots, or more than ``TM_WINDOW_MAX`` missed slots in one window of
+  ``TM_WINDOW_TICKS`` ticks.
+
+Other trips: position beyond the limit, a NaN sample, a non-finite state, the sensor
+faulty for ``TM_SENSOR_TICKS`` consecutive ticks, a failed write. A tripped loop keeps
+ticking and writing the safe value, so the output stays safe and the statistics live.
+
+Memory ordering: the control words the other side polls (state, tick, stop) go through
+atomic acquire/release operations, so neither LLVM nor the CPU can move them across the
+tick's other memory accesses; the statistics are plain stores of aligned int64s, read as
+an approximate live view (each value whole, the set not a snapshot).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from rtctl.kernels.atomics import load_acquire, store_release
+from rtctl.kernels.clock import now_ns, wait_until_ns
+from rtctl.kernels.frozen import freeze_gains, freeze_model
+from rtctl.kernels.jit import kernel
+from rtctl.kernels.layout import (
+    C_DELAY,
+    C_SIZE,
+    CTL_PARAM_SEQ,
+    CTL_PARAM_TICK,
+    CTL_STATE,
+    CTL_STOP,
+    CTL_TICK,
+    CTL_TRIP_REASON,
+    CTL_TRIP_TICK,
+    DS_OK,
+    F_BAD_STATE,
+    F_CLAMPED,
+    F_SLEWED,
+    LOOP_RUNNING,
+    LOOP_STOPPED,
+    LOOP_TRIPPED,
+    LP_POSITION_LIMIT_M,
+    LP_SAFE_V,
+    R_SIZE,
+    R_T0,
+    ST_CONSECUTIVE,
+    ST_LIMITED,
+    ST_MAX_COMPUTE_NS,
+    ST_MAX_CONSECUTIVE,
+    ST_MAX_LATE_NS,
+    ST_MISSED,
+    ST_SENSOR_FAULTS,
+    ST_SKIPPED,
+    ST_SUM_COMPUTE_NS,
+    ST_SUM_LATE_NS,
+    ST_TICKS,
+    ST_WINDOW_MISSES,
+    ST_WRITE_FAILS,
+    TEL_FLAGS,
+    TEL_LATE_NS,
+    TEL_S,
+    TEL_SEQ,
+    TEL_SLOT,
+    TEL_T,
+    TEL_U,
+    TEL_V_HAT,
+    TEL_XD,
+    TEL_Y,
+    TM_COMPUTE_BIN_NS,
+    TM_LATE_BIN_NS,
+    TM_MAX_TICKS,
+    TM_PERIOD_NS,
+    TM_SENSOR_TICKS,
+    TM_SPIN_NS,
+    TM_TRIP_CONSECUTIVE,
+    TM_WINDOW_MAX,
+    TM_WINDOW_TICKS,
+    TRIP_NAN,
+    TRIP_NONE,
+    TRIP_OVERRUN,
+    TRIP_POSITION,
+    TRIP_SENSOR,
+    TRIP_STATE,
+    TRIP_WRITE,
+)
+from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
+from rtctl.kernels.tick import control_tick
+
+__all__ = ["control_load", "control_store", "paced_loop"]
+
+
+@kernel
+def control_store(ctl: np.ndarray, index: int, value: int) -> None:
+    """Python's side of a control word: a release store (stop requests)."""
+    store_release(ctl, index, value)
+
+
+@kernel
+def control_load(ctl: np.ndarray, index: int) -> int:
+    """Python's side of a control word: an acquire load (state, tick)."""
+    return load_acquire(ctl, index)
+
+
+@kernel
+def _bin(hist: np.ndarray, value_ns: int, width_ns: int) -> None:
+    i = value_ns // width_ns if value_ns > 0 else 0
+    n = hist.shape[0]
+    hist[i if i < n else n - 1] += 1
+
+
+@kernel
+def _trip(ctl: np.ndarray, reason: int, tick: int) -> None:
+    ctl[CTL_TRIP_REASON] = reason
+    ctl[CTL_TRIP_TICK] = tick
+    store_release(ctl, CTL_STATE, LOOP_TRIPPED)
+
+
+@kernel
+def _take_params(
+    slot_seq: np.ndarray,
+    slot_data: np.ndarray,
+    scratch: np.ndarray,
+    last_seq: int,
+    ref: np.ndarray,
+    c: np.ndarray,
+    t_s: float,
+) -> int:
+    """Copy a newly published (reference, gains) set into the loop's arrays; the sequence
+    number taken, or -1. A reference start time < 0 means 'from the tick that applies it'."""
+    seq = slot_try_read(slot_seq, slot_data, scratch, last_seq)
+    if seq < 0:
+        return -1
+    ref[:] = scratch[:R_SIZE]
+    c[:] = scratch[R_SIZE : R_SIZE + C_SIZE]
+    if ref[R_T0] < 0.0:
+        ref[R_T0] = t_s
+    return seq
+
+
+@kernel
+def paced_loop(
+    read_position: Any,
+    write_voltage: Any,
+    fstate: np.ndarray,
+    istate: np.ndarray,
+    tm: np.ndarray,
+    lim: np.ndarray,
+    ctl: np.ndarray,
+    st: np.ndarray,
+    hist_late: np.ndarray,
+    hist_compute: np.ndarray,
+    obs: np.ndarray,
+    ref: np.ndarray,
+    c: np.ndarray,
+    m: np.ndarray,
+    slot_seq: np.ndarray,
+    slot_data: np.ndarray,
+    ring_rows: np.ndarray,
+    ring_ctrl: np.ndarray,
+) -> int:
+    """Run until ``ctl[CTL_STOP]`` is set or ``tm[TM_MAX_TICKS]`` ticks ran; returns the
+    number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face."""
+    period = tm[TM_PERIOD_NS]
+    spin = tm[TM_SPIN_NS]
+    dt = period * 1e-9
+    capacity = ring_rows.shape[0]
+    scratch = np.empty(slot_data.shape[1])
+    cc = freeze_gains(c)
+    mm = freeze_model(m)
+    safe_v = lim[LP_SAFE_V]
+    pos_limit = lim[LP_POSITION_LIMIT_M]
+    last_seq = load_acquire(slot_seq, 0)
+    u_prev = safe_v
+    applied = safe_v
+    pending = safe_v
+    last_sample_slot = -1
+    sensor_run = 0
+    window_end = tm[TM_WINDOW_TICKS]
+    tripped = False
+    start = now_ns() + period
+    slot = 0
+    tick = 0
+    store_release(ctl, CTL_STATE, LOOP_RUNNING)
+    while True:
+        deadline = start + slot * period
+        wake = wait_until_ns(deadline, spin)
+        wake_late = wake - deadline  # the figure cyclictest reports; feeds the statistics
+        late = wake_late  # lateness within the slot this tick runs in
+        skip = 0
+        if late >= period:
+            skip = late // period
+            slot += skip
+            st[ST_SKIPPED] += skip
+            late -= skip * period
+        t = slot * dt
+        seq = _take_params(slot_seq, slot_data, scratch, last_seq, ref, c, t)
+        if seq >= 0:
+            last_seq = seq
+            cc = freeze_gains(c)
+            ctl[CTL_PARAM_SEQ] = seq
+            ctl[CTL_PARAM_TICK] = tick
+        y, status = read_position(fstate, istate, slot)
+        u = u_prev
+        s = math.nan
+        xd = math.nan
+        v_hat = math.nan
+        flags = 0
+        reason = TRIP_NONE
+        if status != DS_OK:
+            sensor_run += 1
+            st[ST_SENSOR_FAULTS] += 1
+            if sensor_run >= tm[TM_SENSOR_TICKS]:
+                reason = TRIP_SENSOR
+        else:
+            sensor_run = 0
+            if not math.isfinite(y):
+                reason = TRIP_NAN
+            elif abs(y) > pos_limit:
+                reason = TRIP_POSITION
+        if not tripped and reason == TRIP_NONE and status == DS_OK:
+            elapsed = (slot - last_sample_slot) * dt if last_sample_slot >= 0 else dt
+            u, s, xd, v_hat, flags = control_tick(t, elapsed, y, applied, u_prev, obs, ref, cc, mm)
+            last_sample_slot = slot
+            if flags & F_BAD_STATE:
+                reason = TRIP_STATE
+            elif flags & (F_CLAMPED | F_SLEWED):
+                st[ST_LIMITED] += 1
+        if not tripped and reason != TRIP_NONE:
+            tripped = True
+            _trip(ctl, reason, tick)
+        if tripped:
+            u = safe_v
+        if write_voltage(fstate, istate, slot, u) != DS_OK:
+            st[ST_WRITE_FAILS] += 1
+            if not tripped:
+                tripped = True
+                _trip(ctl, TRIP_WRITE, tick)
+                write_voltage(fstate, istate, slot, safe_v)
+            u = safe_v
+        if cc[C_DELAY] == 0.0:  # the observer's input is what acts over the next period
+            applied = u
+        else:
+            applied = pending
+            pending = u
+        u_prev = u
+        compute = now_ns() - wake
+        # Timing accounting and the overrun trip. Missed slots: the ones skipped, plus this
+        # one if its output came after the slot's end.
+        missed_slots = skip + (1 if late + compute > period else 0)
+        if missed_slots > 0:
+            st[ST_MISSED] += 1
+            st[ST_WINDOW_MISSES] += missed_slots
+            st[ST_CONSECUTIVE] += missed_slots
+            if st[ST_CONSECUTIVE] > st[ST_MAX_CONSECUTIVE]:
+                st[ST_MAX_CONSECUTIVE] = st[ST_CONSECUTIVE]
+        else:
+            st[ST_CONSECUTIVE] = 0
+        overrun = (0 < tm[TM_TRIP_CONSECUTIVE] <= st[ST_CONSECUTIVE]) or (
+            0 <= tm[TM_WINDOW_MAX] < st[ST_WINDOW_MISSES]
+        )
+        if overrun and not tripped:
+            tripped = True
+            _trip(ctl, TRIP_OVERRUN, tick)
+            write_voltage(fstate, istate, slot, safe_v)
+            u = safe_v
+            u_prev = safe_v
+        if tick + 1 >= window_end:
+            window_end += tm[TM_WINDOW_TICKS]
+            st[ST_WINDOW_MISSES] = 0
+        if wake_late > st[ST_MAX_LATE_NS]:
+            st[ST_MAX_LATE_NS] = wake_late
+        if compute > st[ST_MAX_COMPUTE_NS]:
+            st[ST_MAX_COMPUTE_NS] = compute
+        st[ST_SUM_COMPUTE_NS] += compute
+        st[ST_SUM_LATE_NS] += wake_late
+        _bin(hist_late, wake_late, tm[TM_LATE_BIN_NS])
+        _bin(hist_compute, compute, tm[TM_COMPUTE_BIN_NS])
+        # Telemetry: never waits; a full ring counts the row as dropped.
+        idx = ring_reserve(ring_ctrl, capacity)
+        if idx >= 0:  # element stores, not a row view: a view would count references
+            ring_rows[idx, TEL_SEQ] = tick
+            ring_rows[idx, TEL_SLOT] = slot
+            ring_rows[idx, TEL_T] = t
+            ring_rows[idx, TEL_Y] = y
+            ring_rows[idx, TEL_XD] = xd
+            ring_rows[idx, TEL_V_HAT] = v_hat
+            ring_rows[idx, TEL_U] = u
+            ring_rows[idx, TEL_S] = s
+            ring_rows[idx, TEL_LATE_NS] = wake_late
+            ring_rows[idx, TEL_FLAGS] = flags | (status << 8) | (ctl[CTL_TRIP_REASON] << 16)
+            ring_commit(ring_ctrl)
+        tick += 1
+        st[ST_TICKS] = tick
+        store_release(ctl, CTL_TICK, tick)
+        slot += 1
+        if load_acquire(ctl, CTL_STOP) != 0 or (0 < tm[TM_MAX_TICKS] <= tick):
+            break
+    write_voltage(fstate, istate, slot, safe_v)
+    store_release(ctl, CTL_STATE, LOOP_STOPPED)
+    return tick

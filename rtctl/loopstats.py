@@ -1,0 +1,104 @@
+"""Timing statistics of the paced loop, derived from its live counters and histograms."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from rtctl.kernels.layout import (
+    ST_LIMITED,
+    ST_MAX_COMPUTE_NS,
+    ST_MAX_CONSECUTIVE,
+    ST_MAX_LATE_NS,
+    ST_MISSED,
+    ST_SENSOR_FAULTS,
+    ST_SKIPPED,
+    ST_SUM_COMPUTE_NS,
+    ST_TICKS,
+    ST_WRITE_FAILS,
+)
+
+__all__ = ["LoopStats", "histogram_quantile_ns", "loop_stats"]
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """What the loop did so far. Lateness is the wake-up time past the slot's start."""
+
+    ticks: int
+    elapsed_s: float
+    missed: int  # ticks that skipped slots or wrote their output after their slot ended
+    skipped_slots: int  # slots in which no tick ran
+    max_consecutive_missed: int  # longest run of slots without a timely output
+    late_p50_us: float
+    late_p99_us: float
+    late_p999_us: float
+    late_max_us: float
+    late_over_period: int  # ticks that woke a whole period or more late
+    compute_p50_us: float
+    compute_p99_us: float
+    compute_mean_us: float
+    compute_max_us: float
+    sensor_faults: int
+    write_failures: int
+    limited_ticks: int  # the clamp or slew limit acted
+    telemetry_dropped: int
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @property
+    def missed_fraction(self) -> float:
+        slots = self.ticks + self.skipped_slots
+        return (self.missed + self.skipped_slots) / slots if slots else math.nan
+
+
+def histogram_quantile_ns(hist: np.ndarray, bin_ns: int, q: float) -> float:
+    """The upper edge of the bin where the cumulative count first reaches q (a
+    conservative quantile: the true value is at most one bin width lower)."""
+    total = int(hist.sum())
+    if total == 0:
+        return math.nan
+    idx = int(np.searchsorted(np.cumsum(hist), q * total, side="left"))
+    return float((idx + 1) * bin_ns)
+
+
+def loop_stats(
+    st: np.ndarray,
+    hist_late: np.ndarray,
+    late_bin_ns: int,
+    hist_compute: np.ndarray,
+    compute_bin_ns: int,
+    period_ns: int,
+    elapsed_s: float,
+    telemetry_dropped: int,
+) -> LoopStats:
+    """Snapshot the loop's counters (copied first, so the figures agree with each other
+    to within the ticks that ran while copying)."""
+    s = st.copy()
+    late = hist_late.copy()
+    comp = hist_compute.copy()
+    ticks = int(s[ST_TICKS])
+    over_bin = period_ns // late_bin_ns
+    return LoopStats(
+        ticks=ticks,
+        elapsed_s=elapsed_s,
+        missed=int(s[ST_MISSED]),
+        skipped_slots=int(s[ST_SKIPPED]),
+        max_consecutive_missed=int(s[ST_MAX_CONSECUTIVE]),
+        late_p50_us=histogram_quantile_ns(late, late_bin_ns, 0.5) / 1e3,
+        late_p99_us=histogram_quantile_ns(late, late_bin_ns, 0.99) / 1e3,
+        late_p999_us=histogram_quantile_ns(late, late_bin_ns, 0.999) / 1e3,
+        late_max_us=float(s[ST_MAX_LATE_NS]) / 1e3,
+        late_over_period=int(late[over_bin:].sum()),
+        compute_p50_us=histogram_quantile_ns(comp, compute_bin_ns, 0.5) / 1e3,
+        compute_p99_us=histogram_quantile_ns(comp, compute_bin_ns, 0.99) / 1e3,
+        compute_mean_us=float(s[ST_SUM_COMPUTE_NS]) / ticks / 1e3 if ticks else math.nan,
+        compute_max_us=float(s[ST_MAX_COMPUTE_NS]) / 1e3,
+        sensor_faults=int(s[ST_SENSOR_FAULTS]),
+        write_failures=int(s[ST_WRITE_FAILS]),
+        limited_ticks=int(s[ST_LIMITED]),
+        telemetry_dropped=telemetry_dropped,
+    )
