@@ -151,7 +151,9 @@ class Engine:
     # -- lifecycle ----------------------------------------------------------------------
     def compile(self) -> float:
         """Compile the loop for this driver (seconds taken), by running one tick on copies
-        of every array: the real driver state and statistics are not touched."""
+        of every array: the real driver state and statistics are not touched. The first
+        call in a process compiles (the loop is specialised on the driver's kernels and
+        cannot come from numba's cache); later calls return at once."""
         t0 = time.perf_counter()
         tm = self._timing_array(1)
         ctl = np.zeros_like(self.ctl)
@@ -179,6 +181,11 @@ class Engine:
             scratch_ring.rows,
             scratch_ring.ctrl,
         )
+        # Compile the Python side's helpers too (drain, counters, publish), so no call from
+        # the service ever waits for the compiler, also after privileges were dropped.
+        scratch_ring.drain()
+        _ = scratch_ring.overflow, scratch_ring.pending
+        scratch_slot.publish(np.concatenate([self.ref, self.gains]))
         return time.perf_counter() - t0
 
     def start(self, max_ticks: int = 0) -> None:

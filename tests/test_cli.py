@@ -137,3 +137,34 @@ def test_console_script_is_installed() -> None:
     res = subprocess.run([str(exe), "sim", *QUICK], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "tracking error" in res.stdout
+
+
+def _lenient(tmp_path: Path) -> str:
+    cfg = tmp_path / "lenient.toml"
+    cfg.write_text("[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n")
+    return str(cfg)
+
+
+def test_run_reports_timing_setup_and_tracking(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["run", "--config", _lenient(tmp_path), "--seconds", "0.1", "--no-realtime"]
+    doc = _run_json(capsys, *args)
+    stats = doc["stats"]
+    assert isinstance(stats, dict)
+    assert stats["ticks"] == 2000
+    assert stats["compute_p50_us"] < 50.0
+    assert doc["telemetry_rows"] == 2000 and doc["telemetry_gaps"] == 0
+    assert doc["status"]["state"] == "stopped"  # type: ignore[index]
+    assert doc["status"]["trip_reason"] == "none"  # type: ignore[index]
+    names = {r["name"] for r in doc["realtime"]}  # type: ignore[union-attr]
+    assert "timer_slack" in names and "sched_fifo" not in names  # --no-realtime asked less
+    assert doc["tracking"]["peak_pct"] > 0.0  # type: ignore[index]
+    assert main([*args]) == 0
+    out = capsys.readouterr().out
+    assert "lateness (wake - slot start)" in out and "tracking" in out and "realtime: got" in out
+
+
+def test_run_refuses_an_unknown_driver(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--driver", "warp", "--seconds", "0.1"]) == 2
+    assert "driver.backend: unknown backend 'warp'; allowed: sim" in capsys.readouterr().err
