@@ -150,12 +150,15 @@ class LoopConfig:
     spin_margin_us: float = num(
         20.0, unit="us", ge=0, le=1000, doc="sleep until this long before a deadline, then spin"
     )
+    # 10 ms: long enough that a shared VM's 7.5 ms stalls do not end a run, short enough
+    # that a loop which has stopped controlling is caught; the position limit guards the
+    # beam meanwhile (held voltage: at most ~2x its static deflection, Q = 50 ringing).
     trip_consecutive_misses: int = num(
-        20,
+        200,
         integer=True,
         ge=0,
         le=10**9,
-        doc="trip after this many missed deadlines in a row (0: never)",
+        doc="trip after this many missed slots in a row (0: never)",
     )
     miss_window_s: float = num(1.0, unit="s", gt=0, le=3600, doc="miss-rate window")
     max_miss_fraction: float = num(

@@ -90,12 +90,18 @@ class RunReport:
         return d
 
 
-def _tracking(rows: np.ndarray, traj: Trajectory, seconds: float) -> ErrorFigures | None:
+def _tracking(
+    rows: np.ndarray, traj: Trajectory, seconds: float, trip_tick: int
+) -> ErrorFigures | None:
+    """The error over the steady-state window, up to a trip (after it, nothing is tracked)."""
+    if trip_tick > 0:
+        rows = rows[rows[:, TEL_SEQ] < trip_tick]
+        seconds = float(rows[-1, TEL_T]) if rows.shape[0] else 0.0
     if rows.shape[0] == 0:
         return None
     try:
         return error_figures(rows[:, TEL_T], rows[:, TEL_Y] - rows[:, TEL_XD], traj, seconds)
-    except ValueError:
+    except ValueError:  # no steady state before the trip
         return None
 
 
@@ -130,15 +136,20 @@ def run_paced(
     slots = rows[:, TEL_SLOT] if rows.size else np.zeros(0)
     jumps = np.flatnonzero(np.diff(slots) != 1) if slots.size > 1 else np.zeros(0, dtype=int)
     setup = engine.setup
+    status = engine.status()
     report = RunReport(
         stats=engine.stats(),
-        status=engine.status(),
+        status=status,
         realtime=[asdict(r) for r in setup.results] if setup else [],
         realtime_lacks=[f"{r.name}: {r.detail}" for r in setup.lacks()] if setup else [],
         compile_s=engine.compile_s,
         telemetry_rows=consumer.rows_received,
         telemetry_gaps=consumer.sequence_gaps,
-        tracking=_tracking(rows, traj, seconds) if rows.size else None,
+        tracking=_tracking(
+            rows, traj, seconds, status.trip_tick if status.trip_reason != "none" else 0
+        )
+        if rows.size
+        else None,
         first_skip_tick=int(jumps[0] + 1) if jumps.size else -1,
     )
     if not math.isfinite(report.stats.elapsed_s):

@@ -25,7 +25,7 @@ import numba
 
 numba_config: Any = importlib.import_module("numba.core.config")
 
-__all__ = ["cache_dir", "inline_kernel", "kernel"]
+__all__ = ["cache_dir", "driver_kernel", "inline_kernel", "kernel"]
 
 _KERNEL_DIR = Path(__file__).resolve().parent
 
@@ -49,12 +49,12 @@ def cache_dir() -> Path:
 _DIGEST = _sources_digest()
 
 
-def _compile(fn: Any, inline: Literal["never", "always"]) -> Any:
+def _compile(fn: Any, inline: Literal["never", "always"], cache: bool = True) -> Any:
     saved = numba_config.CACHE_DIR
     numba_config.CACHE_DIR = str(cache_dir())
     try:
         return numba.njit(
-            cache=True, nogil=True, error_model="numpy", inline=inline, fastmath={"contract"}
+            cache=cache, nogil=True, error_model="numpy", inline=inline, fastmath={"contract"}
         )(fn)
     finally:
         numba_config.CACHE_DIR = saved
@@ -63,6 +63,17 @@ def _compile(fn: Any, inline: Literal["never", "always"]) -> Any:
 def kernel(fn: Any) -> Any:
     """Compile ``fn`` as an rtctl kernel (cached under :func:`cache_dir`)."""
     return _compile(fn, "never")
+
+
+def driver_kernel(fn: Any) -> Any:
+    """A kernel that takes a driver's compiled functions as arguments (the paced loop).
+
+    Not cached: numba types a function argument by the identity of its dispatcher, which
+    is new in every process, so a cached entry could never be loaded again, and stale
+    entries make numba fail when it saves the cache index. It is compiled once per
+    process (Engine.compile) instead.
+    """
+    return _compile(fn, "never", cache=False)
 
 
 def inline_kernel(fn: Any) -> Any:

@@ -38,7 +38,7 @@ import numpy as np
 from rtctl.kernels.atomics import load_acquire, store_release
 from rtctl.kernels.clock import now_ns, wait_until_ns
 from rtctl.kernels.frozen import freeze_gains, freeze_model
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import driver_kernel, kernel
 from rtctl.kernels.layout import (
     C_DELAY,
     C_SIZE,
@@ -154,7 +154,7 @@ def _take_params(
     return seq
 
 
-@kernel
+@driver_kernel
 def paced_loop(
     read_position: Any,
     write_voltage: Any,
