@@ -52,7 +52,7 @@ from rtctl.controller import gain_array
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.layout import O_SIZE, S_NOISE
 from rtctl.model import modal_model
-from rtctl.reference import Trajectory, reference_array
+from rtctl.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import replace
 from rtctl.sim import SensorConfig, SimConfig, environment_array, simulate
 
@@ -134,7 +134,7 @@ def build_inputs(cfg: RtctlConfig, sim: SimConfig) -> KernelInputs:
         plant_m=plant.kernel_array(),
         model_m=model.kernel_array(),
         gains=gain_array(cfg, model),
-        ref=reference_array(traj, cfg.loop.rate_hz),
+        ref=reference_pair(reference_array(traj, cfg.loop.rate_hz)),
         env=env,
         seed=sim.seed,
     )
@@ -231,6 +231,7 @@ def load_c_runner(lib_path: Path) -> Runner:
 
     def run(inputs: KernelInputs) -> tuple[int, np.ndarray]:
         buf = fresh_buffers(inputs)
+        ref = np.ascontiguousarray(inputs.ref[0])  # the current reference (no blend offline)
         t0 = time.perf_counter_ns()
         rc = fn(
             inputs.n_ticks,
@@ -238,7 +239,7 @@ def load_c_runner(lib_path: Path) -> Runner:
             inputs.plant_m,
             inputs.model_m,
             inputs.gains,
-            inputs.ref,
+            ref,
             inputs.env,
             buf.obs,
             buf.trace,

@@ -17,11 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.base import Driver
-from rtctl.config import RtctlConfig
+from rtctl.config import ControllerConfig, RtctlConfig
 from rtctl.controller import gain_array
 from rtctl.errors import ConfigError, EngineError
 from rtctl.kernels.layout import (
-    C_SIZE,
+    CTL_ARMED,
+    CTL_MODE,
     CTL_PARAM_SEQ,
     CTL_PARAM_TICK,
     CTL_SIZE,
@@ -37,8 +38,7 @@ from rtctl.kernels.layout import (
     LP_SAFE_V,
     LP_SIZE,
     O_SIZE,
-    R_SIZE,
-    R_T0,
+    P_SIZE,
     ST_SIZE,
     TEL_SIZE,
     TM_COMPUTE_BIN_NS,
@@ -56,8 +56,16 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.paced import control_load, control_store, paced_loop
 from rtctl.loopstats import LoopStats, loop_stats
 from rtctl.model import modal_model
+from rtctl.params import MODES, LoopParams, ParamState
 from rtctl.realtime import RealtimeConfig, RealtimeSetup, apply_realtime
-from rtctl.reference import Trajectory, reference_array
+from rtctl.reference import (
+    Trajectory,
+    VoltageWave,
+    reference_array,
+    reference_pair,
+    voltage_reference_array,
+)
+from rtctl.schema import replace, to_dict
 from rtctl.shm import ParamSlot, TelemetryRing
 
 __all__ = ["COMPUTE_BIN_NS", "LATE_BIN_NS", "Engine", "EngineStatus"]
@@ -68,6 +76,7 @@ COMPUTE_BIN_NS = 20  # compute histogram: 20 ns bins up to 100 us
 COMPUTE_BINS = 5000
 _START_TIMEOUT_S = 30.0  # includes compiling the loop for this driver on first use
 _STATE_NAMES = ("idle", "running", "tripped", "stopped")
+_MODE_NAMES = ("off", "open_loop", "closed_loop")
 
 
 @dataclass(frozen=True)
@@ -80,6 +89,8 @@ class EngineStatus:
     trip_tick: int
     param_seq: int
     param_tick: int
+    mode: str
+    armed: bool
 
 
 class Engine:
@@ -91,6 +102,8 @@ class Engine:
         driver: Driver,
         trajectory: Trajectory,
         realtime: RealtimeConfig | None = None,
+        mode: str = "closed_loop",
+        armed: bool = True,
     ) -> None:
         self.cfg = cfg
         self.driver = driver
@@ -103,9 +116,14 @@ class Engine:
         self.hist_late = np.zeros(LATE_BINS, dtype=np.int64)
         self.hist_compute = np.zeros(COMPUTE_BINS, dtype=np.int64)
         self.obs = np.zeros(O_SIZE)
-        self.ref = reference_array(trajectory, cfg.loop.rate_hz, "trajectory")
+        ref = reference_array(trajectory, cfg.loop.rate_hz, "trajectory")
+        self.refs = reference_pair(ref)
+        self.vrefs = reference_pair(voltage_reference_array(VoltageWave(kind="hold")))
         self.gains = gain_array(cfg, self._model)
-        self.slot = ParamSlot(R_SIZE + C_SIZE)
+        self.params = LoopParams(
+            ParamState(MODES[mode], armed, ref, self.vrefs[0].copy(), self.gains.copy())
+        )
+        self.slot = self.params.slot
         self.ring = TelemetryRing(cfg.loop.telemetry_ring_rows, TEL_SIZE)
         self.timing = self._timing_array(0)
         self.limits = np.zeros(LP_SIZE)
@@ -160,7 +178,7 @@ class Engine:
         control_store(ctl, CTL_STOP, 0)  # compile Python's control-word helpers now, so a
         control_load(ctl, CTL_STATE)  # stop request never waits for the compiler
         scratch_ring = TelemetryRing(16, TEL_SIZE)
-        scratch_slot = ParamSlot(R_SIZE + C_SIZE)
+        scratch_slot = ParamSlot(P_SIZE)
         paced_loop(
             type(self.driver).read_position,
             type(self.driver).write_voltage,
@@ -173,7 +191,8 @@ class Engine:
             np.zeros_like(self.hist_late),
             np.zeros_like(self.hist_compute),
             np.zeros_like(self.obs),
-            self.ref.copy(),
+            self.refs.copy(),
+            self.vrefs.copy(),
             self.gains.copy(),
             self._model.kernel_array(),
             scratch_slot.seq,
@@ -185,7 +204,7 @@ class Engine:
         # the service ever waits for the compiler, also after privileges were dropped.
         scratch_ring.drain()
         _ = scratch_ring.overflow, scratch_ring.pending
-        scratch_slot.publish(np.concatenate([self.ref, self.gains]))
+        scratch_slot.publish(self.params.state.payload())
         return time.perf_counter() - t0
 
     def start(self, max_ticks: int = 0) -> None:
@@ -198,6 +217,7 @@ class Engine:
         self.driver.arm()
         self.compile_s = self.compile()
         self.timing = self._timing_array(max_ticks)
+        self.params.publish()  # the loop takes it in its first tick
         self._thread = threading.Thread(target=self._run, name="rtctl-loop", daemon=True)
         self._t_start = time.monotonic()
         self._thread.start()
@@ -226,7 +246,8 @@ class Engine:
                 self.hist_late,
                 self.hist_compute,
                 self.obs,
-                self.ref,
+                self.refs,
+                self.vrefs,
                 self.gains,
                 self._model.kernel_array(),
                 self.slot.seq,
@@ -275,17 +296,52 @@ class Engine:
             raise self.error
 
     # -- live views ---------------------------------------------------------------------
-    def publish(self, trajectory: Trajectory | None = None, gains: np.ndarray | None = None) -> int:
-        """Hand the loop a new (trajectory, gains) set; applied at the next tick boundary.
-        A trajectory starts at the tick that applies it. Returns the sequence number."""
-        traj = trajectory or self.trajectory
-        self._check_trajectory(traj)
-        ref = reference_array(traj, self.cfg.loop.rate_hz, "trajectory")
-        ref[R_T0] = -1.0  # < 0: start at the tick that applies it
-        payload = np.concatenate([ref, self.gains if gains is None else gains])
-        seq = self.slot.publish(payload)
-        self.trajectory = traj
+    def publish(self, trajectory: Trajectory, blend_s: float | None = None) -> int:
+        """A new position reference, applied at the next tick boundary and blended in
+        from the one in use over ``blend_s`` (default: the trajectory's ramp_s), so the
+        output does not jump. Returns the sequence number the loop acknowledges."""
+        self._check_trajectory(trajectory)
+        ref = reference_array(trajectory, self.cfg.loop.rate_hz, "trajectory")
+        seq = self.params.set_reference(ref, trajectory.ramp_s if blend_s is None else blend_s)
+        self.trajectory = trajectory
         return seq
+
+    def publish_voltage(self, wave: VoltageWave, blend_s: float | None = None) -> int:
+        """A new open-loop voltage reference (used in mode open_loop)."""
+        lim = self.cfg.limits
+        if wave.peak_v() > min(abs(lim.voltage_min_v), lim.voltage_max_v):
+            raise ConfigError(
+                "voltage.amplitude_v",
+                f"peak {wave.peak_v():g} V: allowed up to the voltage limits "
+                f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
+            )
+        vref = voltage_reference_array(wave)
+        return self.params.set_voltage_reference(vref, wave.ramp_s if blend_s is None else blend_s)
+
+    def publish_gains(self, controller: ControllerConfig) -> int:
+        """New controller gains (validated with the rest of the configuration)."""
+        cfg = replace(self.cfg, {"controller": to_dict(controller)})
+        self.cfg = cfg
+        return self.params.set_gains(gain_array(cfg, self._model))
+
+    def set_mode(self, mode: str) -> int:
+        return self.params.set_mode(mode)
+
+    def set_armed(self, armed: bool) -> int:
+        return self.params.set_armed(armed)
+
+    def clear_trip(self) -> int:
+        return self.params.clear_trip()
+
+    def reset_stats(self) -> int:
+        return self.params.reset_stats()
+
+    def applied_tick(self, seq: int, timeout_s: float = 1.0) -> int | None:
+        """The tick at which parameter set ``seq`` took effect, once the loop took it;
+        None if it did not within the timeout (or the loop is not running)."""
+        if not self.wait_for("param", seq, timeout_s):
+            return None
+        return int(self.ctl[CTL_PARAM_TICK])
 
     def status(self) -> EngineStatus:
         state = int(control_load(self.ctl, CTL_STATE))
@@ -296,6 +352,8 @@ class Engine:
             trip_tick=int(self.ctl[CTL_TRIP_TICK]),
             param_seq=int(self.ctl[CTL_PARAM_SEQ]),
             param_tick=int(self.ctl[CTL_PARAM_TICK]),
+            mode=_MODE_NAMES[int(self.ctl[CTL_MODE])],
+            armed=bool(self.ctl[CTL_ARMED]),
         )
 
     @property

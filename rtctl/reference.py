@@ -29,7 +29,15 @@ from rtctl.kernels.layout import (
 )
 from rtctl.schema import choice, num
 
-__all__ = ["MAX_EXCURSION_UM", "SineComponent", "Trajectory", "reference_array"]
+__all__ = [
+    "MAX_EXCURSION_UM",
+    "SineComponent",
+    "Trajectory",
+    "VoltageWave",
+    "reference_array",
+    "reference_pair",
+    "voltage_reference_array",
+]
 
 MAX_EXCURSION_UM = 500.0  # no trajectory may ask for more than this peak tip displacement
 _MIN_SAMPLES_PER_PERIOD = 8.0
@@ -145,4 +153,42 @@ def reference_array(traj: Trajectory, rate_hz: float, path: str = "") -> np.ndar
             r[j] = comp.amplitude_um * 1e-6
             r[j + 1] = comp.freq_rad_s
             r[j + 2] = comp.phase_rad
+    return r
+
+
+def reference_pair(ref: np.ndarray) -> np.ndarray:
+    """A reference array as the (current, previous) pair the kernels take, no blend."""
+    return np.stack([ref, ref])
+
+
+@dataclass(frozen=True)
+class VoltageWave:
+    """An open-loop voltage reference (mode open_loop), in actuator volts."""
+
+    kind: str = choice("hold", ("sine", "hold", "step"))
+    amplitude_v: float = num(0.0, unit="V", ge=0, le=1e4)
+    freq_rad_s: float = num(2500.0, unit="rad/s", gt=0, le=1e5)
+    phase_rad: float = num(0.0, unit="rad", ge=-2 * math.pi, le=2 * math.pi)
+    offset_v: float = num(0.0, unit="V", ge=-1e4, le=1e4, doc="hold value / step start")
+    target_v: float = num(0.0, unit="V", ge=-1e4, le=1e4, doc="step end")
+    ramp_s: float = num(0.01, unit="s", gt=0, le=3600, doc="sine ramp-in / step transition")
+
+    def peak_v(self) -> float:
+        if self.kind == "step":
+            return max(abs(self.offset_v), abs(self.target_v))
+        return abs(self.offset_v) + (self.amplitude_v if self.kind == "sine" else 0.0)
+
+
+def voltage_reference_array(wave: VoltageWave) -> np.ndarray:
+    """The voltage reference in the kernels' reference layout (values in volts)."""
+    r = np.zeros(R_SIZE)
+    r[R_RAMP] = wave.ramp_s
+    r[R_OFFSET] = wave.offset_v
+    r[R_TARGET] = wave.target_v
+    if wave.kind == "sine":
+        r[R_KIND] = REF_SINES
+        r[R_NCOMP] = 1
+        r[R_HEADER : R_HEADER + 3] = (wave.amplitude_v, wave.freq_rad_s, wave.phase_rad)
+    else:
+        r[R_KIND] = REF_STEP if wave.kind == "step" else REF_HOLD
     return r

@@ -22,7 +22,7 @@ from rtctl.kernels.closedloop import TRACE_COLUMNS, TRACE_UNITS, closed_loop
 from rtctl.kernels.layout import O_SIZE
 from rtctl.metrics import Metrics, steady_window, tracking_metrics
 from rtctl.model import ModalModel, modal_model
-from rtctl.reference import Trajectory, reference_array
+from rtctl.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import num, to_dict
 from rtctl.simenv import (
     DisturbanceConfig,
@@ -94,7 +94,7 @@ def simulate(
         plant_model.kernel_array(),
         model.kernel_array(),
         gain_array(cfg, model),
-        ref,
+        reference_pair(ref),
         environment_array(cfg, sim),
         np.zeros(O_SIZE),
         sim.seed,

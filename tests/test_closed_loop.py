@@ -28,7 +28,7 @@ from rtctl.kernels.smc import limit_voltage
 from rtctl.kernels.tick import control_tick
 from rtctl.mismatch import DECLARED, mismatched_plant
 from rtctl.model import modal_model
-from rtctl.reference import SineComponent, Trajectory, reference_array
+from rtctl.reference import SineComponent, Trajectory, reference_array, reference_pair
 from rtctl.schema import replace
 from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, environment_array, simulate
 
@@ -101,7 +101,7 @@ def _kernel_run(
         plant,
         model.kernel_array(),
         c,
-        reference_array(traj, cfg.loop.rate_hz),
+        reference_pair(reference_array(traj, cfg.loop.rate_hz)),
         environment_array(cfg, SimConfig()),
         np.zeros(O_SIZE),
         0,
@@ -159,7 +159,9 @@ def _tick_loop(inject: dict[int, tuple[float, float]], ticks: int = 600) -> list
     cfg = RtctlConfig()
     model = modal_model(cfg.model)
     m, c = model.kernel_array(), gain_array(cfg, model)
-    ref = reference_array(Trajectory(kind="hold", offset_um=30.0, ramp_s=0.001), 20000.0)
+    ref = reference_pair(
+        reference_array(Trajectory(kind="hold", offset_um=30.0, ramp_s=0.001), 20000.0)
+    )
     obs, state = np.zeros(O_SIZE), np.array([30e-6, 0.0])
     out, u_prev = [], 0.0
     for k in range(ticks):

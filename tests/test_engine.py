@@ -24,7 +24,7 @@ from rtctl.kernels.layout import O_SIZE, TEL_FLAGS, TEL_SEQ, TEL_SLOT, TEL_U, TE
 from rtctl.kernels.tick import control_tick
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory, reference_array
+from rtctl.reference import Trajectory, reference_array, reference_pair
 from rtctl.runner import RunReport, run_paced
 from rtctl.schema import build, replace
 from rtctl.sim import SimConfig, simulate
@@ -75,7 +75,7 @@ def test_a_fault_trips_to_the_safe_value_in_the_same_tick(fault: str, reason: st
 def test_a_write_that_fails_is_retried_safe_next_tick() -> None:
     _, rows, drv = _run(_cfg(), HOLD, 500, (("write_fail", 300, 1, 0.0),))
     assert drv.output_v == 0.0
-    assert rows[300, TEL_FLAGS] // 65536 == 6  # TRIP_WRITE recorded in the row
+    assert (int(rows[300, TEL_FLAGS]) >> 16) & 0xFF == 6  # TRIP_WRITE recorded in the row
 
 
 def test_position_limit_trip() -> None:
@@ -142,7 +142,7 @@ def _replay(cfg: RtctlConfig, traj: Trajectory, slots: np.ndarray) -> np.ndarray
     drv.open()
     model = modal_model(cfg.model)
     m, c = model.kernel_array(), gain_array(cfg, model)
-    ref = reference_array(traj, cfg.loop.rate_hz)
+    ref = reference_pair(reference_array(traj, cfg.loop.rate_hz))
     obs = np.zeros(O_SIZE)
     dt = cfg.loop.dt_s
     out = np.zeros((len(slots), 3))

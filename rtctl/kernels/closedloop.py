@@ -52,7 +52,7 @@ def closed_loop(
     plant_m: np.ndarray,
     model_m: np.ndarray,
     c: np.ndarray,
-    ref: np.ndarray,
+    refs: np.ndarray,
     env: np.ndarray,
     obs: np.ndarray,
     seed: int,
@@ -73,7 +73,7 @@ def closed_loop(
         t = k * dt
         x = plant_state[0]
         y = sensor_sample(x, env[S_NOISE], env[S_RESOLUTION])
-        u, s, xd, v_hat, flags = control_tick(t, dt, y, applied, u_prev, obs, ref, cc, mm)
+        u, s, xd, v_hat, flags = control_tick(t, dt, y, applied, u_prev, obs, refs, cc, mm)
         if delay == 0:
             applied = u
         else:

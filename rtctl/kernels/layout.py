@@ -43,20 +43,30 @@ O_READY = 3  # 0 until the first sample initialised it
 O_Y2 = 4  # position two samples back, m
 O_SIZE = 5
 
-# Reference: a header then up to R_MAX_COMPONENTS sine components.
+# Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform
+# table (samples and the periodic cubic spline's second derivatives). References come in
+# pairs, (current, previous), as rows of a 2 x R_SIZE array: a change blends from the
+# previous into the current over R_BLEND_S from R_BLEND_T0, so the output never jumps.
 R_KIND = 0  # one of REF_*
 R_T0 = 1  # start time, s
-R_RAMP = 2  # ramp-in (sines) or transition (step) duration, s
+R_RAMP = 2  # ramp-in (sines, waveform) or transition (step) duration, s
 R_OFFSET = 3  # constant offset / hold value / step start, m
 R_TARGET = 4  # step end value, m
 R_NCOMP = 5  # number of sine components
-R_HEADER = 6
+R_BLEND_T0 = 6  # when the blend from the previous reference began, s
+R_BLEND_S = 7  # its duration, s (0: no blend)
+R_WAVE_N = 8  # waveform samples per period
+R_WAVE_PERIOD = 9  # waveform period, s
+R_HEADER = 10
 R_MAX_COMPONENTS = 16
-R_SIZE = R_HEADER + 3 * R_MAX_COMPONENTS  # (amplitude m, freq rad/s, phase rad) each
+R_WAVE = R_HEADER + 3 * R_MAX_COMPONENTS  # (amplitude m, freq rad/s, phase rad) each before
+R_WAVE_MAX = 1024
+R_SIZE = R_WAVE + 2 * R_WAVE_MAX  # samples, then their spline second derivatives
 
 REF_HOLD = 0.0
 REF_SINES = 1.0
 REF_STEP = 2.0
+REF_WAVE = 3.0
 
 # Flags a control tick returns (bits; the trace stores them as a float column).
 F_BAD_SAMPLE = 1  # the position sample was NaN or infinite: output safe, observer reset
@@ -125,7 +135,9 @@ CTL_TRIP_TICK = 3
 CTL_TICK = 4  # ticks run so far (the watchdog's heartbeat)
 CTL_PARAM_SEQ = 5  # sequence number of the parameter set in use
 CTL_PARAM_TICK = 6  # the tick it took effect at
-CTL_SIZE = 7
+CTL_MODE = 7  # the MODE_* in use
+CTL_ARMED = 8  # 1 while armed
+CTL_SIZE = 9
 LOOP_IDLE = 0
 LOOP_RUNNING = 1
 LOOP_TRIPPED = 2  # still ticking, output held at its safe value
@@ -157,5 +169,23 @@ TEL_V_HAT = 5  # velocity estimate, m/s
 TEL_U = 6  # output voltage, V
 TEL_S = 7  # sliding variable, m/s
 TEL_LATE_NS = 8  # wake-up lateness, ns
-TEL_FLAGS = 9  # F_* | status << 8 | trip reason << 16
+TEL_FLAGS = 9  # F_* | status << 8 | trip reason << 16 | mode << 24 | armed << 26
 TEL_SIZE = 10
+
+# Operating modes (what the loop outputs while armed and not tripped).
+MODE_OFF = 0  # the safe value; the observer keeps running so a switch is bumpless
+MODE_OPEN_LOOP = 1  # the voltage reference (identification, tests)
+MODE_CLOSED_LOOP = 2  # the sliding-mode law tracking the position reference
+
+# Parameter set the loop takes at a tick boundary (the slot's payload, float64).
+P_MODE = 0  # MODE_*
+P_ARMED = 1  # 1: the output follows the mode; 0: safe value
+P_CLEAR_SEQ = 2  # a new value asks the loop to clear its trip
+P_RESET_SEQ = 3  # a new value asks the loop to reset its statistics
+P_BLEND_S = 4  # a new position reference blends in over this long, s
+P_REF_SEQ = 5  # a new value: the position reference below is new (blend into it)
+P_VREF_SEQ = 6  # a new value: the voltage reference below is new
+P_REF = 8  # position reference (R_SIZE), tip metres
+P_GAINS = P_REF + R_SIZE  # controller gains (C_SIZE)
+P_VREF = P_GAINS + C_SIZE  # open-loop voltage reference (R_SIZE), in volts
+P_SIZE = P_VREF + R_SIZE

@@ -41,7 +41,10 @@ from rtctl.kernels.frozen import freeze_gains, freeze_model
 from rtctl.kernels.jit import driver_kernel, kernel
 from rtctl.kernels.layout import (
     C_DELAY,
+    C_H,
     C_SIZE,
+    CTL_ARMED,
+    CTL_MODE,
     CTL_PARAM_SEQ,
     CTL_PARAM_TICK,
     CTL_STATE,
@@ -58,6 +61,25 @@ from rtctl.kernels.layout import (
     LOOP_TRIPPED,
     LP_POSITION_LIMIT_M,
     LP_SAFE_V,
+    MODE_CLOSED_LOOP,
+    MODE_OFF,
+    MODE_OPEN_LOOP,
+    O_READY,
+    O_V,
+    O_W,
+    O_Y,
+    P_ARMED,
+    P_BLEND_S,
+    P_CLEAR_SEQ,
+    P_GAINS,
+    P_MODE,
+    P_REF,
+    P_REF_SEQ,
+    P_RESET_SEQ,
+    P_VREF,
+    P_VREF_SEQ,
+    R_BLEND_S,
+    R_BLEND_T0,
     R_SIZE,
     R_T0,
     ST_CONSECUTIVE,
@@ -100,8 +122,11 @@ from rtctl.kernels.layout import (
     TRIP_STATE,
     TRIP_WRITE,
 )
+from rtctl.kernels.observer import observer_reset
+from rtctl.kernels.reference import reference_at
 from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
-from rtctl.kernels.tick import control_tick
+from rtctl.kernels.smc import limit_voltage
+from rtctl.kernels.tick import control_tick, observe
 
 __all__ = ["control_load", "control_store", "paced_loop"]
 
@@ -133,25 +158,49 @@ def _trip(ctl: np.ndarray, reason: int, tick: int) -> None:
 
 
 @kernel
-def _take_params(
-    slot_seq: np.ndarray,
-    slot_data: np.ndarray,
-    scratch: np.ndarray,
-    last_seq: int,
-    ref: np.ndarray,
+def _new_reference(refs: np.ndarray, new: np.ndarray, t_s: float, blend_s: float) -> None:
+    """Make ``new`` the current reference, blending from the one in use over ``blend_s``.
+    A start time < 0 means 'from the tick that applies it'."""
+    refs[1, :] = refs[0, :]
+    refs[0, :] = new
+    if refs[0, R_T0] < 0.0:
+        refs[0, R_T0] = t_s
+    refs[0, R_BLEND_T0] = t_s
+    refs[0, R_BLEND_S] = blend_s
+
+
+@kernel
+def _apply_params(
+    p: np.ndarray,
+    last: np.ndarray,
+    refs: np.ndarray,
+    vrefs: np.ndarray,
     c: np.ndarray,
+    obs: np.ndarray,
     t_s: float,
-) -> int:
-    """Copy a newly published (reference, gains) set into the loop's arrays; the sequence
-    number taken, or -1. A reference start time < 0 means 'from the tick that applies it'."""
-    seq = slot_try_read(slot_seq, slot_data, scratch, last_seq)
-    if seq < 0:
-        return -1
-    ref[:] = scratch[:R_SIZE]
-    c[:] = scratch[R_SIZE : R_SIZE + C_SIZE]
-    if ref[R_T0] < 0.0:
-        ref[R_T0] = t_s
-    return seq
+) -> None:
+    """Take a parameter set at a tick boundary. ``last`` holds the reference counters seen
+    so far: only a reference that changed is blended into, and a changed observer gain
+    re-anchors w so that the velocity estimate (w + h y) does not jump."""
+    if p[P_REF_SEQ] != last[0]:
+        last[0] = p[P_REF_SEQ]
+        _new_reference(refs, p[P_REF : P_REF + R_SIZE], t_s, p[P_BLEND_S])
+    if p[P_VREF_SEQ] != last[1]:
+        last[1] = p[P_VREF_SEQ]
+        _new_reference(vrefs, p[P_VREF : P_VREF + R_SIZE], t_s, p[P_BLEND_S])
+    h_old = c[C_H]
+    c[:] = p[P_GAINS : P_GAINS + C_SIZE]
+    if c[C_H] != h_old and obs[O_READY] != 0.0:
+        obs[O_W] = obs[O_V] - c[C_H] * obs[O_Y]
+
+
+@kernel
+def _reset_stats(st: np.ndarray, hist_late: np.ndarray, hist_compute: np.ndarray) -> None:
+    ticks = st[ST_TICKS]
+    st[:] = 0
+    st[ST_TICKS] = ticks
+    hist_late[:] = 0
+    hist_compute[:] = 0
 
 
 @driver_kernel
@@ -167,7 +216,8 @@ def paced_loop(
     hist_late: np.ndarray,
     hist_compute: np.ndarray,
     obs: np.ndarray,
-    ref: np.ndarray,
+    refs: np.ndarray,
+    vrefs: np.ndarray,
     c: np.ndarray,
     m: np.ndarray,
     slot_seq: np.ndarray,
@@ -176,17 +226,28 @@ def paced_loop(
     ring_ctrl: np.ndarray,
 ) -> int:
     """Run until ``ctl[CTL_STOP]`` is set or ``tm[TM_MAX_TICKS]`` ticks ran; returns the
-    number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face."""
+    number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face.
+
+    The loop starts off and disarmed (safe output) until it takes its first parameter set
+    from the slot (P_* layout: mode, armed, references, gains); the engine publishes one
+    before starting it, so that happens in the first tick.
+    """
     period = tm[TM_PERIOD_NS]
     spin = tm[TM_SPIN_NS]
     dt = period * 1e-9
     capacity = ring_rows.shape[0]
-    scratch = np.empty(slot_data.shape[1])
+    params = np.empty(slot_data.shape[1])
+    seen = np.zeros(2)  # reference counters taken so far
+    seen[:] = -1.0
     cc = freeze_gains(c)
     mm = freeze_model(m)
     safe_v = lim[LP_SAFE_V]
     pos_limit = lim[LP_POSITION_LIMIT_M]
-    last_seq = load_acquire(slot_seq, 0)
+    last_seq = 0
+    mode = MODE_OFF
+    armed = False
+    clear_seq = -1.0
+    reset_seq = -1.0
     u_prev = safe_v
     applied = safe_v
     pending = safe_v
@@ -210,10 +271,27 @@ def paced_loop(
             st[ST_SKIPPED] += skip
             late -= skip * period
         t = slot * dt
-        seq = _take_params(slot_seq, slot_data, scratch, last_seq, ref, c, t)
+        seq = slot_try_read(slot_seq, slot_data, params, last_seq)
         if seq >= 0:
             last_seq = seq
+            _apply_params(params, seen, refs, vrefs, c, obs, t)
             cc = freeze_gains(c)
+            mode = int(params[P_MODE])
+            armed = params[P_ARMED] != 0.0
+            if clear_seq >= 0.0 and params[P_CLEAR_SEQ] != clear_seq and tripped:
+                tripped = False
+                sensor_run = 0
+                st[ST_CONSECUTIVE] = 0
+                st[ST_WINDOW_MISSES] = 0
+                observer_reset(obs)
+                ctl[CTL_TRIP_REASON] = TRIP_NONE
+                store_release(ctl, CTL_STATE, LOOP_RUNNING)
+            clear_seq = params[P_CLEAR_SEQ]
+            if reset_seq >= 0.0 and params[P_RESET_SEQ] != reset_seq:
+                _reset_stats(st, hist_late, hist_compute)
+            reset_seq = params[P_RESET_SEQ]
+            ctl[CTL_MODE] = mode
+            ctl[CTL_ARMED] = 1 if armed else 0
             ctl[CTL_PARAM_SEQ] = seq
             ctl[CTL_PARAM_TICK] = tick
         y, status = read_position(fstate, istate, slot)
@@ -236,8 +314,20 @@ def paced_loop(
                 reason = TRIP_POSITION
         if not tripped and reason == TRIP_NONE and status == DS_OK:
             elapsed = (slot - last_sample_slot) * dt if last_sample_slot >= 0 else dt
-            u, s, xd, v_hat, flags = control_tick(t, elapsed, y, applied, u_prev, obs, ref, cc, mm)
             last_sample_slot = slot
+            if mode == MODE_CLOSED_LOOP and armed:
+                u, s, xd, v_hat, flags = control_tick(
+                    t, elapsed, y, applied, u_prev, obs, refs, cc, mm
+                )
+            else:
+                v_hat = observe(obs, y, applied, elapsed, cc, mm)
+                xd = reference_at(t, refs)[0]
+                target = safe_v
+                if mode == MODE_OPEN_LOOP and armed:
+                    target = reference_at(t, vrefs)[0]
+                u, flags = limit_voltage(target, u_prev, cc)  # off/disarm ramps at the slew
+                if not math.isfinite(v_hat):
+                    flags |= F_BAD_STATE
             if flags & F_BAD_STATE:
                 reason = TRIP_STATE
             elif flags & (F_CLAMPED | F_SLEWED):
@@ -304,7 +394,13 @@ def paced_loop(
             ring_rows[idx, TEL_U] = u
             ring_rows[idx, TEL_S] = s
             ring_rows[idx, TEL_LATE_NS] = wake_late
-            ring_rows[idx, TEL_FLAGS] = flags | (status << 8) | (ctl[CTL_TRIP_REASON] << 16)
+            ring_rows[idx, TEL_FLAGS] = (
+                flags
+                | (status << 8)
+                | (ctl[CTL_TRIP_REASON] << 16)
+                | (mode << 24)
+                | ((1 if armed else 0) << 26)
+            )
             ring_commit(ring_ctrl)
         tick += 1
         st[ST_TICKS] = tick

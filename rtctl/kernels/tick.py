@@ -25,10 +25,21 @@ from rtctl.kernels.jit import inline_kernel
 from rtctl.kernels.layout import C_DELAY, C_DT, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
 from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
 from rtctl.kernels.plant import rk4_step
-from rtctl.kernels.reference import reference_eval
+from rtctl.kernels.reference import reference_at
 from rtctl.kernels.smc import limit_voltage, smc_voltage
 
-__all__ = ["control_tick"]
+__all__ = ["control_tick", "observe"]
+
+
+@inline_kernel
+def observe(
+    obs: np.ndarray, y: float, applied_volts: float, dt: float, c: Params, m: Params
+) -> float:
+    """The velocity estimate for sample ``y``, ``dt`` after the previous one: one observer
+    step, or a coast through a gap when the paced loop skipped slots."""
+    if dt > 1.5 * c[C_DT]:
+        return observer_coast(obs, y, applied_volts, dt, c[C_DT], c[C_H], m)
+    return observer_step(obs, y, applied_volts, dt, c[C_H], m)
 
 
 @inline_kernel
@@ -39,7 +50,7 @@ def control_tick(
     applied_volts: float,
     u_prev: float,
     obs: np.ndarray,
-    ref: np.ndarray,
+    refs: np.ndarray,
     c: Params,
     m: Params,
 ) -> tuple[float, float, float, float, int]:
@@ -49,23 +60,21 @@ def control_tick(
     when the paced loop skipped slots. ``applied_volts`` is what the plant received since
     the previous sample (the observer's input); ``u_prev`` is the last output (the slew
     limit's anchor).
+    ``refs`` is a reference pair (rtctl.kernels.reference.reference_at).
     Returns (volts, s, xd, x2_hat, flags), xd being the reference at ``t``, flags F_*.
     """
     if not math.isfinite(y):
         observer_reset(obs)
-        return 0.0, math.nan, reference_eval(t, ref)[0], math.nan, F_BAD_SAMPLE
-    if dt > 1.5 * c[C_DT]:  # slots were skipped: coast through the gap
-        v_hat = observer_coast(obs, y, applied_volts, dt, c[C_DT], c[C_H], m)
-    else:
-        v_hat = observer_step(obs, y, applied_volts, dt, c[C_H], m)
+        return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
+    v_hat = observe(obs, y, applied_volts, dt, c, m)
     if c[C_DELAY] == 0.0:
-        xd, vd, ad = reference_eval(t, ref)
+        xd, vd, ad = reference_at(t, refs)
         u, s = smc_voltage(y, v_hat, xd, vd, ad, c, m)
     else:
         x_next, v_next = rk4_step(y, v_hat, u_prev, dt, m)
-        xd1, vd1, ad1 = reference_eval(t + dt, ref)
+        xd1, vd1, ad1 = reference_at(t + dt, refs)
         u, s = smc_voltage(x_next, v_next, xd1, vd1, ad1, c, m)
-        xd = reference_eval(t, ref)[0]  # report the reference of this sample, not the next
+        xd = reference_at(t, refs)[0]  # report the reference of this sample, not the next
     if not (math.isfinite(u) and math.isfinite(v_hat)):
         observer_reset(obs)
         return 0.0, s, xd, v_hat, F_BAD_STATE
