@@ -19,13 +19,12 @@ reads since the loop started):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from drivers.base import Driver, DriverInfo
 from drivers.registry import register_backend
-from rtctl.config import ModelConfig, RtctlConfig
+from rtctl.config import ModelConfig, RtctlConfig, load_model
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns, spin_until_ns
 from rtctl.kernels.jit import kernel
@@ -49,8 +48,7 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.simplant import plant_volts, sensor_sample
 from rtctl.model import modal_model
-from rtctl.schema import num
-from rtctl.simenv import PlantEnvironment, check_substeps, environment_array
+from rtctl.simenv import SimDriverConfig, check_substeps, environment_array
 
 __all__ = ["FAULT_KINDS", "SimDriver", "SimDriverConfig"]
 
@@ -161,16 +159,6 @@ def sim_write_voltage(fs: np.ndarray, is_: np.ndarray, slot: int, volts: float) 
     return DS_OK
 
 
-@dataclass(frozen=True)
-class SimDriverConfig(PlantEnvironment):
-    """The ``[driver.sim]`` section: the plant's surroundings and where the beam starts."""
-
-    start_um: float = num(0.0, unit="um", ge=-500, le=500, doc="initial tip position")
-    sensor_range_um: float = num(
-        1000.0, unit="um", gt=0, le=1e5, doc="+- range the simulated sensor reports"
-    )
-
-
 @register_backend
 class SimDriver(Driver):
     """The simulated plant (PAPER.md's model) as a driver."""
@@ -197,6 +185,11 @@ class SimDriver(Driver):
         options: SimDriverConfig | None = None,
         plant: ModelConfig | None = None,
     ) -> SimDriver:
+        """The ``[driver.sim]`` section of ``cfg`` unless ``options`` is given; the plant
+        from ``plant``, else ``[driver.sim] plant_file``, else the controller's model."""
+        options = options or cfg.driver.sim
+        if plant is None and options.plant_file:
+            plant = load_model(options.plant_file)
         return cls(cfg, options, plant)
 
     def open(self) -> None:

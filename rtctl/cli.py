@@ -13,8 +13,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from rtctl import cli_service
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
-from rtctl.errors import ConfigError, RtctlError
+from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
 from rtctl.reference import Trajectory
 from rtctl.report import format_model, format_run, format_sim
 from rtctl.schema import build, describe, replace, to_dict
@@ -74,6 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="machine-readable output")
 
     sub.add_parser("config-schema", help="list every configuration field and its range")
+    cli_service.add_parsers(sub)
     return p
 
 
@@ -127,9 +129,9 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
     cfg = load_config(args.config)
     if "config" in over:
         cfg = replace(cfg, over["config"])
-    traj = build(
-        Trajectory, {**scenario.get("trajectory", {}), **over.get("trajectory", {})}, "trajectory"
-    )
+    base = to_dict(cfg.trajectory)
+    traj_data = {**base, **scenario.get("trajectory", {}), **over.get("trajectory", {})}
+    traj = build(Trajectory, traj_data, "trajectory")
     sim_data = scenario.get("sim", {})
     sim = replace(build(SimConfig, sim_data, "sim"), over.get("sim", {}), "sim")
     plant: ModelConfig | None = None
@@ -199,12 +201,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sim": _cmd_sim,
         "run": _cmd_run,
         "config-schema": _cmd_schema,
+        **cli_service.HANDLERS,
     }
     try:
         return handlers[args.command](args)
     except ConfigError as exc:
         print(f"rtctl: invalid {exc.field}{_option_for(exc.field)}: {exc.reason}", file=sys.stderr)
         return 2
+    except CommandError as exc:
+        print(f"rtctl: the daemon refused: {exc}", file=sys.stderr)
+        return 2
+    except ServiceUnavailableError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 4
     except RtctlError as exc:
         print(f"rtctl: {exc}", file=sys.stderr)
         return 2

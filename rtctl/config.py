@@ -16,18 +16,22 @@ from typing import Any
 
 from rtctl.errors import ConfigError
 from rtctl.realtime import RealtimeConfig
-from rtctl.schema import build, num
+from rtctl.reference import Trajectory
+from rtctl.schema import build, choice, flag, num, text
+from rtctl.simenv import SimDriverConfig
 
 __all__ = [
     "Actuator",
     "AmplifierConfig",
     "ControllerConfig",
+    "DriverConfig",
     "Dynamics",
     "LimitsConfig",
     "LoopConfig",
     "ModelConfig",
     "RealtimeConfig",
     "RtctlConfig",
+    "ServiceConfig",
     "load_config",
     "load_model",
     "load_toml",
@@ -180,6 +184,34 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class ServiceConfig:
+    """The daemon's channels and start-up state (docs/protocol.md)."""
+
+    command_endpoint: str = text("", doc="empty: ipc://<runtime dir>/cmd.sock")
+    telemetry_endpoint: str = text("", doc="empty: ipc://<runtime dir>/telemetry.sock")
+    curve_secret_key_file: str = text("", doc="server key pair (needed for non-loopback TCP)")
+    curve_clients_dir: str = text("", doc="public keys of allowed clients (non-loopback TCP)")
+    max_message_bytes: int = num(
+        1 << 20, integer=True, ge=1024, le=1 << 26, doc="larger commands get 'too_large'"
+    )
+    decimation: int = num(20, integer=True, ge=1, le=100000, doc="every n-th tick, decimated")
+    stats_hz: float = num(4.0, unit="Hz", gt=0, le=100, doc="stats messages per second")
+    start_mode: str = choice("off", ("off", "open_loop", "closed_loop"), doc="mode at start")
+    start_armed: bool = flag(False, doc="arm at start (else: an explicit arm command)")
+    shutdown_timeout_s: float = num(
+        2.0, unit="s", gt=0, le=60, doc="SIGTERM: longest wait for the output to reach safe"
+    )
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """The ``[driver]`` section: which backend, and each backend's own options."""
+
+    backend: str = text("sim", max_len=64, doc="a registered backend (rtctl run --driver)")
+    sim: SimDriverConfig = field(default_factory=SimDriverConfig)
+
+
+@dataclass(frozen=True)
 class RtctlConfig:
     """The whole controller configuration (the daemon's and the offline simulation's)."""
 
@@ -189,6 +221,9 @@ class RtctlConfig:
     amplifier: AmplifierConfig = field(default_factory=AmplifierConfig)
     loop: LoopConfig = field(default_factory=LoopConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+    driver: DriverConfig = field(default_factory=DriverConfig)
+    trajectory: Trajectory = field(default_factory=Trajectory)
 
     def __post_init__(self) -> None:
         amp = self.amplifier

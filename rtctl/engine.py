@@ -37,6 +37,10 @@ from rtctl.kernels.layout import (
     LP_POSITION_LIMIT_M,
     LP_SAFE_V,
     LP_SIZE,
+    LV_SIZE,
+    LV_U,
+    LV_XD,
+    LV_Y,
     O_SIZE,
     P_SIZE,
     ST_SIZE,
@@ -57,7 +61,7 @@ from rtctl.kernels.paced import control_load, control_store, paced_loop
 from rtctl.loopstats import LoopStats, loop_stats
 from rtctl.model import modal_model
 from rtctl.params import MODES, LoopParams, ParamState
-from rtctl.realtime import RealtimeConfig, RealtimeSetup, apply_realtime
+from rtctl.realtime import RealtimeConfig, RealtimeSetup, apply_realtime, name_thread
 from rtctl.reference import (
     Trajectory,
     VoltageWave,
@@ -91,6 +95,9 @@ class EngineStatus:
     param_tick: int
     mode: str
     armed: bool
+    output_v: float  # the voltage written last
+    position_um: float  # the last sample
+    reference_um: float
 
 
 class Engine:
@@ -116,6 +123,7 @@ class Engine:
         self.hist_late = np.zeros(LATE_BINS, dtype=np.int64)
         self.hist_compute = np.zeros(COMPUTE_BINS, dtype=np.int64)
         self.obs = np.zeros(O_SIZE)
+        self.live = np.zeros(LV_SIZE)  # newest output, sample, reference, time
         ref = reference_array(trajectory, cfg.loop.rate_hz, "trajectory")
         self.refs = reference_pair(ref)
         self.vrefs = reference_pair(voltage_reference_array(VoltageWave(kind="hold")))
@@ -199,6 +207,7 @@ class Engine:
             scratch_slot.data,
             scratch_ring.rows,
             scratch_ring.ctrl,
+            np.zeros_like(self.live),
         )
         # Compile the Python side's helpers too (drain, counters, publish), so no call from
         # the service ever waits for the compiler, also after privileges were dropped.
@@ -230,6 +239,7 @@ class Engine:
             raise self.error
 
     def _run(self) -> None:
+        name_thread("rtctl-loop")
         setup = apply_realtime(self.realtime)
         self.setup = setup
         try:
@@ -254,6 +264,7 @@ class Engine:
                 self.slot.data,
                 self.ring.rows,
                 self.ring.ctrl,
+                self.live,
             )
         except BaseException as exc:  # the loop thread must never die silently
             self.error = exc
@@ -354,6 +365,9 @@ class Engine:
             param_tick=int(self.ctl[CTL_PARAM_TICK]),
             mode=_MODE_NAMES[int(self.ctl[CTL_MODE])],
             armed=bool(self.ctl[CTL_ARMED]),
+            output_v=float(self.live[LV_U]),
+            position_um=float(self.live[LV_Y]) * 1e6,
+            reference_um=float(self.live[LV_XD]) * 1e6,
         )
 
     @property

@@ -6,7 +6,15 @@ client) can catch one type and print a message that already says what to fix.
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "DriverError", "EngineError", "RtctlError", "SimulationError"]
+__all__ = [
+    "CommandError",
+    "ConfigError",
+    "DriverError",
+    "EngineError",
+    "RtctlError",
+    "ServiceUnavailableError",
+    "SimulationError",
+]
 
 
 class RtctlError(Exception):
@@ -41,3 +49,18 @@ class DriverError(RtctlError):
 
 class EngineError(RtctlError):
     """The real-time engine was used out of order (started twice, read before start...)."""
+
+
+class CommandError(RtctlError):
+    """A command was refused: ``code`` and ``field`` as in docs/protocol.md. The server
+    raises it to build an error reply; the client raises it when it gets one."""
+
+    def __init__(self, code: str, message: str, field: str | None = None) -> None:
+        self.code = code
+        self.field = field
+        self.message = message
+        super().__init__(f"{code}" + (f" ({field})" if field else "") + f": {message}")
+
+
+class ServiceUnavailableError(RtctlError):
+    """No reply within the timeout: the daemon is not running or not reachable."""

@@ -30,6 +30,8 @@ from types import TracebackType
 from rtctl.errors import ConfigError
 from rtctl.schema import flag, int_list, num
 
+_PR_SET_NAME = 15
+
 __all__ = [
     "CPU_DMA_LATENCY_PATH",
     "CpuDmaLatency",
@@ -40,6 +42,7 @@ __all__ = [
     "configure_sched_fifo",
     "hold_cpu_dma_latency",
     "lock_memory",
+    "name_thread",
     "set_thread_affinity",
     "set_timer_slack",
 ]
@@ -340,3 +343,10 @@ def apply_realtime(settings: RealtimeConfig) -> RealtimeSetup:
     return RealtimeSetup(
         tuple(results), threading.get_native_id(), dma, fifo is not None and fifo.ok
     )
+
+
+def name_thread(name: str) -> None:
+    """Give the calling OS thread a name (15 bytes at most), so top, ps -L and
+    /proc/PID/task/*/comm show which of the daemon's threads is which."""
+    buf = ctypes.create_string_buffer(name.encode()[:15])
+    _libc.prctl(_PR_SET_NAME, ctypes.addressof(buf), 0, 0, 0)

@@ -20,7 +20,20 @@ from typing import Any, TypeVar
 
 from rtctl.errors import ConfigError
 
-__all__ = ["Record", "build", "choice", "describe", "flag", "int_list", "num", "replace", "to_dict"]
+__all__ = [
+    "Record",
+    "build",
+    "check_field",
+    "choice",
+    "describe",
+    "flag",
+    "float_list",
+    "int_list",
+    "num",
+    "replace",
+    "text",
+    "to_dict",
+]
 
 Record = Any  # a frozen dataclass instance declared with num()/choice()
 T = TypeVar("T")
@@ -115,6 +128,64 @@ class _IntListSpec:
         return tuple(value)
 
 
+@dataclasses.dataclass(frozen=True)
+class _TextSpec:
+    max_len: int
+    doc: str
+
+    def allowed(self) -> str:
+        return f"a string of at most {self.max_len} characters"
+
+    def check(self, path: str, value: Any) -> str:
+        if not isinstance(value, str) or len(value) > self.max_len:
+            raise ConfigError(path, f"expected {self.allowed()}, got {value!r}")
+        return value
+
+
+def text(default: str, *, max_len: int = 4096, doc: str = "") -> Any:
+    """A free string field (a path, an endpoint), bounded in length."""
+    return dataclasses.field(default=default, metadata={_META: _TextSpec(max_len, doc)})
+
+
+@dataclasses.dataclass(frozen=True)
+class _FloatListSpec:
+    lo: float
+    hi: float
+    min_len: int
+    max_len: int
+    unit: str
+    doc: str
+    empty_ok: bool  # the default is empty: an empty list means "none given"
+
+    def allowed(self) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        empty = " (or empty: none given)" if self.empty_ok else ""
+        return (
+            f"a list of {self.min_len} to {self.max_len} finite numbers "
+            f"in [{self.lo:g}, {self.hi:g}]{unit}{empty}"
+        )
+
+    def check(self, path: str, value: Any) -> tuple[float, ...]:
+        # The reasons name the offending length or element rather than repeating a list
+        # that may hold a thousand values.
+        if not isinstance(value, list | tuple):
+            raise ConfigError(path, f"expected {self.allowed()}, got {type(value).__name__}")
+        if self.empty_ok and len(value) == 0:
+            return ()
+        if not self.min_len <= len(value) <= self.max_len:
+            raise ConfigError(path, f"{len(value)} values: expected {self.allowed()}")
+        out: list[float] = []
+        for i, v in enumerate(value):
+            ok = isinstance(v, int | float) and not isinstance(v, bool)
+            if ok:
+                x = float(v)
+                ok = math.isfinite(x) and self.lo <= x <= self.hi
+            if not ok:
+                raise ConfigError(path, f"element [{i}] = {v!r}: expected {self.allowed()}")
+            out.append(x)
+        return tuple(out)
+
+
 def flag(default: bool, *, doc: str = "") -> Any:
     """A boolean field (TOML true/false; 1 and 0 are refused)."""
     return dataclasses.field(default=default, metadata={_META: _FlagSpec(doc)})
@@ -125,6 +196,27 @@ def int_list(
 ) -> Any:
     """A list of bounded integers, stored as a tuple."""
     spec = _IntListSpec(lo, hi, unique, doc)
+    spec.check("<default>", default)
+    return dataclasses.field(default=default, metadata={_META: spec})
+
+
+def float_list(
+    default: tuple[float, ...],
+    *,
+    lo: float,
+    hi: float,
+    min_len: int,
+    max_len: int,
+    unit: str = "",
+    doc: str = "",
+) -> Any:
+    """A list of ``min_len`` to ``max_len`` finite floats in [lo, hi], stored as a tuple.
+
+    An empty default means "none given": the field then also accepts an empty list (so a
+    record round-trips through :func:`to_dict` and :func:`build`), and a record that needs
+    the list refuses it in its ``__post_init__``. Any other default must pass the check.
+    """
+    spec = _FloatListSpec(lo, hi, min_len, max_len, unit, doc, empty_ok=not default)
     spec.check("<default>", default)
     return dataclasses.field(default=default, metadata={_META: spec})
 
@@ -157,6 +249,15 @@ def num(
 def choice(default: str, options: tuple[str, ...], *, doc: str = "") -> Any:
     """A string field restricted to ``options``."""
     return dataclasses.field(default=default, metadata={_META: _ChoiceSpec(options, doc)})
+
+
+def check_field(cls: type, name: str, value: Any, path: str | None = None) -> Any:
+    """``value`` validated (and normalised) by the spec of field ``name`` of record type
+    ``cls``, as :func:`build` would; for cross-field checks in a ``__post_init__``."""
+    for f in dataclasses.fields(cls):
+        if f.name == name and _META in f.metadata:
+            return f.metadata[_META].check(path or name, value)
+    raise KeyError(f"{cls.__name__} has no declared field {name!r}")
 
 
 def _hints(cls: type) -> dict[str, Any]:

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rtctl.config import RtctlConfig
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import (
     S_DELAY,
@@ -25,13 +25,16 @@ from rtctl.kernels.layout import (
     S_SIZE,
     S_SUBSTEPS,
 )
-from rtctl.model import ModalModel
-from rtctl.schema import num
+from rtctl.schema import num, text
+
+if TYPE_CHECKING:  # the model module imports the configuration, which imports this
+    from rtctl.model import ModalModel
 
 __all__ = [
     "DisturbanceConfig",
     "PlantEnvironment",
     "SensorConfig",
+    "SimDriverConfig",
     "check_substeps",
     "environment_array",
 ]
@@ -69,7 +72,7 @@ class PlantEnvironment:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
-def environment_array(cfg: RtctlConfig, sim: PlantEnvironment) -> np.ndarray:
+def environment_array(cfg: Any, sim: PlantEnvironment) -> np.ndarray:
     """The sensor/amplifier/disturbance/delay settings as the closed_loop kernel reads them."""
     env = np.zeros(S_SIZE)
     env[S_RESOLUTION] = sim.sensor.resolution_nm * 1e-9
@@ -93,3 +96,14 @@ def check_substeps(plant: ModalModel, dt_s: float, substeps: int) -> None:
             f"{substeps} RK4 substeps of {dt_s / substeps:.3g} s do not resolve wn = "
             f"{plant.wn_rad_s:g} rad/s: allowed substeps >= {need}",
         )
+
+
+@dataclass(frozen=True)
+class SimDriverConfig(PlantEnvironment):
+    """The ``[driver.sim]`` section: the plant's surroundings and where the beam starts."""
+
+    start_um: float = num(0.0, unit="um", ge=-500, le=500, doc="initial tip position")
+    sensor_range_um: float = num(
+        1000.0, unit="um", gt=0, le=1e5, doc="+- range the simulated sensor reports"
+    )
+    plant_file: str = text("", doc="plant TOML (model schema); empty: the controller's model")

@@ -128,7 +128,12 @@ def test_every_field_is_documented_with_a_range() -> None:
     names = [r[0] for r in rows]
     assert "model.dynamics.k1_modal" in names
     assert "controller.observer_gain_rad_s" in names
-    assert all(" in " in allowed or allowed == "true or false" for _, allowed, _ in rows)
+    assert all(
+        " in " in allowed
+        or allowed in ("true or false",)
+        or allowed.startswith(("a string", "one of"))
+        for _, allowed, _ in rows
+    )
     assert len(names) == len(set(names)) >= 30
 
 

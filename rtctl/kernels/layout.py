@@ -189,3 +189,10 @@ P_REF = 8  # position reference (R_SIZE), tip metres
 P_GAINS = P_REF + R_SIZE  # controller gains (C_SIZE)
 P_VREF = P_GAINS + C_SIZE  # open-loop voltage reference (R_SIZE), in volts
 P_SIZE = P_VREF + R_SIZE
+
+# Paced loop: the newest values, for status views (float64, written every tick).
+LV_U = 0  # output voltage written last, V
+LV_Y = 1  # last position sample, m
+LV_XD = 2  # reference, m
+LV_T = 3  # slot time, s
+LV_SIZE = 4

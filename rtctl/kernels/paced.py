@@ -61,6 +61,10 @@ from rtctl.kernels.layout import (
     LOOP_TRIPPED,
     LP_POSITION_LIMIT_M,
     LP_SAFE_V,
+    LV_T,
+    LV_U,
+    LV_XD,
+    LV_Y,
     MODE_CLOSED_LOOP,
     MODE_OFF,
     MODE_OPEN_LOOP,
@@ -224,6 +228,7 @@ def paced_loop(
     slot_data: np.ndarray,
     ring_rows: np.ndarray,
     ring_ctrl: np.ndarray,
+    live: np.ndarray,
 ) -> int:
     """Run until ``ctl[CTL_STOP]`` is set or ``tm[TM_MAX_TICKS]`` ticks ran; returns the
     number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face.
@@ -350,6 +355,10 @@ def paced_loop(
             applied = pending
             pending = u
         u_prev = u
+        live[LV_U] = u
+        live[LV_Y] = y
+        live[LV_XD] = xd
+        live[LV_T] = t
         compute = now_ns() - wake
         # Timing accounting and the overrun trip. Missed slots: the ones skipped, plus this
         # one if its output came after the slot's end.
@@ -371,6 +380,7 @@ def paced_loop(
             write_voltage(fstate, istate, slot, safe_v)
             u = safe_v
             u_prev = safe_v
+            live[LV_U] = safe_v
         if tick + 1 >= window_end:
             window_end += tm[TM_WINDOW_TICKS]
             st[ST_WINDOW_MISSES] = 0
@@ -409,5 +419,6 @@ def paced_loop(
         if load_acquire(ctl, CTL_STOP) != 0 or (0 < tm[TM_MAX_TICKS] <= tick):
             break
     write_voltage(fstate, istate, slot, safe_v)
+    live[LV_U] = safe_v
     store_release(ctl, CTL_STATE, LOOP_STOPPED)
     return tick

@@ -1,0 +1,179 @@
+"""CLI commands that run or talk to the service: ``serve``, ``status``, ``set``, ``gains``,
+``voltage``, ``mode``, ``arm``, ``disarm``, ``clear-trip``, ``reset-stats``, ``safe-off``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from rtctl.client import Client
+from rtctl.config import RtctlConfig, load_config
+
+__all__ = ["HANDLERS", "add_parsers"]
+
+_TRAJ_FIELDS: dict[str, type] = {
+    "kind": str,
+    "amplitude_um": float,
+    "freq_rad_s": float,
+    "phase_rad": float,
+    "offset_um": float,
+    "target_um": float,
+    "ramp_s": float,
+    "period_s": float,
+    "blend_s": float,
+}
+_GAIN_FIELDS: dict[str, type] = {
+    "lambda_rad_s": float,
+    "switching_gain_mm_s2": float,
+    "boundary_layer_mm_s": float,
+    "observer_gain_rad_s": float,
+    "b_min_ratio": float,
+    "b_max_ratio": float,
+}
+_VOLTAGE_FIELDS: dict[str, type] = {
+    "kind": str,
+    "amplitude_v": float,
+    "freq_rad_s": float,
+    "phase_rad": float,
+    "offset_v": float,
+    "target_v": float,
+    "ramp_s": float,
+}
+_SIMPLE = {
+    "arm": "allow the loop to drive the output",
+    "disarm": "output the safe value (ramped)",
+    "clear-trip": "leave the tripped state",
+    "reset-stats": "zero the timing statistics",
+}
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--endpoint", help="command endpoint (default: this machine's daemon)")
+    p.add_argument("--timeout-s", type=float, default=3.0)
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def _fields(p: argparse.ArgumentParser, fields: dict[str, type]) -> None:
+    for name, typ in fields.items():
+        p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ)
+
+
+def add_parsers(sub: Any) -> None:
+    """Register the service commands on the top-level subparsers."""
+    s = sub.add_parser("serve", help="run the daemon (systemd's ExecStart)")
+    s.add_argument("--config", type=Path, help="rtctl TOML config")
+    s.add_argument("--driver", help="override [driver] backend")
+    s.add_argument("--log-level", default="INFO")
+    st = sub.add_parser("status", help="the daemon's state, trip and timing")
+    _client_args(st)
+    t = sub.add_parser("set", help="set the position trajectory (blended in, no jump)")
+    _client_args(t)
+    _fields(t, _TRAJ_FIELDS)
+    g = sub.add_parser("gains", help="set controller gains (unset ones stay)")
+    _client_args(g)
+    _fields(g, _GAIN_FIELDS)
+    v = sub.add_parser("voltage", help="set the open-loop voltage reference")
+    _client_args(v)
+    _fields(v, _VOLTAGE_FIELDS)
+    m = sub.add_parser("mode", help="off, open_loop or closed_loop")
+    _client_args(m)
+    m.add_argument("mode", choices=("off", "open_loop", "closed_loop"))
+    for name, text in _SIMPLE.items():
+        _client_args(sub.add_parser(name, help=text))
+    so = sub.add_parser("safe-off", help="mode off and disarm (--direct: without the daemon)")
+    _client_args(so)
+    so.add_argument(
+        "--direct",
+        action="store_true",
+        help="open the driver from --config and write its safe value",
+    )
+    so.add_argument("--config", type=Path, help="rtctl TOML config (with --direct)")
+
+
+def _print(args: argparse.Namespace, result: dict[str, Any], tick: int | None) -> None:
+    if args.json:
+        print(json.dumps({"tick": tick, "result": result}, indent=2, default=str))
+    else:
+        applied = f" (applied at tick {tick})" if tick is not None else ""
+        print(f"ok{applied}")
+
+
+def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
+    with Client(args.endpoint, args.timeout_s) as client:
+        result = client.call(cmd, **fields)
+        if cmd == "status" and not args.json:
+            print(_format_status(result))
+        else:
+            _print(args, result, client.last_tick)
+    return 0
+
+
+def _given(args: argparse.Namespace, fields: dict[str, type]) -> dict[str, Any]:
+    return {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+
+
+def _format_status(r: dict[str, Any]) -> str:
+    s = r["stats"]
+    trip = r["trip"]
+    lines = [
+        f"state {r['state']}, mode {r['mode']}, {'armed' if r['armed'] else 'disarmed'}, "
+        f"driver {r['driver']}, tick {r['tick']}",
+        f"trip: {trip['reason']}"
+        + (f" at tick {trip['tick']}" if trip["reason"] != "none" else ""),
+        f"lateness p50 {s['late_p50_us']:.1f}  p99 {s['late_p99_us']:.1f}  max "
+        f"{s['late_max_us']:.1f} us; compute p50 {s['compute_p50_us']:.2f} us",
+        f"missed {s['missed']} ticks, skipped {s['skipped_slots']} slots, telemetry dropped "
+        f"{s['telemetry_dropped']}",
+        f"trajectory {r['trajectory']['kind']} {r['trajectory']['amplitude_um']:g} um at "
+        f"{r['trajectory']['freq_rad_s']:g} rad/s",
+        "realtime: "
+        + ", ".join(f"{x['name']} {'ok' if x['ok'] else 'LACKING'}" for x in r["realtime"]),
+    ]
+    return "\n".join(lines)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from drivers.registry import create_driver
+    from rtctl.daemon import Daemon
+    from rtctl.schema import replace
+
+    logging.basicConfig(
+        level=args.log_level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s"
+    )
+    cfg = load_config(args.config)
+    if args.driver:
+        cfg = replace(cfg, {"driver": {"backend": args.driver}})
+    driver = create_driver(cfg.driver.backend, cfg)
+    return Daemon(cfg, driver).run()
+
+
+def _cmd_safe_off(args: argparse.Namespace) -> int:
+    if not args.direct:
+        return _call(args, "safe_off")
+    from drivers.registry import create_driver
+
+    cfg: RtctlConfig = load_config(args.config)
+    with create_driver(cfg.driver.backend, cfg) as driver:
+        driver.safe()
+        info = driver.describe()
+    print(f"{info.backend}: output at its safe value {info.safe_voltage_v:g} V")
+    return 0
+
+
+HANDLERS = {
+    "serve": _cmd_serve,
+    "status": lambda a: _call(a, "status"),
+    "set": lambda a: _call(a, "set_trajectory", **_given(a, _TRAJ_FIELDS)),
+    "gains": lambda a: _call(a, "set_gains", **_given(a, _GAIN_FIELDS)),
+    "voltage": lambda a: _call(a, "set_voltage", **_given(a, _VOLTAGE_FIELDS)),
+    "mode": lambda a: _call(a, "set_mode", mode=a.mode),
+    "arm": lambda a: _call(a, "arm"),
+    "disarm": lambda a: _call(a, "disarm"),
+    "clear-trip": lambda a: _call(a, "clear_trip"),
+    "reset-stats": lambda a: _call(a, "reset_stats"),
+    "safe-off": _cmd_safe_off,
+}

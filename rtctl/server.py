@@ -1,0 +1,215 @@
+"""The daemon's two ZeroMQ channels as threads: the command server and the telemetry
+publisher. Neither can make the loop wait: commands go through the parameter slot,
+telemetry comes out of the ring, and a slow subscriber only fills ZMQ's queue (dropped
+and counted at its high-water mark)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+import zmq.auth
+from zmq.auth.thread import ThreadAuthenticator
+
+from rtctl.commands import CommandHandler, pack, status_dict
+from rtctl.config import ServiceConfig
+from rtctl.endpoints import default_endpoint, needs_curve
+from rtctl.engine import Engine
+from rtctl.errors import ConfigError
+from rtctl.kernels.layout import TEL_SEQ
+from rtctl.realtime import name_thread
+from rtctl.telemetry import encode_batch
+
+__all__ = ["CommandServer", "TelemetryPublisher", "bind_endpoint", "resolve_endpoints"]
+
+_log = logging.getLogger("rtctl.server")
+_POLL_MS = 50
+_PUBLISH_PERIOD_S = 0.01
+
+
+def resolve_endpoints(svc: ServiceConfig) -> tuple[str, str]:
+    """(command, telemetry) endpoints, defaults filled in; refuses a non-loopback TCP
+    endpoint without CURVE keys (the daemon must not start open to the network)."""
+    cmd = svc.command_endpoint or default_endpoint("cmd")
+    tel = svc.telemetry_endpoint or default_endpoint("telemetry")
+    for field, ep in (("service.command_endpoint", cmd), ("service.telemetry_endpoint", tel)):
+        if needs_curve(ep, field) and not (svc.curve_secret_key_file and svc.curve_clients_dir):
+            raise ConfigError(
+                field,
+                f"{ep} is reachable from the network: set service.curve_secret_key_file and "
+                "service.curve_clients_dir (CURVE), or bind ipc:// or loopback TCP",
+            )
+    return cmd, tel
+
+
+def bind_endpoint(sock: zmq.Socket[Any], endpoint: str, svc: ServiceConfig) -> None:
+    """Bind, with CURVE server settings when the endpoint needs them; an IPC endpoint's
+    directory is created (mode 0750: group members may connect)."""
+    if endpoint.startswith("ipc://"):
+        Path(endpoint[len("ipc://") :]).parent.mkdir(mode=0o750, parents=True, exist_ok=True)
+    if needs_curve(endpoint, "service"):
+        public, secret = zmq.auth.load_certificate(svc.curve_secret_key_file)
+        if secret is None:
+            raise ConfigError("service.curve_secret_key_file", "holds no secret key")
+        sock.curve_secretkey = secret
+        sock.curve_publickey = public
+        sock.curve_server = True
+    sock.bind(endpoint)
+
+
+class _Worker:
+    def __init__(self, name: str) -> None:
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run_safe, name=name, daemon=True)
+        self.error: BaseException | None = None
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout_s)
+
+    def _run_safe(self) -> None:
+        name_thread(self._thread.name)
+        try:
+            self._run()
+        except BaseException as exc:
+            self.error = exc
+            _log.exception("%s stopped", self._thread.name)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class CommandServer(_Worker):
+    """ROUTER socket: answers REQ and DEALER clients alike, one request at a time."""
+
+    def __init__(
+        self, ctx: zmq.Context[Any], engine: Engine, endpoint: str, svc: ServiceConfig
+    ) -> None:
+        super().__init__("rtctl-commands")
+        self.handler = CommandHandler(engine, svc.max_message_bytes)
+        self.sock = ctx.socket(zmq.ROUTER)
+        self.sock.linger = 0
+        self.sock.maxmsgsize = 16 * svc.max_message_bytes  # beyond: dropped by ZMQ itself
+        bind_endpoint(self.sock, endpoint, svc)
+        self.requests = 0
+
+    def _run(self) -> None:
+        poller = zmq.Poller()
+        poller.register(self.sock, zmq.POLLIN)
+        with self.sock:
+            while not self._stop.is_set():
+                if not poller.poll(_POLL_MS):
+                    continue
+                frames = self.sock.recv_multipart(copy=True)
+                self.requests += 1
+                # REQ: [identity, b"", body]; DEALER: [identity, body].
+                envelope, body = frames[:-1], frames[-1]
+                self.sock.send_multipart([*envelope, self.handler.handle(body)])
+
+
+class TelemetryPublisher(_Worker):
+    """Drains the ring every 10 ms and publishes full-rate and decimated batches, stats
+    a few times a second and events on state changes. Never blocks: a refused send is
+    counted."""
+
+    def __init__(
+        self, ctx: zmq.Context[Any], engine: Engine, endpoint: str, svc: ServiceConfig
+    ) -> None:
+        super().__init__("rtctl-telemetry")
+        self.engine = engine
+        self.decimation = svc.decimation
+        self.stats_period_s = 1.0 / svc.stats_hz
+        self.sock = ctx.socket(zmq.PUB)
+        self.sock.linger = 0
+        self.sock.sndhwm = 10000  # ~100 s of batches before a stalled subscriber drops
+        bind_endpoint(self.sock, endpoint, svc)
+        self.published_rows = 0
+        self.dropped_messages = 0
+        self.last_seq = -1
+        self._last_state: tuple[str, str, bool, str] | None = None
+
+    def _send(self, topic: bytes, body: bytes) -> None:
+        try:
+            self.sock.send_multipart([topic, body], flags=zmq.NOBLOCK, copy=False)
+        except zmq.Again:
+            self.dropped_messages += 1
+
+    def _event(self, kind: str, tick: int, **detail: Any) -> None:
+        body = {"v": 1, "kind": kind, "tick": tick, "detail": detail}
+        self._send(b"event", pack(body))
+
+    def _publish_rows(self) -> None:
+        rows = self.engine.ring.drain()
+        if rows.shape[0] == 0:
+            return
+        self._send(b"samples", encode_batch(rows))
+        seq = rows[:, TEL_SEQ].astype(np.int64)
+        keep = seq % self.decimation == 0
+        if np.any(keep):
+            self._send(b"decimated", encode_batch(rows[keep]))
+        self.published_rows += rows.shape[0]
+        self.last_seq = int(seq[-1])
+
+    def _publish_state(self) -> None:
+        st = self.engine.status()
+        state = (st.state, st.mode, st.armed, st.trip_reason)
+        if self._last_state is not None and state != self._last_state:
+            old = self._last_state
+            if st.trip_reason != old[3]:
+                kind = "trip" if st.trip_reason != "none" else "trip_cleared"
+                self._event(
+                    kind, st.trip_tick if kind == "trip" else st.tick, reason=st.trip_reason
+                )
+            if st.mode != old[1]:
+                self._event("mode", st.tick, mode=st.mode)
+            if st.armed != old[2]:
+                self._event("armed", st.tick, armed=st.armed)
+        self._last_state = state
+
+    def stats_body(self) -> bytes:
+        body = {
+            "v": 1,
+            **status_dict(self.engine),
+            "telemetry": {
+                "published_rows": self.published_rows,
+                "dropped_messages": self.dropped_messages,
+                "ring_dropped": self.engine.ring.overflow,
+            },
+        }
+        return pack(body)
+
+    def _run(self) -> None:
+        next_stats = time.monotonic()
+        ring_dropped = 0
+        with self.sock:
+            while not self._stop.wait(_PUBLISH_PERIOD_S):
+                self._publish_rows()
+                self._publish_state()
+                if self.engine.ring.overflow != ring_dropped:
+                    ring_dropped = self.engine.ring.overflow
+                    self._event(
+                        "telemetry_dropped", self.engine.status().tick, ring_rows=ring_dropped
+                    )
+                now = time.monotonic()
+                if now >= next_stats:
+                    next_stats = now + self.stats_period_s
+                    self._send(b"stats", self.stats_body())
+            self._publish_rows()
+
+
+def start_authenticator(ctx: zmq.Context[Any], svc: ServiceConfig) -> ThreadAuthenticator | None:
+    """CURVE client authentication from the allowed clients' public keys, when needed."""
+    if not svc.curve_clients_dir:
+        return None
+    auth = ThreadAuthenticator(ctx)
+    auth.start()
+    auth.configure_curve(domain="*", location=svc.curve_clients_dir)
+    return auth
