@@ -1,16 +1,20 @@
-# One command each: `make sim` (set up, then run on the simulated plant) and `make test`.
+# One command each: `make serve` (set up, then run the daemon on the simulated plant) and
+# `make test` (set up, then run the tests). `make sim`: the offline simulation.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: sim test lint bench clean
+.PHONY: serve sim test lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,dev]'
+	$(BIN)/pip install --quiet -e '.[test,dev,plot,hdf5]'
 	touch $(STAMP)
+
+serve: $(STAMP)
+	$(BIN)/rtctl serve --config examples/sim-service.toml
 
 sim: $(STAMP)
 	$(BIN)/rtctl sim --amplitude-um 20 --freq-rad-s 2500 --seconds 0.1

@@ -1,4 +1,4 @@
-"""The ``rtctl`` command line: ``model``, ``sim`` and ``config-schema``.
+"""The ``rtctl`` command line: simulate, run the loop, serve, and talk to the service.
 
 Options override files, files override defaults, and everything passes through the same
 validation, so an error names the field (and the option that set it) and its allowed range.
@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rtctl import cli_service
+from rtctl import cli_service, cli_telemetry
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
 from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
 from rtctl.reference import Trajectory
@@ -76,6 +76,7 @@ def _parser() -> argparse.ArgumentParser:
 
     sub.add_parser("config-schema", help="list every configuration field and its range")
     cli_service.add_parsers(sub)
+    cli_telemetry.add_parsers(sub)
     return p
 
 
@@ -202,6 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "run": _cmd_run,
         "config-schema": _cmd_schema,
         **cli_service.HANDLERS,
+        **cli_telemetry.HANDLERS,
     }
     try:
         return handlers[args.command](args)

@@ -290,7 +290,7 @@ class Engine:
         while control_load(self.ctl, index) < value:
             if self._done.is_set() or time.monotonic() > deadline:
                 return False
-            time.sleep(0.0005)
+            time.sleep(0.0001)  # 2 ticks: a command's reply follows the applying tick closely
         return True
 
     def stop(self, timeout_s: float = 1.0) -> None:

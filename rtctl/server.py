@@ -21,7 +21,8 @@ from rtctl.config import ServiceConfig
 from rtctl.endpoints import default_endpoint, needs_curve
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError
-from rtctl.kernels.layout import TEL_SEQ
+from rtctl.kernels.layout import CTL_ARMED, CTL_MODE, CTL_STATE, CTL_TRIP_REASON, TEL_SEQ
+from rtctl.kernels.shm import RING_OVERFLOW
 from rtctl.realtime import name_thread
 from rtctl.telemetry import encode_batch
 
@@ -29,7 +30,7 @@ __all__ = ["CommandServer", "TelemetryPublisher", "bind_endpoint", "resolve_endp
 
 _log = logging.getLogger("rtctl.server")
 _POLL_MS = 50
-_PUBLISH_PERIOD_S = 0.01
+_PUBLISH_PERIOD_S = 0.04  # 25 batches/s of ~800 rows: the per-message cost stays small
 
 
 def resolve_endpoints(svc: ServiceConfig) -> tuple[str, str]:
@@ -135,6 +136,7 @@ class TelemetryPublisher(_Worker):
         self.dropped_messages = 0
         self.last_seq = -1
         self._last_state: tuple[str, str, bool, str] | None = None
+        self._last_words: tuple[int, int, int, int] | None = None
 
     def _send(self, topic: bytes, body: bytes) -> None:
         try:
@@ -159,6 +161,16 @@ class TelemetryPublisher(_Worker):
         self.last_seq = int(seq[-1])
 
     def _publish_state(self) -> None:
+        ctl = self.engine.ctl
+        words = (
+            int(ctl[CTL_STATE]),
+            int(ctl[CTL_MODE]),
+            int(ctl[CTL_ARMED]),
+            int(ctl[CTL_TRIP_REASON]),
+        )
+        if words == self._last_words:  # the common case: four integer reads, no objects
+            return
+        self._last_words = words
         st = self.engine.status()
         state = (st.state, st.mode, st.armed, st.trip_reason)
         if self._last_state is not None and state != self._last_state:
@@ -189,12 +201,14 @@ class TelemetryPublisher(_Worker):
     def _run(self) -> None:
         next_stats = time.monotonic()
         ring_dropped = 0
+        ring = self.engine.ring
         with self.sock:
             while not self._stop.wait(_PUBLISH_PERIOD_S):
                 self._publish_rows()
                 self._publish_state()
-                if self.engine.ring.overflow != ring_dropped:
-                    ring_dropped = self.engine.ring.overflow
+                overflow = int(ring.ctrl[RING_OVERFLOW])  # producer-owned count: a plain read
+                if overflow != ring_dropped:
+                    ring_dropped = overflow
                     self._event(
                         "telemetry_dropped", self.engine.status().tick, ring_rows=ring_dropped
                     )

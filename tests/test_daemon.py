@@ -23,7 +23,7 @@ import pytest
 import zmq
 
 from rtctl.client import Client
-from rtctl.errors import CommandError
+from rtctl.errors import CommandError, ServiceUnavailableError
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = """
@@ -63,9 +63,8 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     (tmp / "rtctl.toml").write_text(CONFIG)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp / "notify.sock"))
-    env = dict(
-        os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), NOTIFY_SOCKET=str(tmp / "notify.sock")
-    )
+    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), WATCHDOG_USEC="400000")
+    env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
     proc = subprocess.Popen(
         [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
         cwd=REPO,
@@ -87,6 +86,15 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         proc.kill()
         proc.communicate(timeout=10)
     notify.close()
+
+
+def test_the_watchdog_is_fed_while_the_loop_ticks(service: Service) -> None:
+    pings = 0
+    for msg in service.notifications(2.0):
+        pings += msg.get("WATCHDOG") == "1"
+        if pings >= 2:
+            break
+    assert pings >= 2  # every 0.2 s (half of WATCHDOG_USEC) while ticks advance
 
 
 def _tick(svc: Service) -> int:
@@ -256,3 +264,124 @@ def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
     assert last_u == 0.0  # the last voltage published was the safe value
     stopping = [m for m in service.notifications(1.0) if m.get("STOPPING") == "1"]
     assert stopping
+
+
+LENIENT = """
+[loop]
+trip_consecutive_misses = 0
+max_miss_fraction = 1.0
+"""
+
+
+def _serve(tmp: Path, config: str) -> tuple[subprocess.Popen[str], socket.socket]:
+    (tmp / "rtctl.toml").write_text(config)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp / "notify.sock"))
+    notify.settimeout(120.0)
+    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"))
+    env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return proc, notify
+
+
+def _wait_ready(notify: socket.socket) -> None:
+    while b"READY=1" not in notify.recv(4096):
+        pass
+
+
+def test_a_trip_leaves_the_output_safe_and_the_daemon_serving(tmp_path: Path) -> None:
+    """An amplifier with 4x the configured gain destabilises the loop: the position limit
+    trips it. The daemon keeps answering, says why, and clear_trip re-trips at once."""
+    config = (
+        LENIENT
+        + """
+[limits]
+position_limit_um = 30.0
+[service]
+start_mode = "closed_loop"
+start_armed = true
+[trajectory]
+kind = "hold"
+offset_um = 10.0
+[driver.sim]
+amplifier_gain_ratio = 4.0
+start_um = 10.0
+"""
+    )
+    proc, notify = _serve(tmp_path, config)
+    try:
+        _wait_ready(notify)
+        with Client(f"ipc://{tmp_path}/run/cmd.sock") as c:
+            for _ in range(200):
+                st = c.status()
+                if st["trip"]["reason"] != "none":
+                    break
+            assert st["trip"]["reason"] == "position limit"
+            assert st["state"] == "tripped"
+            assert c.ping()["pong"] is True  # still serving
+            tick = c.status()["tick"]
+            again = c.status()
+            assert again["tick"] > tick  # still ticking, the output held safe
+            c.clear_trip()
+            for _ in range(200):
+                st = c.status()
+                if st["trip"]["reason"] != "none":
+                    break
+            assert st["trip"]["reason"] == "position limit"  # the fault persists
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        notify.close()
+
+
+def test_a_network_endpoint_without_curve_keys_is_refused(tmp_path: Path) -> None:
+    config = LENIENT + '[service]\ncommand_endpoint = "tcp://0.0.0.0:5599"\n'
+    proc, notify = _serve(tmp_path, config)
+    _, err = proc.communicate(timeout=120)
+    notify.close()
+    assert proc.returncode == 2
+    assert "service.command_endpoint" in err and "CURVE" in err
+
+
+def test_curve_keys_let_an_authorised_client_in(tmp_path: Path) -> None:
+    import zmq.auth
+
+    keys, clients = tmp_path / "keys", tmp_path / "clients"
+    keys.mkdir()
+    clients.mkdir()
+    server_pub, server_sec = zmq.auth.create_certificates(str(keys), "server")
+    client_pub, client_sec = zmq.auth.create_certificates(str(keys), "client")
+    (clients / "client.key").write_text(Path(client_pub).read_text())
+    port = 5600 + os.getpid() % 300
+    config = (
+        LENIENT
+        + f"""[service]
+command_endpoint = "tcp://0.0.0.0:{port}"
+curve_secret_key_file = "{server_sec}"
+curve_clients_dir = "{clients}"
+"""
+    )
+    proc, notify = _serve(tmp_path, config)
+    try:
+        _wait_ready(notify)
+        spub, _ = zmq.auth.load_certificate(server_pub)
+        cpub, csec = zmq.auth.load_certificate(client_sec)
+        assert csec is not None
+        with Client(f"tcp://127.0.0.1:{port}", 5.0, spub, (cpub, csec)) as c:
+            assert c.ping()["pong"] is True
+        with Client(f"tcp://127.0.0.1:{port}", 1.0) as c, pytest.raises(ServiceUnavailableError):
+            c.ping()  # no keys: the handshake never completes, nothing is answered
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+        notify.close()

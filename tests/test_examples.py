@@ -32,3 +32,9 @@ def test_scenario_example_runs() -> None:
     assert (
         main(["sim", "--scenario", str(EXAMPLES / "scenario-40um.toml"), "--seconds", "0.05"]) == 0
     )
+
+
+def test_service_example_starts_tracking_armed() -> None:
+    cfg = load_config(EXAMPLES / "sim-service.toml")
+    assert (cfg.service.start_mode, cfg.service.start_armed) == ("closed_loop", True)
+    assert cfg.trajectory.amplitude_um == 20.0 and cfg.driver.backend == "sim"

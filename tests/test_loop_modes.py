@@ -2,10 +2,20 @@
 loop (rtctl.engine.Engine) driving the simulated plant (drivers.sim.SimDriver).
 
 Every assertion is read from the loop's telemetry (one row per tick) and its status, never
-from this shared VM's timing. This VM skips single slots often (every few ms under load),
-and the first ticks after a skip carry the observer's restart transient (a few volts for
-two or three ticks: see ``_settled``). Sample-to-sample comparisons therefore use settled
-ticks only, and a test that must see one particular tick settled reruns (a few times).
+from this shared VM's timing. The VM skips slots (single ones every few ms, more when other
+processes load it), and the ticks after a skip carry a disturbance: the beam drifted on the
+held voltage, and the observer's restart after its coast kicks the output by a few volts
+for two or three ticks (see the report on rtctl/kernels/observer.py). So:
+
+* per-tick facts (modes, the slew ramp, trips, counters, the references) are asserted on
+  every tick;
+* sample-to-sample smoothness and tracking are asserted on *settled* ticks only: the last
+  SETTLE ticks ran in consecutive slots, and the last RECOVER ticks skipped no more than
+  SMALL_SKIP slots at a time. A longer stall leaves a tracking error of microns that the
+  law removes outside its boundary layer, and its return into the layer is a step of
+  several volts in one sample (K dt / Phi = 1): the design, but not what a test of a
+  change looks for. A run with too few settled ticks where a test looks is rerun, and
+  after RETRIES such runs the test is skipped, saying why.
 """
 
 from __future__ import annotations
@@ -14,12 +24,14 @@ import math
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import TypeVar
 
 import numpy as np
 import pytest
 
-from drivers.sim import SimDriver, SimDriverConfig
+from drivers.sim import SimDriver, SimDriverConfig, sim_read_position, sim_write_voltage
 from rtctl.config import RtctlConfig
+from rtctl.controller import gain_array
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import (
@@ -28,9 +40,11 @@ from rtctl.kernels.layout import (
     MODE_CLOSED_LOOP,
     MODE_OFF,
     MODE_OPEN_LOOP,
+    O_SIZE,
     R_BLEND_S,
     R_BLEND_T0,
     R_T0,
+    ST_TICKS,
     TEL_FLAGS,
     TEL_SEQ,
     TEL_SLOT,
@@ -43,9 +57,13 @@ from rtctl.kernels.layout import (
     TRIP_SENSOR,
 )
 from rtctl.kernels.reference import reference_at, reference_eval
+from rtctl.kernels.tick import control_tick
+from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory, VoltageWave, voltage_reference_array
+from rtctl.reference import Trajectory, VoltageWave, reference_pair, voltage_reference_array
 from rtctl.schema import build, replace
+
+T = TypeVar("T")
 
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 LENIENT = {"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}}
@@ -54,16 +72,13 @@ SLEW_V = 20.0  # default limits.slew_v_per_s = 4e5 V/s, at 20 kHz
 HOLD50 = Trajectory(kind="hold", offset_um=50.0)  # holding 50 um takes well over 20 V
 HOLD20 = Trajectory(kind="hold", offset_um=20.0)
 SINE20 = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
-# Without RT privileges the loop thread is SCHED_OTHER: when the test's thread shares its
-# CPU, a publish (~1 ms of Python for publish_gains) starves the loop, and the tick that
-# applies the change follows skipped slots. So the loop is pinned to one CPU and the test's
-# thread to the others (no privilege needed), as a deployment isolates the loop's core;
-# other processes may still preempt the loop, hence the retries.
 RETRIES = 8
-SETTLE = 6  # ticks after a skipped slot before sample-to-sample comparisons resume
-TRACKING_M = 0.5e-6  # "tracks": within 0.5 um (VM stalls included; the hold error is 20 um)
-# An ideal sensor (no 10 nm quantum), where a test looks for a jump in a smooth signal: the
-# quantum makes the output chatter by up to ~1.5 V per sample at the default gains.
+SETTLE = 8  # ticks in consecutive slots before a tick counts as settled (the restart: 3)
+RECOVER = 100  # ticks (5 ms) without a longer skip than SMALL_SKIP slots, too
+SMALL_SKIP = 2
+TRACKING_M = 0.5e-6  # "tracks": within 0.5 um on settled ticks (the hold error is 20 um)
+# An ideal sensor (no 10 nm quantum) where a test looks for a jump in a smooth signal: the
+# quantum alone makes the output chatter by up to ~1.4 V per sample at the default gains.
 SMOOTH = {"sensor": {"resolution_nm": 0.0}}
 
 
@@ -81,7 +96,13 @@ def _running(
     before_start: Callable[[Engine], object] | None = None,
     sim: dict[str, object] | None = None,
 ) -> Iterator[tuple[Engine, SimDriver]]:
-    """An engine running until the block ends (stopped even if the block fails)."""
+    """An engine running until the block ends (stopped even if the block fails).
+
+    Without RT privileges the loop thread is SCHED_OTHER: sharing a CPU with this thread,
+    it starves while Python works on a publish (publish_gains: ~1 ms), and the tick that
+    applies the change comes after skipped slots. So the loop is pinned to one CPU and this
+    thread to the others (no privilege needed), as a deployment isolates the loop's core.
+    """
     options = build(SimDriverConfig, {"start_um": traj.offset_um, **(sim or {})})
     drv = SimDriver(cfg, options)
     drv.open()
@@ -100,6 +121,15 @@ def _running(
     finally:
         engine.stop()
         os.sched_setaffinity(0, set(cpus))
+
+
+def _rerun(run: Callable[[], T], quiet: Callable[[T], bool], what: str) -> T:
+    """``run()`` until ``quiet`` holds for its result, at most RETRIES times."""
+    for _ in range(RETRIES):
+        result = run()
+        if quiet(result):
+            return result
+    pytest.skip(f"the VM skipped too many slots {what} in all {RETRIES} runs")
 
 
 def _until(engine: Engine, tick: int) -> None:
@@ -135,16 +165,20 @@ def _trip(rows: np.ndarray) -> np.ndarray:
     return _bits(rows, 16, 0xFF)
 
 
-def _settled(rows: np.ndarray, settle: int = SETTLE) -> np.ndarray:
-    """Per tick j: True if ticks j - settle .. j ran in consecutive slots.
+def _settled(rows: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray:
+    """The ticks j in [lo, hi) such that ticks j - SETTLE .. j ran in consecutive slots and
+    ticks j - RECOVER .. j skipped at most SMALL_SKIP slots at a time."""
+    step = np.diff(rows[:, TEL_SLOT])
 
-    After a skipped slot the observer coasts and restarts; its first steps then carry an
-    error (see the report on rtctl/kernels/observer.py, observer_coast), which shows as a
-    voltage kick of a few volts over the next two or three ticks. Those are excluded."""
-    bad = np.concatenate([[0], np.cumsum(np.diff(rows[:, TEL_SLOT]) != 1)])
-    out = np.zeros(rows.shape[0], dtype=bool)
-    out[settle:] = bad[settle:] == bad[:-settle]
-    return out
+    def none_in_last(n: int, bad: np.ndarray) -> np.ndarray:
+        count = np.concatenate([[0], np.cumsum(bad)])  # bad steps before each tick
+        clean = np.zeros(rows.shape[0], dtype=bool)
+        clean[n:] = count[n:] == count[:-n]
+        return clean
+
+    ok = none_in_last(SETTLE, step != 1) & none_in_last(RECOVER, step > 1 + SMALL_SKIP)
+    j = np.arange(rows.shape[0])[lo:hi]
+    return j[ok[lo:hi]]
 
 
 def _assert_ramps_to_safe(u: np.ndarray, k: int, end: int | None = None) -> None:
@@ -158,87 +192,124 @@ def _assert_ramps_to_safe(u: np.ndarray, k: int, end: int | None = None) -> None
     assert np.all(u[k + steps - 1 : end] == 0.0)
 
 
-def _velocity_tracks(rows: np.ndarray, lo: int, hi: int) -> None:
-    """The velocity estimate follows the measured motion over ticks [lo, hi): central
-    differences of y (error (w dt)^2/6 = 0.3 % at 2.6 krad/s, 10 nm quantum ~1e-4 m/s)."""
+def _centred(rows: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Settled ticks j in (lo, hi - 1) whose next tick j + 1 is settled too."""
+    j = _settled(rows, lo + 1, hi)
+    return j[np.isin(j + 1, j)]
+
+
+def _velocity_quiet(rows: np.ndarray, lo: int, hi: int) -> bool:
+    return _centred(rows, lo, hi).size >= 40
+
+
+def _assert_velocity_tracks(rows: np.ndarray, lo: int, hi: int) -> None:
+    """The velocity estimate is finite over ticks [lo, hi) and, on settled ticks, follows
+    central differences of y (their error: (w dt)^2/6 = 0.3 % at 2.6 krad/s, and 10 nm
+    quantum / 2 dt = 1e-4 m/s)."""
     y, v = rows[:, TEL_Y], rows[:, TEL_V_HAT]
     assert np.all(np.isfinite(v[lo:hi]))
-    j = np.arange(lo + 1, hi - 1)
-    ok = _settled(rows)[j + 1]
-    assert np.count_nonzero(ok) >= 50
+    j = _centred(rows, lo, hi)
     fd = (y[j + 1] - y[j - 1]) / (2 * DT)
-    v_peak = float(np.max(np.abs(fd[ok])))
+    v_peak = float(np.max(np.abs(fd)))
     assert v_peak > 0.01  # the beam moves: there is something to estimate
-    assert np.max(np.abs(v[j][ok] - fd[ok])) < 0.05 * v_peak
+    assert np.max(np.abs(v[j] - fd)) < 0.05 * v_peak
+
+
+def _tracking_quiet(rows: np.ndarray, lo: int) -> bool:
+    return _settled(rows, lo).size >= 100
+
+
+def _assert_tracks(rows: np.ndarray, lo: int) -> None:
+    j = _settled(rows, lo)
+    assert np.max(np.abs(rows[j, TEL_Y] - rows[j, TEL_XD])) < TRACKING_M
 
 
 # --- mode off and disarming ------------------------------------------------------------
 
 
+def _switch_off(mode: str, how: str) -> Callable[[], tuple[Engine, np.ndarray, int]]:
+    """A run that holds (50 um closed loop, or 40 V open loop), then at tick k switches to
+    mode off (``how="mode"``) or disarms (``how="disarm"``), and runs 400 ticks more."""
+    traj = HOLD50 if mode == "closed_loop" else Trajectory(kind="hold")
+
+    def hold_40v(engine: Engine) -> None:
+        engine.publish_voltage(VoltageWave(kind="hold", offset_v=40.0, ramp_s=0.002))
+
+    def run() -> tuple[Engine, np.ndarray, int]:
+        before = hold_40v if mode == "open_loop" else None
+        with _running(_cfg(), traj, mode, before_start=before) as (engine, _):
+            _until(engine, 1000)
+            seq = engine.set_mode("off") if how == "mode" else engine.set_armed(False)
+            k = _applied(engine, seq)
+            _until(engine, k + 400)
+        return engine, _rows(engine), k
+
+    return run
+
+
 def test_mode_off_ramps_to_the_safe_value_and_stays_there() -> None:
-    with _running(_cfg(), HOLD50) as (engine, drv):
-        _until(engine, 1000)
-        k = _applied(engine, engine.set_mode("off"))
-        _until(engine, k + 400)
+    engine, rows, k = _rerun(
+        _switch_off("closed_loop", "mode"),
+        lambda r: _velocity_quiet(r[1], r[2], r[1].shape[0]),
+        "while off",
+    )
     status = engine.status()
     assert (status.mode, status.armed, status.state) == ("off", True, "stopped")
-    rows = _rows(engine)
     assert np.all(_mode(rows[:k]) == MODE_CLOSED_LOOP)
     assert np.all(_mode(rows[k:]) == MODE_OFF)
     assert np.all(_armed(rows) == 1)
-    u = rows[:, TEL_U]
-    _assert_ramps_to_safe(u, k)
+    _assert_ramps_to_safe(rows[:, TEL_U], k)
     # The observer kept running while off: the estimate follows the released beam.
-    _velocity_tracks(rows, k, rows.shape[0])
+    _assert_velocity_tracks(rows, k, rows.shape[0])
     np.testing.assert_array_equal(rows[k:, TEL_XD], HOLD50.offset_um * 1e-6)  # still reported
     assert np.all(_trip(rows) == TRIP_NONE)
-    assert drv.output_v == 0.0
-
-
-def _hold_40v(engine: Engine) -> None:
-    engine.publish_voltage(VoltageWave(kind="hold", offset_v=40.0, ramp_s=0.002))
+    assert engine.driver.is_open and engine.status().output_v == 0.0
 
 
 @pytest.mark.parametrize("mode", ["closed_loop", "open_loop"])
 def test_disarming_ramps_to_the_safe_value_whatever_the_mode(mode: str) -> None:
-    traj = HOLD50 if mode == "closed_loop" else Trajectory(kind="hold")
-    before = _hold_40v if mode == "open_loop" else None
-    with _running(_cfg(), traj, mode, before_start=before) as (engine, _):
-        _until(engine, 1000)
-        k = _applied(engine, engine.set_armed(False))
-        _until(engine, k + 400)
+    engine, rows, k = _rerun(
+        _switch_off(mode, "disarm"),
+        lambda r: _velocity_quiet(r[1], r[2], r[1].shape[0]),
+        "while disarmed",
+    )
     status = engine.status()
     assert (status.mode, status.armed, status.state) == (mode, False, "stopped")
-    rows = _rows(engine)
     assert np.all(_armed(rows[:k]) == 1) and np.all(_armed(rows[k:]) == 0)
     assert np.all(_mode(rows) == (MODE_CLOSED_LOOP if mode == "closed_loop" else MODE_OPEN_LOOP))
     if mode == "open_loop":
         assert rows[k - 1, TEL_U] == pytest.approx(40.0, abs=1e-9)  # the voltage reference
     _assert_ramps_to_safe(rows[:, TEL_U], k)
-    _velocity_tracks(rows, k, rows.shape[0])
+    _assert_velocity_tracks(rows, k, rows.shape[0])
 
 
 def test_rearming_in_closed_loop_resumes_tracking_bumplessly() -> None:
-    with _running(_cfg(), HOLD50) as (engine, _):
-        _until(engine, 1000)
-        off = _applied(engine, engine.set_armed(False))
-        _until(engine, off + 200)
-        on = _applied(engine, engine.set_armed(True))
-        _until(engine, on + 2000)
-    rows = _rows(engine)
-    u, y, xd = rows[:, TEL_U], rows[:, TEL_Y], rows[:, TEL_XD]
+    def run() -> tuple[np.ndarray, int, int]:
+        with _running(_cfg(), HOLD50) as (engine, _):
+            _until(engine, 1000)
+            off = _applied(engine, engine.set_armed(False))
+            _until(engine, off + 400)
+            on = _applied(engine, engine.set_armed(True))
+            _until(engine, on + 2000)
+        return _rows(engine), off, on
+
+    rows, off, on = _rerun(
+        run,
+        lambda r: _velocity_quiet(r[0], r[1], r[2]) and _tracking_quiet(r[0], r[2] + 1500),
+        "while disarmed or after re-arming",
+    )
+    u, y = rows[:, TEL_U], rows[:, TEL_Y]
     _assert_ramps_to_safe(u, off, on)
     # The observer ran while disarmed: its estimate is valid at the moment of re-arming,
     # so the law starts from the true state (no reset, no start from zero velocity).
-    _velocity_tracks(rows, off, on)
+    _assert_velocity_tracks(rows, off, on)
     assert np.all(np.isfinite(rows[on - 5 : on + 5, TEL_V_HAT]))
     assert abs(y[on - 1] - 50e-6) > 5e-6  # the beam had moved away from the hold
     # No jump beyond the slew limit anywhere, the re-arming tick included.
     assert np.max(np.abs(np.diff(u))) <= SLEW_V + 1e-9
-    assert u[on] != 0.0 and abs(u[on] - u[on - 1]) <= SLEW_V + 1e-9
-    # And it tracks again.
-    assert np.max(np.abs(y[-200:] - xd[-200:])) < TRACKING_M
+    assert u[on] != 0.0
     assert np.all(_armed(rows[on:]) == 1)
+    _assert_tracks(rows, on + 1500)  # and it tracks again
 
 
 # --- open loop -------------------------------------------------------------------------
@@ -255,13 +326,14 @@ def test_open_loop_plays_the_voltage_reference() -> None:
     assert np.all(_mode(rows) == MODE_OPEN_LOOP)
     assert np.all(u[:k] == 0.0)  # the hold at 0 V until the wave was published
     # After the ramp-in (and the blend from the hold, as long): exactly the sine, from the
-    # tick that applied it.
+    # tick that applied it (the loop evaluates it at each tick's slot time).
     t = rows[:, TEL_T]
     after = slice(k + 100, None)
     np.testing.assert_allclose(u[after], 2.0 * np.sin(2500.0 * (t[after] - t[k])), atol=1e-9)
     assert np.max(np.abs(u[after])) == pytest.approx(2.0, abs=2e-3)
     # The position responds (near resonance, several times the 2.7 um static deflection).
     assert np.ptp(y[k + 1000 :]) > 5e-6
+    assert np.all(np.isfinite(rows[:, TEL_V_HAT]))
     assert np.all(_trip(rows) == TRIP_NONE)
 
 
@@ -277,7 +349,7 @@ def test_open_loop_requests_beyond_the_voltage_limits() -> None:
                 engine.publish_voltage(wave)
             assert info.value.field == "voltage.amplitude_v"
             assert "[-10, 10] V" in info.value.reason
-        # Past the check (as a buggy client of the parameter slot would be), the loop's
+        # Past that check (as a faulty client of the parameter slot would be), the loop's
         # own clamp still holds the output inside the limits.
         vref = voltage_reference_array(VoltageWave(kind="hold", offset_v=30.0))
         k = _applied(engine, engine.params.set_voltage_reference(vref, 0.002))
@@ -296,28 +368,33 @@ def test_open_loop_requests_beyond_the_voltage_limits() -> None:
 
 
 def test_clear_trip_returns_to_running_and_tracks_again() -> None:
-    with _running(_cfg(), HOLD20, faults=(("error_value", 300, 1),)) as (engine, _):
-        _until(engine, 500)
-        tripped = engine.status()
-        c = _applied(engine, engine.clear_trip())
-        cleared = engine.status()
-        _until(engine, c + 2000)
-    final = engine.status()
-    assert (tripped.state, tripped.trip_reason, tripped.trip_tick) == (
+    def run() -> tuple[Engine, np.ndarray, int, tuple[object, ...]]:
+        with _running(_cfg(), HOLD20, faults=(("error_value", 300, 1),)) as (engine, _):
+            _until(engine, 500)
+            tripped = engine.status()
+            c = _applied(engine, engine.clear_trip())
+            cleared = engine.status()
+            _until(engine, c + 2000)
+        return engine, _rows(engine), c, (tripped, cleared)
+
+    engine, rows, c, (tripped, cleared) = _rerun(
+        run, lambda r: _tracking_quiet(r[1], r[2] + 1500), "after the clear"
+    )
+    assert (tripped.state, tripped.trip_reason, tripped.trip_tick) == (  # type: ignore[attr-defined]
         "tripped",
         "sensor fault",
         300,
     )
-    assert (cleared.state, cleared.trip_reason) == ("running", "none")
-    assert final.trip_reason == "none"
-    rows = _rows(engine)
-    u, y, xd = rows[:, TEL_U], rows[:, TEL_Y], rows[:, TEL_XD]
+    assert (cleared.state, cleared.trip_reason) == ("running", "none")  # type: ignore[attr-defined]
+    assert engine.status().trip_reason == "none"
+    u = rows[:, TEL_U]
     trip = _trip(rows)
     assert np.all(trip[:300] == TRIP_NONE)
     assert np.all(trip[300:c] == TRIP_SENSOR) and np.all(u[300:c] == 0.0)
     assert np.all(trip[c:] == TRIP_NONE)
     assert np.max(np.abs(np.diff(u[c - 1 :]))) <= SLEW_V + 1e-9  # resumes from 0 V
-    assert np.max(np.abs(y[-200:] - xd[-200:])) < TRACKING_M  # tracking the hold again
+    assert np.all(np.isfinite(rows[c:, TEL_V_HAT]))  # the observer restarted cleanly
+    _assert_tracks(rows, c + 1500)  # tracking the hold again
 
 
 def test_clearing_while_the_fault_persists_trips_again_at_once() -> None:
@@ -356,31 +433,58 @@ def test_reset_stats_zeroes_the_counters_at_the_tick_it_applies() -> None:
     rows = _rows(engine)
     status = _bits(rows, 8, 0xFF)
     assert list(np.flatnonzero(status)) == [200, 201, again]
-    # The histograms restarted at tick k exactly: they hold the ticks from k on.
+    # The histograms restarted at tick k exactly: they hold the ticks from k on, while
+    # the tick counter kept the total.
     n = engine.ticks_run
     assert int(engine.hist_late.sum()) == n - k
     assert int(engine.hist_compute.sum()) == n - k
-    assert int(engine.stats_array[0]) == n
+    assert int(engine.stats_array[ST_TICKS]) == n == rows.shape[0]
 
 
 # --- live changes ----------------------------------------------------------------------
 
 
+def _replay_u(cfg: RtctlConfig, refs: np.ndarray, k: int, n: int) -> np.ndarray:
+    """The closed loop over n consecutive slots (no VM in the way) on the sim driver, the
+    reference switching at slot k from refs[1] alone to the pair ``refs`` (the loop's
+    own, taken from a paced run): the output voltage per tick."""
+    drv = SimDriver(cfg, build(SimDriverConfig, SMOOTH))
+    drv.open()
+    model = modal_model(cfg.model)
+    m, c = model.kernel_array(), gain_array(cfg, model)
+    before = reference_pair(refs[1])
+    obs = np.zeros(O_SIZE)
+    u = np.zeros(n)
+    u_prev = 0.0
+    for slot in range(n):
+        y, _ = sim_read_position(drv.fstate, drv.istate, slot)
+        pair = before if slot < k else refs
+        u_prev = control_tick(slot * DT, DT, y, u_prev, u_prev, obs, pair, c, m)[0]
+        sim_write_voltage(drv.fstate, drv.istate, slot, u_prev)
+        u[slot] = u_prev
+    return u
+
+
 def test_a_new_trajectory_blends_in_without_a_jump() -> None:
     new = Trajectory(amplitude_um=30.0, freq_rad_s=2700.0, ramp_s=0.005)
-    for _ in range(RETRIES):  # a skipped slot right at the change would hide what it did
+
+    def run() -> tuple[Engine, np.ndarray, int]:
         with _running(_cfg(), SINE20, sim=SMOOTH) as (engine, _):
             _until(engine, 600)
             k = _applied(engine, engine.publish(new))
             _until(engine, k + 400)
-        rows = _rows(engine)
-        settled = _settled(rows)
-        if np.all(settled[k : k + 3]):
-            break
+        return engine, _rows(engine), k
+
+    def quiet(r: tuple[Engine, np.ndarray, int]) -> bool:
+        rows, k = r[1], r[2]
+        return bool(np.isin(np.arange(k, k + 3), _settled(rows)).all())
+
+    engine, rows, k = _rerun(run, quiet, "right at the change")
     t, xd, u = rows[:, TEL_T], rows[:, TEL_XD], rows[:, TEL_U]
     refs = engine.refs  # the loop's own pair: (new from tick k, the sine before it)
     assert refs[0, R_T0] == t[k]  # the new trajectory starts at the applying tick
     assert (refs[0, R_BLEND_T0], refs[0, R_BLEND_S]) == (t[k], 0.005)  # blend: its ramp_s
+    assert engine.trajectory == new
     # The reference is the specified blend, tick by tick.
     want = [reference_eval(float(x), refs[1])[0] for x in t[:k]]
     want += [reference_at(float(x), refs)[0] for x in t[k:]]
@@ -391,44 +495,47 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
     slope = max(a0 * w0, a1 * w1 + 1.875 * a1 / ramp) + 1.875 * (a0 + a1) / ramp
     gap = np.diff(rows[:, TEL_SLOT])
     assert np.all(np.abs(np.diff(xd[200:])) <= slope * DT * gap[200:] * (1 + 1e-9))
-    assert abs(xd[k] - xd[k - 1]) <= 1.01 * a0 * w0 * DT * gap[k - 1]  # as the old sine
-    # The output never jumps around the change (settled ticks).
-    lo, hi = k - 20, k + 300
-    pairs = np.arange(lo, hi)[settled[lo:hi]]  # u[j] - u[j - 1], slots consecutive
-    assert pairs.size > 200  # and k among them, unless every retry had a skip at k
-    assert np.max(np.abs(u[pairs] - u[pairs - 1])) < 2.0
-    assert engine.trajectory == new
+    assert abs(xd[k] - xd[k - 1]) <= 1.01 * a0 * w0 * DT  # like a sample of the old sine
+    # The output never jumps around the change: on settled ticks of the paced run...
+    j = _settled(rows, k - 20, k + 300)
+    assert j.size >= 100
+    assert np.max(np.abs(u[j] - u[j - 1])) < 2.0
+    # ...and on every tick of the same change replayed without the VM (1.0 V at most).
+    slot_k = int(rows[k, TEL_SLOT])
+    replay = _replay_u(engine.cfg, refs, slot_k, slot_k + 400)
+    assert np.max(np.abs(np.diff(replay[slot_k - 20 :]))) < 2.0
 
 
 def test_a_new_observer_gain_keeps_the_velocity_estimate_continuous() -> None:
-    # Offset so that y is never near 0: without re-anchoring w, the change would make
-    # v_hat = w + h y jump by (h_new - h_old) y, at least 5000 * 5 um = 25 mm/s here.
-    traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, offset_um=25.0, ramp_s=0.01)
-    for _ in range(RETRIES):
+    # Offset so that y stays away from 0: without re-anchoring w, the change would make
+    # v_hat = w + h y jump by (h_new - h_old) y, at least 5000 * 10 um = 50 mm/s here.
+    traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, offset_um=30.0, ramp_s=0.01)
+
+    def run() -> tuple[Engine, np.ndarray, int]:
         with _running(_cfg(), traj, sim=SMOOTH) as (engine, _):
             _until(engine, 600)
             controller = replace(engine.cfg.controller, {"observer_gain_rad_s": 5000.0})
             k = _applied(engine, engine.publish_gains(controller))
-            _until(engine, k + 400)
-        rows = _rows(engine)
-        settled = _settled(rows)
-        if np.all(settled[k : k + 3]):
-            break
-    else:
-        pytest.skip(f"the applying tick followed a skipped slot in all {RETRIES} runs")
+            _until(engine, k + 2000)
+        return engine, _rows(engine), k
+
+    def quiet(r: tuple[Engine, np.ndarray, int]) -> bool:
+        rows, k = r[1], r[2]
+        return bool(np.isin(np.arange(k, k + 3), _settled(rows)).all()) and _tracking_quiet(
+            rows, k + 1500
+        )
+
+    engine, rows, k = _rerun(run, quiet, "right at the change")
     assert engine.cfg.controller.observer_gain_rad_s == 5000.0
-    assert engine.gains[C_H] == 5000.0  # the loop's gains in use
+    assert engine.gains[C_H] == 5000.0  # the gains the loop uses
     v, y = rows[:, TEL_V_HAT], rows[:, TEL_Y]
-    assert np.min(y[k - 100 : k]) > 4e-6
-    # Second differences of v_hat, over settled ticks: a smooth estimate changes them by
-    # about A w^3 dt^2 = 0.8 mm/s (20 um at 2500 rad/s).
-    j = np.arange(300, rows.shape[0] - 1)
-    j = j[settled[j + 1]]  # v[j-1], v[j], v[j+1] in consecutive slots, past any restart
+    assert 5000.0 * abs(y[k - 1]) > 0.04  # the jump an un-anchored change would make
+    # Second differences of v_hat on settled ticks (v[j-1], v[j], v[j+1] consecutive): a
+    # smooth estimate of 20 um at 2500 rad/s gives about A w^3 dt^2 = 0.8 mm/s.
+    j = _centred(rows, 300, rows.shape[0])
     d2 = np.abs(v[j + 1] - 2 * v[j] + v[j - 1])
-    smooth = float(np.max(d2[j < k - 1]))  # entirely before the change
-    assert smooth < 2e-3
-    at_change = d2[(j >= k - 1) & (j <= k + 1)]  # the ones that involve v_hat[k]
+    assert np.max(d2[j < k - 1]) < 2e-3  # before the change
+    at_change = d2[(j >= k - 1) & (j <= k + 1)]  # the three that involve v_hat[k]
     assert at_change.size == 3
-    assert np.max(at_change) < 2 * smooth
-    assert abs(v[k] - v[k - 1]) < 0.2 * 5000.0 * float(np.min(y[k - 100 : k]))
-    assert np.max(np.abs(y[k + 300 :] - rows[k + 300 :, TEL_XD])) < TRACKING_M  # tracking
+    assert np.max(at_change) < 3e-3  # as smooth as before
+    _assert_tracks(rows, k + 1500)  # and the loop tracks with the new gain

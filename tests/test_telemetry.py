@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import re
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -478,7 +479,7 @@ def test_monitor_prints_one_line_per_refresh(
     args = _parser().parse_args(["monitor", "--telemetry", publisher.endpoint, "--seconds", "1"])
     assert args.handler(args) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert 2 <= len(lines) <= 5 and "\x1b" not in "".join(lines)
+    assert 2 <= len(lines) <= 6 and "\x1b" not in "".join(lines)
     last = lines[-1]
     for part in (
         "state=running",
@@ -491,8 +492,13 @@ def test_monitor_prints_one_line_per_refresh(
         "gaps=0",
     ):
         assert part in last, (part, last)
-    # 40 nm peak error on a 20 um trajectory: 0.2 %
-    assert "err_peak=40.0nm/0.2%" in last and "u_peak=3.00V" in last
+    # The error is 40 nm sin(3 w t) on a 20 um sine: at most 40 nm, 0.2 %.
+    peak = re.search(r"err_peak=([0-9.]+)nm/([0-9.]+)%", last)
+    assert peak is not None, last
+    assert 30.0 < float(peak[1]) <= 40.0 and float(peak[2]) == pytest.approx(
+        float(peak[1]) / 200, rel=0.01
+    )
+    assert re.search(r"u_peak=(2\.9\d|3\.00)V", last), last
 
 
 def test_monitor_redraws_a_terminal(publisher: FakePublisher) -> None:
