@@ -286,6 +286,9 @@ class Engine:
         parameter set ``value`` is in use (``what="param"``); False on timeout or if the
         loop ended first. Polls every 0.5 ms: the loop itself never signals Python."""
         index = {"tick": CTL_TICK, "param": CTL_PARAM_SEQ}[what]
+        spin_until = time.monotonic() + 0.0003  # most waits end within a tick or two
+        while control_load(self.ctl, index) < value and time.monotonic() < spin_until:
+            pass
         deadline = time.monotonic() + timeout_s
         while control_load(self.ctl, index) < value:
             if self._done.is_set() or time.monotonic() > deadline:
