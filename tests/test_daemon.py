@@ -57,13 +57,13 @@ class Service:
             yield dict(line.split("=", 1) for line in data.splitlines() if "=" in line)
 
 
-@pytest.fixture(scope="module")
-def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
-    tmp = tmp_path_factory.mktemp("daemon")
-    (tmp / "rtctl.toml").write_text(CONFIG)
+def _serve(tmp: Path, config: str, **env_extra: str) -> tuple[subprocess.Popen[str], socket.socket]:
+    """Start ``rtctl serve`` on ``config`` with a notify socket bound by the test."""
+    (tmp / "rtctl.toml").write_text(config)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp / "notify.sock"))
-    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), WATCHDOG_USEC="400000")
+    notify.settimeout(120.0)
+    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), **env_extra)
     env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
     proc = subprocess.Popen(
         [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
@@ -73,6 +73,13 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         stderr=subprocess.PIPE,
         text=True,
     )
+    return proc, notify
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    tmp = tmp_path_factory.mktemp("daemon")
+    proc, notify = _serve(tmp, CONFIG, WATCHDOG_USEC="400000")
     svc = Service(proc, notify, f"ipc://{tmp}/run/cmd.sock", f"ipc://{tmp}/run/telemetry.sock")
     for msg in svc.notifications(120.0):  # compiling the loop takes a few seconds
         if msg.get("READY") == "1":
@@ -271,24 +278,6 @@ LENIENT = """
 trip_consecutive_misses = 0
 max_miss_fraction = 1.0
 """
-
-
-def _serve(tmp: Path, config: str) -> tuple[subprocess.Popen[str], socket.socket]:
-    (tmp / "rtctl.toml").write_text(config)
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(str(tmp / "notify.sock"))
-    notify.settimeout(120.0)
-    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"))
-    env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    return proc, notify
 
 
 def _wait_ready(notify: socket.socket) -> None:
