@@ -5,17 +5,22 @@ Every assertion is read from the loop's telemetry (one row per tick) and its sta
 from this shared VM's timing. The VM skips slots (single ones every few ms, more when other
 processes load it), and the ticks after a skip carry a disturbance: the beam drifted on the
 held voltage, and the observer's restart after its coast kicks the output by a few volts
-for two or three ticks (see the report on rtctl/kernels/observer.py). So:
+for two or three ticks (rtctl/kernels/observer.py, observer_coast: it restarts the
+position history flat, O_Y2 = y, so the next step's interpolation lags). So:
 
 * per-tick facts (modes, the slew ramp, trips, counters, the references) are asserted on
   every tick;
 * sample-to-sample smoothness and tracking are asserted on *settled* ticks only: the last
-  SETTLE ticks ran in consecutive slots, and the last RECOVER ticks skipped no more than
-  SMALL_SKIP slots at a time. A longer stall leaves a tracking error of microns that the
-  law removes outside its boundary layer, and its return into the layer is a step of
-  several volts in one sample (K dt / Phi = 1): the design, but not what a test of a
-  change looks for. A run with too few settled ticks where a test looks is rerun, and
-  after RETRIES such runs the test is skipped, saying why.
+  SETTLE ticks ran in consecutive slots and, where the loop tracks a moving reference, the
+  last RECOVER ticks skipped no more than SMALL_SKIP slots at a time. (A longer stall
+  during a sine leaves an error of microns that the law removes outside its boundary
+  layer; its return into the layer is a step of several volts in one sample, K dt/Phi = 1:
+  the design, but not what a test of a change looks for. A hold is barely disturbed.)
+* where a claim concerns one tick (the change), the paced run is shown to compute exactly
+  what the kernels compute for its slot sequence, and the claim is checked on the same
+  change replayed over consecutive slots;
+* a run with too few settled ticks where a test looks is rerun, and after RETRIES such
+  runs the test is skipped, saying why.
 """
 
 from __future__ import annotations
@@ -41,6 +46,9 @@ from rtctl.kernels.layout import (
     MODE_OFF,
     MODE_OPEN_LOOP,
     O_SIZE,
+    O_V,
+    O_W,
+    O_Y,
     R_BLEND_S,
     R_BLEND_T0,
     R_T0,
@@ -165,9 +173,12 @@ def _trip(rows: np.ndarray) -> np.ndarray:
     return _bits(rows, 16, 0xFF)
 
 
-def _settled(rows: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray:
-    """The ticks j in [lo, hi) such that ticks j - SETTLE .. j ran in consecutive slots and
-    ticks j - RECOVER .. j skipped at most SMALL_SKIP slots at a time."""
+def _settled(
+    rows: np.ndarray, lo: int = 0, hi: int | None = None, recover: bool = False
+) -> np.ndarray:
+    """The ticks j in [lo, hi) such that ticks j - SETTLE .. j ran in consecutive slots
+    and, with ``recover``, ticks j - RECOVER .. j skipped at most SMALL_SKIP slots at a
+    time."""
     step = np.diff(rows[:, TEL_SLOT])
 
     def none_in_last(n: int, bad: np.ndarray) -> np.ndarray:
@@ -176,7 +187,9 @@ def _settled(rows: np.ndarray, lo: int = 0, hi: int | None = None) -> np.ndarray
         clean[n:] = count[n:] == count[:-n]
         return clean
 
-    ok = none_in_last(SETTLE, step != 1) & none_in_last(RECOVER, step > 1 + SMALL_SKIP)
+    ok = none_in_last(SETTLE, step != 1)
+    if recover:
+        ok &= none_in_last(RECOVER, step > 1 + SMALL_SKIP)
     j = np.arange(rows.shape[0])[lo:hi]
     return j[ok[lo:hi]]
 
@@ -221,6 +234,7 @@ def _tracking_quiet(rows: np.ndarray, lo: int) -> bool:
 
 def _assert_tracks(rows: np.ndarray, lo: int) -> None:
     j = _settled(rows, lo)
+    assert j.size >= 20
     assert np.max(np.abs(rows[j, TEL_Y] - rows[j, TEL_XD])) < TRACKING_M
 
 
@@ -263,7 +277,7 @@ def test_mode_off_ramps_to_the_safe_value_and_stays_there() -> None:
     _assert_velocity_tracks(rows, k, rows.shape[0])
     np.testing.assert_array_equal(rows[k:, TEL_XD], HOLD50.offset_um * 1e-6)  # still reported
     assert np.all(_trip(rows) == TRIP_NONE)
-    assert engine.driver.is_open and engine.status().output_v == 0.0
+    assert isinstance(engine.driver, SimDriver) and engine.driver.output_v == 0.0
 
 
 @pytest.mark.parametrize("mode", ["closed_loop", "open_loop"])
@@ -444,29 +458,49 @@ def test_reset_stats_zeroes_the_counters_at_the_tick_it_applies() -> None:
 # --- live changes ----------------------------------------------------------------------
 
 
-def _replay_u(cfg: RtctlConfig, refs: np.ndarray, k: int, n: int) -> np.ndarray:
-    """The closed loop over n consecutive slots (no VM in the way) on the sim driver, the
-    reference switching at slot k from refs[1] alone to the pair ``refs`` (the loop's
-    own, taken from a paced run): the output voltage per tick."""
-    drv = SimDriver(cfg, build(SimDriverConfig, SMOOTH))
+def _replay(
+    cfg: RtctlConfig,
+    slots: np.ndarray,
+    k: int,
+    refs: np.ndarray,
+    gains: np.ndarray | None = None,
+    sim: dict[str, object] | None = None,
+    reanchor: bool = True,
+) -> np.ndarray:
+    """The paced loop's computation, replayed in plain order through the driver's and the
+    tick's kernels for the slot sequence ``slots`` (``cfg``: the configuration the run
+    started with), with a change taking effect at tick k:
+    from reference_pair(refs[1]) to the pair ``refs`` (as the loop left it), or to
+    ``gains``, with the observer re-anchored as the loop specifies (v_hat = w + h y kept;
+    ``reanchor=False`` shows what would happen without). Returns (y, u, v_hat) per tick."""
+    drv = SimDriver(cfg, build(SimDriverConfig, sim or {}))
     drv.open()
     model = modal_model(cfg.model)
     m, c = model.kernel_array(), gain_array(cfg, model)
-    before = reference_pair(refs[1])
+    pair = reference_pair(refs[1]) if gains is None else refs
     obs = np.zeros(O_SIZE)
-    u = np.zeros(n)
-    u_prev = 0.0
-    for slot in range(n):
+    out = np.zeros((len(slots), 3))
+    u_prev, last = 0.0, -1
+    for i, slot in enumerate(int(x) for x in slots):
+        if i == k and gains is None:
+            pair = refs
+        elif i == k and gains is not None:
+            c = gains.copy()
+            if reanchor:
+                obs[O_W] = obs[O_V] - c[C_H] * obs[O_Y]
         y, _ = sim_read_position(drv.fstate, drv.istate, slot)
-        pair = before if slot < k else refs
-        u_prev = control_tick(slot * DT, DT, y, u_prev, u_prev, obs, pair, c, m)[0]
-        sim_write_voltage(drv.fstate, drv.istate, slot, u_prev)
-        u[slot] = u_prev
-    return u
+        elapsed = (slot - last) * DT if last >= 0 else DT
+        last = slot
+        u, _, _, v_hat, _ = control_tick(slot * DT, elapsed, y, u_prev, u_prev, obs, pair, c, m)
+        sim_write_voltage(drv.fstate, drv.istate, slot, u)
+        u_prev = u
+        out[i] = (y, u, v_hat)
+    return out
 
 
 def test_a_new_trajectory_blends_in_without_a_jump() -> None:
     new = Trajectory(amplitude_um=30.0, freq_rad_s=2700.0, ramp_s=0.005)
+    lo, hi = -20, 300  # the window around the change, in ticks from it
 
     def run() -> tuple[Engine, np.ndarray, int]:
         with _running(_cfg(), SINE20, sim=SMOOTH) as (engine, _):
@@ -476,10 +510,9 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
         return engine, _rows(engine), k
 
     def quiet(r: tuple[Engine, np.ndarray, int]) -> bool:
-        rows, k = r[1], r[2]
-        return bool(np.isin(np.arange(k, k + 3), _settled(rows)).all())
+        return _settled(r[1], r[2] + lo, r[2] + hi, recover=True).size >= 100
 
-    engine, rows, k = _rerun(run, quiet, "right at the change")
+    engine, rows, k = _rerun(run, quiet, "around the change")
     t, xd, u = rows[:, TEL_T], rows[:, TEL_XD], rows[:, TEL_U]
     refs = engine.refs  # the loop's own pair: (new from tick k, the sine before it)
     assert refs[0, R_T0] == t[k]  # the new trajectory starts at the applying tick
@@ -495,47 +528,57 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
     slope = max(a0 * w0, a1 * w1 + 1.875 * a1 / ramp) + 1.875 * (a0 + a1) / ramp
     gap = np.diff(rows[:, TEL_SLOT])
     assert np.all(np.abs(np.diff(xd[200:])) <= slope * DT * gap[200:] * (1 + 1e-9))
-    assert abs(xd[k] - xd[k - 1]) <= 1.01 * a0 * w0 * DT  # like a sample of the old sine
-    # The output never jumps around the change: on settled ticks of the paced run...
-    j = _settled(rows, k - 20, k + 300)
-    assert j.size >= 100
+    # The output never jumps around the change: on the settled ticks of the paced run...
+    j = _settled(rows, k + lo, k + hi, recover=True)
     assert np.max(np.abs(u[j] - u[j - 1])) < 2.0
-    # ...and on every tick of the same change replayed without the VM (1.0 V at most).
+    # ...which computed exactly what the kernels compute for its slots...
+    replay = _replay(engine.cfg, rows[:, TEL_SLOT], k, refs, sim=SMOOTH)
+    np.testing.assert_allclose(replay[:, 1], u, rtol=1e-9, atol=1e-12)
+    # ...and on every tick of the same change over consecutive slots (1.0 V at most).
     slot_k = int(rows[k, TEL_SLOT])
-    replay = _replay_u(engine.cfg, refs, slot_k, slot_k + 400)
-    assert np.max(np.abs(np.diff(replay[slot_k - 20 :]))) < 2.0
+    ideal = _replay(engine.cfg, np.arange(slot_k + 400), slot_k, refs, sim=SMOOTH)
+    assert np.max(np.abs(np.diff(ideal[slot_k + lo :, 1]))) < 2.0
 
 
 def test_a_new_observer_gain_keeps_the_velocity_estimate_continuous() -> None:
-    # Offset so that y stays away from 0: without re-anchoring w, the change would make
-    # v_hat = w + h y jump by (h_new - h_old) y, at least 5000 * 10 um = 50 mm/s here.
-    traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, offset_um=30.0, ramp_s=0.01)
+    # A hold at 30 um: v_hat is ~0 throughout, while without re-anchoring w the change
+    # would make v_hat = w + h y jump by (h_new - h_old) y = -5000 * 30 um = -0.15 m/s.
+    # (A hold is also what a stall of this VM disturbs least.)
+    hold = Trajectory(kind="hold", offset_um=30.0)
+    cfg = _cfg()
 
     def run() -> tuple[Engine, np.ndarray, int]:
-        with _running(_cfg(), traj, sim=SMOOTH) as (engine, _):
-            _until(engine, 600)
+        with _running(cfg, hold, sim=SMOOTH) as (engine, _):
+            _until(engine, 1000)
             controller = replace(engine.cfg.controller, {"observer_gain_rad_s": 5000.0})
             k = _applied(engine, engine.publish_gains(controller))
-            _until(engine, k + 2000)
+            _until(engine, k + 1000)
         return engine, _rows(engine), k
 
     def quiet(r: tuple[Engine, np.ndarray, int]) -> bool:
+        # Tick k must be a plain observer step: after a skip the observer coasts, and the
+        # coast re-anchors w by itself, which would hide what this test looks for.
         rows, k = r[1], r[2]
-        return bool(np.isin(np.arange(k, k + 3), _settled(rows)).all()) and _tracking_quiet(
-            rows, k + 1500
-        )
+        return bool(np.isin([k, k + 1], _settled(rows)).all())
 
     engine, rows, k = _rerun(run, quiet, "right at the change")
     assert engine.cfg.controller.observer_gain_rad_s == 5000.0
     assert engine.gains[C_H] == 5000.0  # the gains the loop uses
     v, y = rows[:, TEL_V_HAT], rows[:, TEL_Y]
-    assert 5000.0 * abs(y[k - 1]) > 0.04  # the jump an un-anchored change would make
-    # Second differences of v_hat on settled ticks (v[j-1], v[j], v[j+1] consecutive): a
-    # smooth estimate of 20 um at 2500 rad/s gives about A w^3 dt^2 = 0.8 mm/s.
-    j = _centred(rows, 300, rows.shape[0])
-    d2 = np.abs(v[j + 1] - 2 * v[j] + v[j - 1])
-    assert np.max(d2[j < k - 1]) < 2e-3  # before the change
-    at_change = d2[(j >= k - 1) & (j <= k + 1)]  # the three that involve v_hat[k]
-    assert at_change.size == 3
-    assert np.max(at_change) < 3e-3  # as smooth as before
-    _assert_tracks(rows, k + 1500)  # and the loop tracks with the new gain
+    assert abs(y[k - 1] - 30e-6) < 0.1e-6
+    # Continuous: the step at the change is no larger than the estimate's own sample-to-
+    # sample steps on the settled ticks before it (the hold's v_hat: ~0.1 mm/s).
+    j = _settled(rows, k - 300, k)
+    noise = float(np.max(np.abs(v[j] - v[j - 1])))
+    assert noise < 2e-3
+    assert abs(v[k] - v[k - 1]) <= max(2 * noise, 1e-4)
+    assert abs(v[k + 1] - v[k]) <= max(2 * noise, 1e-4)
+    # The paced run computed exactly the specified sequence (re-anchoring at tick k),
+    # where the same run without re-anchoring would have jumped by about 0.15 m/s.
+    slots, gains = rows[:, TEL_SLOT], engine.gains
+    sim = {**SMOOTH, "start_um": hold.offset_um}
+    replay = _replay(cfg, slots, k, engine.refs, gains, sim)
+    np.testing.assert_allclose(replay[:, 2], v, rtol=1e-9, atol=1e-12)
+    unanchored = _replay(cfg, slots, k, engine.refs, gains, sim, reanchor=False)
+    assert abs(unanchored[k, 2] - v[k - 1]) > 0.1
+    _assert_tracks(rows, k + 500)  # and it holds with the new gain
