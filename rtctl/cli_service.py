@@ -12,6 +12,7 @@ from typing import Any
 
 from rtctl.client import Client
 from rtctl.config import RtctlConfig, load_config
+from rtctl.errors import ConfigError
 
 __all__ = ["HANDLERS", "add_parsers"]
 
@@ -73,6 +74,10 @@ def add_parsers(sub: Any) -> None:
     t = sub.add_parser("set", help="set the position trajectory (blended in, no jump)")
     _client_args(t)
     _fields(t, _TRAJ_FIELDS)
+    t.add_argument("--samples-um", type=_floats, help="waveform: one period, comma-separated")
+    t.add_argument(
+        "--samples-file", type=Path, help="waveform: one period, one value (um) per line"
+    )
     g = sub.add_parser("gains", help="set controller gains (unset ones stay)")
     _client_args(g)
     _fields(g, _GAIN_FIELDS)
@@ -114,6 +119,28 @@ def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
 
 def _given(args: argparse.Namespace, fields: dict[str, type]) -> dict[str, Any]:
     return {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
+
+
+def _trajectory_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The set command's fields; an uploaded waveform from --samples-um or --samples-file."""
+    fields = _given(args, _TRAJ_FIELDS)
+    samples = args.samples_um
+    if args.samples_file is not None:
+        try:
+            samples = _floats(args.samples_file.read_text())
+        except (OSError, argparse.ArgumentTypeError) as exc:
+            raise ConfigError("--samples-file", f"{args.samples_file}: {exc}") from None
+    if samples is not None:
+        fields["samples_um"] = samples
+        fields.setdefault("kind", "waveform")
+    return fields
 
 
 def _format_status(r: dict[str, Any]) -> str:
@@ -167,7 +194,7 @@ def _cmd_safe_off(args: argparse.Namespace) -> int:
 HANDLERS = {
     "serve": _cmd_serve,
     "status": lambda a: _call(a, "status"),
-    "set": lambda a: _call(a, "set_trajectory", **_given(a, _TRAJ_FIELDS)),
+    "set": lambda a: _call(a, "set_trajectory", **_trajectory_args(a)),
     "gains": lambda a: _call(a, "set_gains", **_given(a, _GAIN_FIELDS)),
     "voltage": lambda a: _call(a, "set_voltage", **_given(a, _VOLTAGE_FIELDS)),
     "mode": lambda a: _call(a, "set_mode", mode=a.mode),

@@ -93,7 +93,7 @@ class Daemon:
             self._shutdown(server, publisher)
             if auth is not None:
                 auth.stop()
-            ctx.term()
+            ctx.destroy(linger=0)  # closes any socket left open: term() alone could block
         return self.exit_code
 
     def _supervise(self) -> None:

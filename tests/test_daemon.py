@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -249,6 +250,33 @@ def test_client_raises_command_error(service: Service) -> None:
     assert info.value.code == "bad_field" and info.value.field == "trajectory.freq_rad_s"
 
 
+def test_cli_uploads_a_waveform(service: Service, tmp_path: Path) -> None:
+    from rtctl.cli import main
+
+    period = 2 * np.pi / 2500.0
+    samples = 20.0 * np.sin(2 * np.pi * np.arange(64) / 64)
+    path = tmp_path / "wave.txt"
+    path.write_text("\n".join(f"{v:.9f}" for v in samples))
+    args = [
+        "set",
+        "--endpoint",
+        service.cmd,
+        "--samples-file",
+        str(path),
+        "--period-s",
+        f"{period:.12g}",
+        "--ramp-s",
+        "0.005",
+    ]
+    assert main(args) == 0
+    with Client(service.cmd) as c:
+        traj = c.status()["trajectory"]
+    assert traj["kind"] == "waveform" and len(traj["samples_um"]) == 64
+    assert traj["samples_um"][16] == pytest.approx(20.0)
+    bad = ["set", "--endpoint", service.cmd, "--samples-um", "1,2,nan,4", "--period-s", "0.0025"]
+    assert main(bad) == 2  # refused by the daemon, naming the field
+
+
 def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
     with Client(service.cmd) as c:
         st = c.status()
@@ -260,6 +288,8 @@ def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
         sub.setsockopt(zmq.SUBSCRIBE, b"samples")
         sub.connect(service.telemetry)
         assert sub.poll(5000)
+        for _ in service.notifications(0.05):  # drain: a full notify socket drops datagrams
+            pass
         service.proc.send_signal(signal.SIGTERM)
         last_u = None
         while sub.poll(3000):
@@ -351,7 +381,9 @@ def test_curve_keys_let_an_authorised_client_in(tmp_path: Path) -> None:
     server_pub, server_sec = zmq.auth.create_certificates(str(keys), "server")
     client_pub, client_sec = zmq.auth.create_certificates(str(keys), "client")
     (clients / "client.key").write_text(Path(client_pub).read_text())
-    port = 5600 + os.getpid() % 300
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:  # a free port
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
     config = (
         LENIENT
         + f"""[service]
@@ -361,16 +393,33 @@ curve_clients_dir = "{clients}"
 """
     )
     proc, notify = _serve(tmp_path, config)
-    try:
-        _wait_ready(notify)
+    outcome: list[str] = []
+
+    def exchange() -> None:
         spub, _ = zmq.auth.load_certificate(server_pub)
         cpub, csec = zmq.auth.load_certificate(client_sec)
         assert csec is not None
         with Client(f"tcp://127.0.0.1:{port}", 5.0, spub, (cpub, csec)) as c:
-            assert c.ping()["pong"] is True
-        with Client(f"tcp://127.0.0.1:{port}", 1.0) as c, pytest.raises(ServiceUnavailableError):
-            c.ping()  # no keys: the handshake never completes, nothing is answered
+            outcome.append("pong" if c.ping()["pong"] else "no pong")
+        with Client(f"tcp://127.0.0.1:{port}", 1.0) as c:
+            try:
+                c.ping()  # no keys: the handshake never completes, nothing is answered
+                outcome.append("answered without keys")
+            except ServiceUnavailableError:
+                outcome.append("refused")
+
+    try:
+        _wait_ready(notify)
+        worker = threading.Thread(target=exchange, daemon=True)
+        worker.start()
+        worker.join(30.0)  # bounded: a stuck handshake fails the test, never hangs it
+        assert outcome == ["pong", "refused"]
     finally:
         proc.send_signal(signal.SIGTERM)
-        proc.communicate(timeout=30)
-        notify.close()
+        try:
+            proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate(timeout=10)
+            notify.close()

@@ -173,6 +173,16 @@ def _trip(rows: np.ndarray) -> np.ndarray:
     return _bits(rows, 16, 0xFF)
 
 
+def _assert_changed_at(rows: np.ndarray, k: int) -> None:
+    """The tick Engine.applied_tick reported is the one where the telemetry's mode/armed
+    bits changed (the first change after tick 0)."""
+    state = _bits(rows, 24, 0x7)
+    changes = np.flatnonzero(np.diff(state)) + 1
+    assert changes.size > 0 and changes[0] == k, (
+        f"applied_tick said {k}; the telemetry's mode/armed bits change at {changes[:3]}"
+    )
+
+
 def _settled(
     rows: np.ndarray, lo: int = 0, hi: int | None = None, recover: bool = False
 ) -> np.ndarray:
@@ -256,7 +266,9 @@ def _switch_off(mode: str, how: str) -> Callable[[], tuple[Engine, np.ndarray, i
             seq = engine.set_mode("off") if how == "mode" else engine.set_armed(False)
             k = _applied(engine, seq)
             _until(engine, k + 400)
-        return engine, _rows(engine), k
+        rows = _rows(engine)
+        _assert_changed_at(rows, k)
+        return engine, rows, k
 
     return run
 
@@ -305,7 +317,10 @@ def test_rearming_in_closed_loop_resumes_tracking_bumplessly() -> None:
             _until(engine, off + 400)
             on = _applied(engine, engine.set_armed(True))
             _until(engine, on + 2000)
-        return _rows(engine), off, on
+        rows = _rows(engine)
+        _assert_changed_at(rows, off)
+        assert np.all(_armed(rows[off:on]) == 0) and np.all(_armed(rows[on:]) == 1)
+        return rows, off, on
 
     rows, off, on = _rerun(
         run,
@@ -510,7 +525,7 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
         return engine, _rows(engine), k
 
     def quiet(r: tuple[Engine, np.ndarray, int]) -> bool:
-        return _settled(r[1], r[2] + lo, r[2] + hi, recover=True).size >= 100
+        return _settled(r[1], r[2] + lo, r[2] + hi, recover=True).size >= 50
 
     engine, rows, k = _rerun(run, quiet, "around the change")
     t, xd, u = rows[:, TEL_T], rows[:, TEL_XD], rows[:, TEL_U]

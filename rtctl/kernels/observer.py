@@ -107,6 +107,6 @@ def observer_coast(
         x, v = rk4_step(x, v, applied_volts, dt, m)
     o[O_W] = v - h * y
     o[O_Y] = y
-    o[O_Y2] = y
+    o[O_Y2] = y - v * dt  # where the beam was one period ago: no false standstill
     o[O_V] = v
     return v

@@ -297,8 +297,9 @@ def paced_loop(
             reset_seq = params[P_RESET_SEQ]
             ctl[CTL_MODE] = mode
             ctl[CTL_ARMED] = 1 if armed else 0
-            ctl[CTL_PARAM_SEQ] = seq
             ctl[CTL_PARAM_TICK] = tick
+            # Release, last: whoever sees this sequence number sees its tick and mode too.
+            store_release(ctl, CTL_PARAM_SEQ, seq)
         y, status = read_position(fstate, istate, slot)
         u = u_prev
         s = math.nan
