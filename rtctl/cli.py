@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rtctl import cli_service, cli_telemetry
+from rtctl import cli_identify, cli_service, cli_telemetry
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
 from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
 from rtctl.reference import Trajectory
@@ -58,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
     s.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
     s.add_argument("--plant", type=Path, help="plant TOML in the model schema (mismatch)")
+    s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
     for opt, (path, typ) in _SIM_OPTIONS.items():
         s.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
     s.add_argument("--json", action="store_true", help="machine-readable output")
@@ -68,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
     r.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
     r.add_argument("--plant", type=Path, help="sim driver: plant TOML in the model schema")
+    r.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
     for opt, (path, typ) in _SIM_OPTIONS.items():
         r.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
     r.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
@@ -81,6 +83,7 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", action="store_true", help="machine-readable output")
     cli_service.add_parsers(sub)
     cli_telemetry.add_parsers(sub)
+    cli_identify.add_parsers(sub)
     return p
 
 
@@ -131,7 +134,7 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
         value = getattr(args, opt)
         if value is not None:
             _set(over, path, value)
-    cfg = load_config(args.config)
+    cfg = cli_identify.apply_model_option(load_config(args.config), args.model)
     if "config" in over:
         cfg = replace(cfg, over["config"])
     base = to_dict(cfg.trajectory)
@@ -223,6 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "probe": _cmd_probe,
         **cli_service.HANDLERS,
         **cli_telemetry.HANDLERS,
+        **cli_identify.HANDLERS,
     }
     try:
         return handlers[args.command](args)

@@ -68,6 +68,7 @@ def add_parsers(sub: Any) -> None:
     s = sub.add_parser("serve", help="run the daemon (systemd's ExecStart)")
     s.add_argument("--config", type=Path, help="rtctl TOML config")
     s.add_argument("--driver", help="override [driver] backend")
+    s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
     s.add_argument("--log-level", default="INFO")
     st = sub.add_parser("status", help="the daemon's state, trip and timing")
     _client_args(st)
@@ -168,13 +169,14 @@ def _format_status(r: dict[str, Any]) -> str:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from drivers.registry import create_driver
+    from rtctl.cli_identify import apply_model_option
     from rtctl.daemon import Daemon
     from rtctl.schema import replace
 
     logging.basicConfig(
         level=args.log_level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s"
     )
-    cfg = load_config(args.config)
+    cfg = apply_model_option(load_config(args.config), args.model)
     if args.driver:
         cfg = replace(cfg, {"driver": {"backend": args.driver}})
     driver = create_driver(cfg.driver.backend, cfg)

@@ -16,6 +16,7 @@ from typing import Any
 
 from drivers.rig_config import RigDriverConfig, check_rig_config
 from rtctl.errors import ConfigError
+from rtctl.ident.config import IdentifyConfig
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 from rtctl.schema import build, choice, flag, num, text
@@ -226,6 +227,7 @@ class RtctlConfig:
     service: ServiceConfig = field(default_factory=ServiceConfig)
     driver: DriverConfig = field(default_factory=DriverConfig)
     trajectory: Trajectory = field(default_factory=Trajectory)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
     def __post_init__(self) -> None:
         amp = self.amplifier

@@ -11,6 +11,7 @@ __all__ = [
     "ConfigError",
     "DriverError",
     "EngineError",
+    "IdentificationError",
     "RtctlError",
     "SensorCommandError",
     "ServiceUnavailableError",
@@ -76,3 +77,9 @@ class CommandError(RtctlError):
 
 class ServiceUnavailableError(RtctlError):
     """No reply within the timeout: the daemon is not running or not reachable."""
+
+
+class IdentificationError(RtctlError):
+    """An identification cannot give a trustworthy model: too little data, a response
+    that never settled, a grid that cannot separate the parameters, or a safety stop.
+    The message names the point or the parameter and what to change."""

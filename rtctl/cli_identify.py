@@ -1,0 +1,162 @@
+"""``rtctl identify``: measure the beam's nonlinear coefficients (PAPER.md section 4.2).
+
+Sweeps sine voltages through the paced loop on the configured driver (or refits a points
+file with ``--fit-only``), fits wn, xi, k1, k2 and mu1 to amplitude and phase, and writes
+model.toml (for ``--model`` of sim, run and serve), points.csv, report.json and the
+frequency-response plots into ``--out-dir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from rtctl.config import RtctlConfig, load_config, load_model
+from rtctl.errors import ConfigError
+from rtctl.schema import build, replace, to_dict
+
+__all__ = ["HANDLERS", "add_parsers", "apply_model_option"]
+
+# option -> field of [identify]; lists are comma-separated
+_LISTS = {"freqs": "freqs_rad_s", "amplitudes": "amplitudes_v"}
+_NUMBERS: dict[str, type] = {
+    "settle_timeout_s": float,
+    "settle_tol": float,
+    "measure_periods": int,
+    "max_response_um": float,
+    "sensor_delay_us": float,
+}
+
+
+def add_parsers(sub: Any) -> None:
+    p = sub.add_parser("identify", help="sweep sines, fit wn, xi, k1, k2, mu1 (paper 4.2)")
+    p.add_argument("--config", type=Path, help="rtctl TOML config (its [identify], limits)")
+    p.add_argument("--model", type=Path, help="prior model TOML (its [actuator] sets b)")
+    p.add_argument("--driver", help="driver backend (default: the config's driver.backend)")
+    p.add_argument("--plant", type=Path, help="sim driver: the plant to identify (TOML)")
+    p.add_argument("--noise-nm", type=float, help="sim driver: sensor noise, nm rms")
+    p.add_argument("--seed", type=int, help="sim driver: noise seed")
+    p.add_argument("--freqs", help="comma-separated rad/s (default: the paper's five)")
+    p.add_argument("--amplitudes", help="comma-separated volts (default: nine levels)")
+    for name, typ in _NUMBERS.items():
+        p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ)
+    p.add_argument("--fit-k2", choices=("auto", "fit", "hold"))
+    p.add_argument("--out-dir", type=Path, default=Path("identification"))
+    p.add_argument("--fit-only", type=Path, metavar="POINTS_CSV", help="refit saved points")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
+    p.add_argument("--json", action="store_true", help="machine-readable summary")
+
+
+def apply_model_option(cfg: RtctlConfig, model_file: Path | None) -> RtctlConfig:
+    """``cfg`` with its [model] replaced by a model TOML (``--model``), validated whole."""
+    if model_file is None:
+        return cfg
+    return replace(cfg, {"model": to_dict(load_model(model_file))})
+
+
+def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    over: dict[str, Any] = {}
+    for opt, name in _LISTS.items():
+        raw = getattr(args, opt)
+        if raw is not None:
+            try:
+                over[name] = [float(x) for x in raw.split(",") if x.strip()]
+            except ValueError:
+                raise ConfigError(
+                    f"identify.{name} (--{opt})", f"{raw!r}: numbers, comma-separated"
+                ) from None
+    for name in (*_NUMBERS, "fit_k2"):
+        value = getattr(args, name)
+        if value is not None:
+            over[name] = value
+    return over
+
+
+def _driver(args: argparse.Namespace, cfg: RtctlConfig) -> Any:
+    from drivers.registry import create_driver
+
+    backend = args.driver or cfg.driver.backend
+    sim_opts = {"noise_nm": args.noise_nm, "seed": args.seed, "plant": args.plant}
+    if backend != "sim":
+        given = [k for k, v in sim_opts.items() if v is not None]
+        if given:
+            raise ConfigError(f"--{given[0].replace('_', '-')}", "only the sim driver takes it")
+        return create_driver(backend, cfg)
+    from drivers.sim import SimDriverConfig
+
+    env = to_dict(cfg.driver.sim)
+    if args.noise_nm is not None:
+        env["sensor"]["noise_nm_rms"] = args.noise_nm
+    if args.seed is not None:
+        env["seed"] = args.seed
+    plant = load_model(args.plant) if args.plant else None
+    return create_driver("sim", cfg, build(SimDriverConfig, env, "driver.sim"), plant)
+
+
+def _cmd_identify(args: argparse.Namespace) -> int:
+    from rtctl.ident.files import read_points
+    from rtctl.ident.run import fit_points, identify
+
+    cfg = apply_model_option(load_config(args.config), args.model)
+    over = _identify_overrides(args)
+    if over:
+        cfg = replace(cfg, {"identify": over})
+    icfg = cfg.identify
+    say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    if args.fit_only:
+        ident = fit_points(
+            cfg, icfg, read_points(args.fit_only), args.out_dir, say, not args.no_plots
+        )
+    else:
+        rt = cfg.realtime
+        if args.no_realtime:
+            rt = replace(rt, {"sched_fifo": False, "lock_memory": False, "cpu_dma_latency": False})
+        driver = _driver(args, cfg)
+        with driver:
+            ident = identify(cfg, driver, icfg, args.out_dir, rt, say, not args.no_plots)
+    doc = {"files": {k: str(v) for k, v in ident.files.items()}, **ident.report}
+    if args.json:
+        print(json.dumps(doc, indent=2, allow_nan=False))
+    else:
+        print(_format(doc))
+    return 0
+
+
+def _format(doc: dict[str, Any]) -> str:
+    e = doc["errors"]
+    d = doc["dynamics"]
+    prior = doc["prior_dynamics"]
+    rel = doc["rel_std"]
+    names = {
+        "natural_freq_rad_s": "wn",
+        "damping_ratio": "xi",
+        "k1_modal": "k1",
+        "k2_modal": "k2",
+        "mu1_modal": "mu1",
+    }
+    lines = ["identified (modal units of [model.dynamics]; +- one standard error):"]
+    for key, short in names.items():
+        held = short == "k2" and doc["k2_held"]
+        unc = "held" if held else f"+- {rel[short] * 100:.2g} %"
+        lines.append(f"  {short:4s} {d[key]:12.5g}   {unc:12s} (prior {prior[key]:.5g})")
+    lines.append(
+        f"model error: amplitude mean {e['amplitude_error_mean_pct']:.2f} %, max "
+        f"{e['amplitude_error_max_pct']:.2f} % (paper: {doc['paper_errors']['mean_pct']} %, "
+        f"{doc['paper_errors']['max_pct']} %); phase mean {e['phase_error_mean_deg']:.2f} deg, "
+        f"max {e['phase_error_max_deg']:.2f} deg"
+    )
+    lines.append(
+        f"linear model: amplitude mean {e['linear_amplitude_error_mean_pct']:.1f} %, max "
+        f"{e['linear_amplitude_error_max_pct']:.1f} %"
+    )
+    lines += [f"note: {n}" for n in doc["notes"]]
+    lines += [f"wrote {k}: {v}" for k, v in doc["files"].items()]
+    lines.append(f"use it: rtctl sim --model {doc['files']['model']} (or run, serve)")
+    return "\n".join(lines)
+
+
+HANDLERS = {"identify": _cmd_identify}

@@ -1,0 +1,116 @@
+"""What an identification leaves behind: the parameter file, the points, the report.
+
+The parameter file is a model TOML ([actuator], [dynamics]): ``rtctl sim --model``,
+``rtctl run --model`` and ``rtctl serve --model`` take it as the controller's model, and
+``rtctl sim --plant`` as a plant. It keeps the [actuator] the fit used, because the input
+gain b comes from it and the fitted damping is only right together with that b. The fit's
+figures go in comments at its top, so the file says where it came from.
+
+The points file is CSV, one measured steady state per row, so a fit can be redone
+(``rtctl identify --fit-only``) without driving the actuator again.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from rtctl.config import ModelConfig, load_model
+from rtctl.errors import ConfigError
+from rtctl.ident.fit import FitResult
+from rtctl.ident.sweep import MeasuredPoint
+from rtctl.model import modal_model
+from rtctl.schema import replace, to_dict
+
+__all__ = ["fitted_model", "read_points", "write_model", "write_points", "write_report"]
+
+_POINT_FIELDS = [f.name for f in dataclasses.fields(MeasuredPoint)]
+_REQUIRED_COLUMNS = ("freq_rad_s", "voltage_v", "applied_v", "amplitude_um", "lag_rad")
+
+
+def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
+    """``base`` with the fitted dynamics, in the modal units of the configuration
+    (tip coefficients times phi1(l)^2 or ^4); validated like any model file."""
+    phi = modal_model(base).tip_mode_phi_l
+    p = fit.params
+    dyn = {
+        "natural_freq_rad_s": p.wn_rad_s,
+        "damping_ratio": p.xi,
+        "k1_modal": p.k1_per_s2_m2 * phi**2,
+        "k2_modal": p.k2_per_s2_m4 * phi**4,
+        "mu1_modal": p.mu1_per_s_m2 * phi**2,
+    }
+    return replace(base, {"dynamics": dyn}, "identified")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, int):
+        return str(v)
+    return json.dumps(v)  # a TOML basic string is a JSON string
+
+
+def write_model(path: Path, model: ModelConfig, header: list[str]) -> None:
+    """The model as TOML, with ``header`` as comment lines; read back to check it."""
+    lines = [f"# {h}" if h else "#" for h in header]
+    for section, values in to_dict(model).items():
+        lines += ["", f"[{section}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    if load_model(path) != model:
+        raise ConfigError(str(path), "the written model does not read back identically")
+
+
+def write_points(path: Path, points: list[MeasuredPoint]) -> None:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(_POINT_FIELDS)
+        for p in points:
+            w.writerow([repr(getattr(p, f)) for f in _POINT_FIELDS])
+
+
+def read_points(path: Path) -> list[MeasuredPoint]:
+    """Points written by ``write_points`` (extra columns ignored, optional ones defaulted);
+    a malformed file names its line and column."""
+    try:
+        fh = path.open(newline="")
+    except FileNotFoundError:
+        raise ConfigError(str(path), "file not found") from None
+    with fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ConfigError(str(path), "no points (a header and one row per point expected)")
+    missing = [c for c in _REQUIRED_COLUMNS if c not in rows[0]]
+    if missing:
+        raise ConfigError(str(path), f"missing column(s) {', '.join(missing)}")
+    types = {f.name: f.type for f in dataclasses.fields(MeasuredPoint)}
+    out = []
+    for n, row in enumerate(rows, start=2):
+        values: dict[str, Any] = {}
+        for name in _POINT_FIELDS:
+            raw = row.get(name)
+            if raw is None or raw == "":
+                if name in _REQUIRED_COLUMNS:
+                    raise ConfigError(f"{path}:{n}:{name}", "empty: a number is required")
+                continue
+            try:
+                values[name] = int(raw) if types[name] in (int, "int") else float(raw)
+            except ValueError:
+                raise ConfigError(f"{path}:{n}:{name}", f"{raw!r} is not a number") from None
+            if not math.isfinite(values[name]):
+                raise ConfigError(f"{path}:{n}:{name}", f"{raw!r} is not finite")
+        defaults = {f: 0.0 for f in ("settle_s", "amplitude_spread", "lag_spread_rad")}
+        defaults |= {"peak_um": values["amplitude_um"], "residual_um": 0.0}
+        out.append(MeasuredPoint(**{**defaults, **values}))
+    return out
+
+
+def write_report(path: Path, doc: dict[str, Any]) -> None:
+    path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")

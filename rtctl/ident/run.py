@@ -1,0 +1,181 @@
+"""``rtctl identify`` end to end: sweep on a driver, fit, write the files, report.
+
+The sweep runs the same paced loop as ``rtctl run`` (an Engine in open_loop on the
+driver), so the timing, the limits and the trips are the ones the controller will have.
+The points are written before the fit, also when the sweep stops early, so nothing that
+was measured is lost.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.base import Driver
+from rtctl.config import RtctlConfig
+from rtctl.engine import Engine
+from rtctl.errors import IdentificationError, RtctlError
+from rtctl.ident.config import IdentifyConfig
+from rtctl.ident.files import fitted_model, write_model, write_points, write_report
+from rtctl.ident.fit import FitResult, fit_model
+from rtctl.ident.sweep import MeasuredPoint, SweepResult, check_grid, sweep
+from rtctl.model import modal_model
+from rtctl.realtime import RealtimeConfig
+from rtctl.reference import Trajectory
+from rtctl.schema import to_dict
+
+__all__ = [
+    "PAPER_ERROR_MAX_PCT",
+    "PAPER_ERROR_MEAN_PCT",
+    "Identification",
+    "fit_points",
+    "identify",
+]
+
+PAPER_ERROR_MEAN_PCT = 5.5  # section 4.2: the model's error inside the identified region
+PAPER_ERROR_MAX_PCT = 7.0
+
+MODEL_FILE = "model.toml"
+POINTS_FILE = "points.csv"
+REPORT_FILE = "report.json"
+
+
+@dataclass
+class Identification:
+    """What an identification produced: its points, its fit, the files written."""
+
+    points: list[MeasuredPoint]
+    fit: FitResult
+    files: dict[str, Path] = field(default_factory=dict)
+    report: dict[str, Any] = field(default_factory=dict)
+    sweep: SweepResult | None = None
+
+
+Progress = Callable[[str], None]
+
+
+def identify(
+    cfg: RtctlConfig,
+    driver: Driver,
+    icfg: IdentifyConfig,
+    out_dir: Path,
+    realtime: RealtimeConfig | None = None,
+    progress: Progress | None = None,
+    plots: bool = True,
+) -> Identification:
+    """Sweep ``icfg``'s grid on ``driver`` (opened here if it is not), then fit."""
+    say = progress or (lambda _: None)
+    check_grid(cfg, icfg)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    engine = Engine(cfg, driver, Trajectory(kind="hold"), realtime, mode="off", armed=False)
+    say(f"compiling and starting the loop on {driver.backend} ...")
+    engine.start()
+    try:
+        result = sweep(engine, cfg, icfg, say)
+    finally:
+        engine.stop()
+    stats = engine.stats()
+    points_path = out_dir / POINTS_FILE
+    write_points(points_path, result.points)
+    if result.stopped:
+        raise IdentificationError(
+            f"{result.stopped} ({len(result.points)} point(s) kept in {points_path}; "
+            "`rtctl identify --fit-only` fits them)"
+        )
+    say(
+        f"swept {len(result.points)} points in {result.elapsed_s:.1f} s "
+        f"({stats.skipped_slots} skipped slots); fitting ..."
+    )
+    ident = fit_points(cfg, icfg, result.points, out_dir, say, plots)
+    ident.sweep = result
+    ident.files["points"] = points_path
+    ident.report["sweep"] = {
+        "elapsed_s": result.elapsed_s,
+        "notes": result.notes,
+        "skipped_slots": stats.skipped_slots,
+        "missed_ticks": stats.missed,
+        "driver": driver.backend,
+    }
+    write_report(ident.files["report"], ident.report)
+    return ident
+
+
+def fit_points(
+    cfg: RtctlConfig,
+    icfg: IdentifyConfig,
+    points: list[MeasuredPoint],
+    out_dir: Path,
+    progress: Progress | None = None,
+    plots: bool = True,
+) -> Identification:
+    """Fit ``points`` with ``cfg.model`` as the prior; write model, report and plots."""
+    say = progress or (lambda _: None)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    fit = fit_model(points, modal_model(cfg.model), icfg)
+    fit_s = time.perf_counter() - t0
+    for note in fit.notes:
+        say(note)
+    model = fitted_model(cfg.model, fit)
+    summary = fit.summary()
+    files = {"model": out_dir / MODEL_FILE, "report": out_dir / REPORT_FILE}
+    write_model(files["model"], model, _header(fit, points, summary))
+    report: dict[str, Any] = {
+        "machine": platform.node(),
+        "points": len(points),
+        "fit_s": fit_s,
+        "iterations": fit.iterations,
+        "dynamics": to_dict(model.dynamics),
+        "prior_dynamics": to_dict(cfg.model.dynamics),
+        "rel_std": fit.rel_std,
+        "k2_held": fit.k2_held,
+        "notes": fit.notes,
+        "errors": summary,
+        "paper_errors": {"mean_pct": PAPER_ERROR_MEAN_PCT, "max_pct": PAPER_ERROR_MAX_PCT},
+        "tip_params": asdict(fit.params),
+    }
+    if plots:
+        files.update(_plots(points, fit, out_dir, say))
+    write_report(files["report"], report)
+    return Identification(points=points, fit=fit, files=files, report=report)
+
+
+def _plots(
+    points: list[MeasuredPoint], fit: FitResult, out_dir: Path, say: Progress
+) -> dict[str, Path]:
+    try:
+        from rtctl.ident.plot import plot_identification
+
+        paths = plot_identification(points, fit, out_dir)
+    except RtctlError as exc:  # matplotlib missing: the fit stands, say what is absent
+        say(f"no plots: {exc}")
+        return {}
+    return {p.stem: p for p in paths}
+
+
+def _header(fit: FitResult, points: list[MeasuredPoint], s: dict[str, float]) -> list[str]:
+    freqs = sorted({p.freq_rad_s for p in points})
+    volts = sorted({p.voltage_v for p in points})
+    rel = fit.rel_std
+    return [
+        "Identified by `rtctl identify` (PAPER.md section 4.2): amplitude and phase fit.",
+        f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')} on {platform.node()}: {len(points)} points, "
+        f"{len(freqs)} frequencies {freqs[0]:g}..{freqs[-1]:g} rad/s, {len(volts)} voltages "
+        f"{volts[0]:g}..{volts[-1]:g} V.",
+        f"Model error: amplitude mean {s['amplitude_error_mean_pct']:.2f} %, max "
+        f"{s['amplitude_error_max_pct']:.2f} % (paper: {PAPER_ERROR_MEAN_PCT} %, "
+        f"{PAPER_ERROR_MAX_PCT} %); phase max {s['phase_error_max_deg']:.2f} deg.",
+        "Standard errors: "
+        + ", ".join(f"{n} {_pct(rel[n])}" for n in ("wn", "xi", "k1", "mu1"))
+        + (", k2 held (not identifiable)" if fit.k2_held else f", k2 {_pct(rel['k2'])}"),
+        "The fitted damping belongs with this [actuator] (it sets the input gain b).",
+    ]
+
+
+def _pct(x: float) -> str:
+    return f"{x * 100:.2g} %" if math.isfinite(x) else "n/a"

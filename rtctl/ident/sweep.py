@@ -1,0 +1,340 @@
+"""The identification sweep: sine voltages through the paced loop in open-loop mode.
+
+At each frequency the amplitudes go upwards (the path matters near a softening jump, as
+on the rig). Each point: blend into the new sine, wait until consecutive windows agree
+(``SettleDetector``), then average ``measure_periods`` periods. The loop does the driving
+and the limiting; this module only publishes voltage references and reads telemetry.
+
+Safety: before a point whose linear extrapolation from the last one at that frequency
+exceeds ``max_response_um``, the rest of that frequency is skipped; a sample beyond it
+ramps the voltage to 0 and ends the sweep. The loop's own position limit trips beyond
+``limits.position_limit_um`` whatever this module does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rtctl.config import RtctlConfig
+from rtctl.engine import Engine
+from rtctl.errors import ConfigError, IdentificationError
+from rtctl.ident.config import IdentifyConfig
+from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
+from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
+from rtctl.reference import VoltageWave
+
+__all__ = ["MeasuredPoint", "SweepResult", "check_grid", "sweep"]
+
+_POLL_S = 0.005  # how often the sweep drains the ring (the ring holds seconds of rows)
+
+
+@dataclass(frozen=True)
+class MeasuredPoint:
+    """One steady state: the tip's fundamental against the voltage acting on the beam."""
+
+    freq_rad_s: float
+    voltage_v: float  # commanded amplitude
+    applied_v: float  # fundamental of the voltage on the beam (written, after the hold)
+    amplitude_um: float
+    lag_rad: float  # phase lag of the tip behind the applied voltage, in (-pi, pi]
+    settle_s: float  # loop time from the end of the blend to the steady state
+    amplitude_spread: float  # relative std of the amplitude over the measurement windows
+    lag_spread_rad: float
+    peak_um: float  # largest |tip| seen while measuring
+    residual_um: float  # rms of what the fundamental does not explain
+    skipped_slots: int = 0  # slots the loop skipped during this point (output held)
+    retries: int = 0  # measurements taken again because they disagreed with themselves
+
+
+@dataclass
+class SweepResult:
+    points: list[MeasuredPoint]
+    notes: list[str] = field(default_factory=list)  # skipped points and why
+    stopped: str = ""  # why the sweep ended early ("" when it ran through)
+    safety_stop: bool = False  # it ended on identify.max_response_um
+    elapsed_s: float = 0.0
+
+
+Progress = Callable[[str], None]
+
+
+def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
+    """Refuse, before anything moves, a grid the loop could not play or limits that do
+    not hold each other."""
+    lim = cfg.limits
+    vmax = min(abs(lim.voltage_min_v), lim.voltage_max_v)
+    for i, v in enumerate(icfg.amplitudes_v):
+        if v > vmax:
+            raise ConfigError(
+                "identify.amplitudes_v",
+                f"element [{i}] = {v:g} V is beyond the voltage limits "
+                f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V: allowed up to {vmax:g} V",
+            )
+    nyquist = math.pi * cfg.loop.rate_hz
+    for i, w in enumerate(icfg.freqs_rad_s):
+        if w > nyquist / 4.0:
+            raise ConfigError(
+                "identify.freqs_rad_s",
+                f"element [{i}] = {w:g} rad/s: allowed up to {nyquist / 4.0:g} rad/s "
+                f"(8 samples a period at {cfg.loop.rate_hz:g} Hz)",
+            )
+    if icfg.max_response_um > lim.position_limit_um:
+        raise ConfigError(
+            "identify.max_response_um",
+            f"{icfg.max_response_um:g} um: allowed up to limits.position_limit_um = "
+            f"{lim.position_limit_um:g} um",
+        )
+
+
+class _Rows:
+    """The engine's telemetry ring, drained by the sweep alone: rows of (slot, time s,
+    position m, voltage V)."""
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+        self._buf = np.zeros((0, 4))
+
+    def drain(self, from_tick: int) -> None:
+        rows = self._engine.ring.drain()
+        if rows.shape[0]:
+            new = rows[rows[:, TEL_SEQ] >= from_tick][:, [TEL_SLOT, TEL_T, TEL_Y, TEL_U]]
+            self._buf = np.concatenate([self._buf, new])
+
+    def discard(self) -> None:
+        self._engine.ring.drain()
+        self._buf = np.zeros((0, 4))
+
+    def __len__(self) -> int:
+        return int(self._buf.shape[0])
+
+    def take(self, n: int) -> np.ndarray:
+        out, self._buf = self._buf[:n], self._buf[n:]
+        return out
+
+
+class _Sweep:
+    def __init__(
+        self, engine: Engine, cfg: RtctlConfig, icfg: IdentifyConfig, progress: Progress
+    ) -> None:
+        self.engine = engine
+        self.cfg = cfg
+        self.icfg = icfg
+        self.progress = progress
+        self.dt = cfg.loop.dt_s
+        # The written voltage acts over [t_k + d dt, t_k + (d + 1) dt]: its fundamental
+        # lags the samples by (d + 1/2) dt; the sensor's latency delays the tip's.
+        self.delay_s = (cfg.loop.computation_delay_samples + 0.5) * self.dt
+        self.delay_s += icfg.sensor_delay_us * 1e-6
+        self.rows = _Rows(engine)
+        self._from_tick = 0
+
+    def _check_loop(self, where: str) -> None:
+        if self.engine.tripped:
+            st = self.engine.status()
+            raise IdentificationError(f"the loop tripped ({st.trip_reason}) {where}")
+        if not self.engine.running:
+            raise IdentificationError(f"the loop stopped {where}")
+
+    def _apply(self, wave: VoltageWave) -> int:
+        seq = self.engine.publish_voltage(wave, self.icfg.blend_s)
+        tick = self.engine.applied_tick(seq, timeout_s=2.0)
+        if tick is None:
+            self._check_loop("while applying a point")
+            raise IdentificationError("the loop did not take the new voltage within 2 s")
+        return tick
+
+    def _windows(self, n_rows: int, what: str, limit_s: float) -> np.ndarray:
+        """Wait for ``n_rows`` rows (loop time allows ``limit_s``); returns them."""
+        wall_deadline = time.monotonic() + 3.0 * limit_s + 5.0
+        while len(self.rows) < n_rows:
+            self._check_loop(what)
+            if time.monotonic() > wall_deadline:
+                raise IdentificationError(f"no telemetry for {what} (the ring stalled)")
+            time.sleep(_POLL_S)
+            self.rows.drain(self._from_tick)
+        return self.rows.take(n_rows)
+
+    def _guard(self, rows: np.ndarray, where: str) -> float:
+        peak_um = float(np.max(np.abs(rows[:, 2]))) * 1e6
+        if peak_um > self.icfg.max_response_um:
+            self.safe_off()
+            raise _SafetyStopError(
+                f"{peak_um:.1f} um at {where} exceeds identify.max_response_um = "
+                f"{self.icfg.max_response_um:g} um: voltage ramped to 0, sweep stopped"
+            )
+        return peak_um
+
+    def safe_off(self) -> None:
+        """Blend the voltage to 0 V and wait for the blend to end (bounded)."""
+        tick = self._apply(VoltageWave(kind="hold"))
+        self.engine.wait_for("tick", tick + math.ceil(self.icfg.blend_s / self.dt) + 1, 2.0)
+
+    @staticmethod
+    def _skipped(rows: np.ndarray) -> int:
+        """Slots the loop skipped within these rows: the output held its last value."""
+        return int(np.sum(np.diff(rows[:, 0]) - 1.0))
+
+    def _spread(self, rows: np.ndarray, n_win: int, w: float) -> float:
+        """The settle detector's figure over the measurement's own windows."""
+        parts = range(0, rows.shape[0] - n_win + 1, n_win)
+        det = SettleDetector(len(parts), self.icfg.settle_tol)
+        for i in parts:
+            det.add(fundamental(rows[i : i + n_win, 1], rows[i : i + n_win, 2], w))
+        return det.drift
+
+    def point(self, w: float, volts: float) -> MeasuredPoint:
+        """Settle, then measure; a measurement that does not agree with itself (a loop
+        stall kicked the beam while it ran) is taken again once the response settled."""
+        icfg = self.icfg
+        where = f"{w:g} rad/s, {volts:g} V"
+        tick = self._apply(
+            VoltageWave(kind="sine", amplitude_v=volts, freq_rad_s=w, ramp_s=icfg.blend_s)
+        )
+        self._from_tick = tick + math.ceil(icfg.blend_s / self.dt)
+        self.rows.discard()
+        n_win = math.ceil(icfg.window_periods * 2.0 * math.pi / (w * self.dt))
+        n_meas = max(math.ceil(icfg.measure_periods * 2.0 * math.pi / (w * self.dt)), n_win)
+        det = SettleDetector(icfg.settle_windows, icfg.settle_tol)
+        t_start = math.nan
+        skipped = retries = 0
+        wall_deadline = time.monotonic() + 3.0 * icfg.settle_timeout_s + 5.0
+        while True:
+            rows = self._windows(n_win, f"settling at {where}", icfg.settle_timeout_s)
+            self._guard(rows, where)
+            skipped += self._skipped(rows)
+            if math.isnan(t_start):
+                t_start = float(rows[0, 1])
+            if det.add(fundamental(rows[:, 1], rows[:, 2], w)):
+                meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
+                peak_um = self._guard(meas, where)
+                skipped += self._skipped(meas)
+                if self._spread(meas, n_win, w) <= icfg.settle_tol:
+                    break
+                retries += 1
+                det = SettleDetector(icfg.settle_windows, icfg.settle_tol)
+                rows = meas
+            if rows[-1, 1] - t_start > icfg.settle_timeout_s or time.monotonic() > wall_deadline:
+                stalls = f"; the loop skipped {skipped} slots meanwhile" if skipped else ""
+                raise IdentificationError(
+                    f"the response at {where} did not settle within identify.settle_timeout_s "
+                    f"= {icfg.settle_timeout_s:g} s: its last {icfg.settle_windows} windows "
+                    f"differ by {min(det.drift, 9.99) * 100:.2g} % (identify.settle_tol = "
+                    f"{icfg.settle_tol * 100:g} %){stalls}; raise the timeout or the "
+                    "tolerance, check the loop's timing (`rtctl status`), or look for a "
+                    "disturbance at a nearby frequency"
+                )
+        settle_s = float(meas[0, 1]) - t_start
+        return self._reduce(w, volts, meas, n_win, settle_s, peak_um, skipped, retries)
+
+    def _reduce(
+        self,
+        w: float,
+        volts: float,
+        rows: np.ndarray,
+        n_win: int,
+        settle_s: float,
+        peak: float,
+        skipped: int,
+        retries: int,
+    ) -> MeasuredPoint:
+        t, y, u = rows[:, 1], rows[:, 2], rows[:, 3]
+        fy = fundamental(t, y, w)
+        fu = fundamental(t, u, w)
+        lag = fy.lag_behind(fu) - w * self.delay_s
+        hold_gain = _sinc(0.5 * w * self.dt)  # the zero-order hold's gain at w
+        parts = [
+            (fundamental(t[i : i + n_win], y[i : i + n_win], w), i)
+            for i in range(0, rows.shape[0] - n_win + 1, n_win)
+        ]
+        amps = np.array([f.amplitude for f, _ in parts])
+        lags = np.unwrap(np.array([_lag(f, fu) for f, _ in parts]))
+        return MeasuredPoint(
+            freq_rad_s=w,
+            voltage_v=volts,
+            applied_v=fu.amplitude * hold_gain,
+            amplitude_um=fy.amplitude * 1e6,
+            lag_rad=math.atan2(math.sin(lag), math.cos(lag)),
+            settle_s=settle_s,
+            amplitude_spread=float(np.std(amps) / np.mean(amps)) if len(amps) > 1 else 0.0,
+            lag_spread_rad=float(np.std(lags)) if len(lags) > 1 else 0.0,
+            peak_um=peak,
+            residual_um=fy.residual_rms * 1e6,
+            skipped_slots=skipped,
+            retries=retries,
+        )
+
+
+class _SafetyStopError(Exception):
+    """A safety stop inside the sweep (caught there, reported as ``stopped``)."""
+
+
+def _lag(f: Fundamental, ref: Fundamental) -> float:
+    return f.lag_behind(ref)
+
+
+def _sinc(x: float) -> float:
+    return math.sin(x) / x if x != 0.0 else 1.0
+
+
+def sweep(
+    engine: Engine,
+    cfg: RtctlConfig,
+    icfg: IdentifyConfig,
+    progress: Progress | None = None,
+) -> SweepResult:
+    """Run the grid on a started engine (any mode: this sets open_loop and arms it), and
+    leave it off with the voltage ramped to 0. A point that does not settle, a loop that
+    trips and a safety stop end the sweep with ``stopped`` saying why, and the points
+    measured until then kept."""
+    check_grid(cfg, icfg)
+    say = progress or (lambda _: None)
+    sw = _Sweep(engine, cfg, icfg, say)
+    result = SweepResult(points=[])
+    t0 = time.monotonic()
+    engine.publish_voltage(VoltageWave(kind="hold"), icfg.blend_s)
+    engine.set_mode("open_loop")
+    engine.set_armed(True)
+    n_total = icfg.points
+    done = 0
+    try:
+        for w in icfg.freqs_rad_s:
+            last: MeasuredPoint | None = None
+            for k, volts in enumerate(sorted(icfg.amplitudes_v)):
+                if last is not None:
+                    predicted = last.amplitude_um * volts / last.voltage_v
+                    if predicted > icfg.max_response_um:
+                        rest = len(icfg.amplitudes_v) - k
+                        note = (
+                            f"{w:g} rad/s: skipped {rest} amplitude(s) from {volts:g} V: "
+                            f"about {predicted:.0f} um expected, over identify.max_response_um"
+                        )
+                        result.notes.append(note)
+                        say(note)
+                        done += rest
+                        break
+                last = sw.point(w, volts)
+                result.points.append(last)
+                done += 1
+                say(
+                    f"[{done}/{n_total}] {w:g} rad/s {volts:g} V: {last.amplitude_um:.2f} um, "
+                    f"lag {math.degrees(last.lag_rad):.1f} deg (settled in "
+                    f"{last.settle_s * 1e3:.0f} ms"
+                    + (f", {last.retries} retries" if last.retries else "")
+                    + ")"
+                )
+    except (_SafetyStopError, IdentificationError) as stop:
+        result.stopped = str(stop)
+        result.safety_stop = isinstance(stop, _SafetyStopError)
+        say(result.stopped)
+    finally:
+        if engine.running and not engine.tripped:
+            sw.safe_off()
+            engine.set_mode("off")
+            engine.set_armed(False)
+        result.elapsed_s = time.monotonic() - t0
+    return result

@@ -1,0 +1,186 @@
+"""Harmonic balance, the fundamental, and the fit, without the paced loop.
+
+The harmonic balance is checked against an independent time-domain integration (scipy's
+DOP853 on eq. (21)); the fit against points the harmonic balance generates for a plant
+that is not the prior, with noise on amplitude and phase.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rtctl.config import ModelConfig
+from rtctl.errors import IdentificationError
+from rtctl.ident.config import IdentifyConfig
+from rtctl.ident.fit import fit_model
+from rtctl.ident.fundamental import SettleDetector, fundamental
+from rtctl.ident.harmonic import TipParams, equation_error_fit, response, response_branches
+from rtctl.ident.sweep import MeasuredPoint
+from rtctl.model import modal_model
+from rtctl.schema import replace
+
+PRIOR = modal_model(ModelConfig())
+# A beam unlike the prior: stiffer, more damped, 30 % less softening, 25 % more mu1.
+PLANT_CFG = replace(
+    ModelConfig(),
+    {
+        "dynamics": {
+            "natural_freq_rad_s": 2700.0,
+            "damping_ratio": 0.013,
+            "k1_modal": -4.86e17,
+            "k2_modal": 1.2e28,
+            "mu1_modal": 7.85e13,
+        }
+    },
+)
+PLANT = TipParams.of(modal_model(PLANT_CFG))
+FREQS = (2512.0, 2580.0, 2637.0, 2680.0, 2736.0)
+
+
+VOLTS = IdentifyConfig().amplitudes_v
+
+
+def _points(p: TipParams, freqs=FREQS, volts=VOLTS, noise=0.0, seed=0):
+    """The sweep's points as the harmonic balance predicts them: amplitudes upwards at
+    each frequency, each on the branch nearest the previous one (the path on the rig)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for w in freqs:
+        last = None
+        for v in volts:
+            amp, lag = response(p, w, v, near_m=last)
+            last = amp
+            amp *= 1.0 + noise * rng.standard_normal()
+            lag += noise * rng.standard_normal()
+            out.append(MeasuredPoint(w, v, v, amp * 1e6, lag, 0.1, 0.0, 0.0, amp * 1e6, 0.0))
+    return out
+
+
+def _rk4_reference(p: TipParams, w: float, volts: float, amp0: float, lag0: float):
+    """Steady state of eq. (21) in the time domain, started on the harmonic-balance
+    orbit, after 200 periods: (amplitude m, lag rad) of the fundamental."""
+    from scipy.integrate import solve_ivp
+
+    def rhs(t, s):
+        x, v = s
+        x2 = x * x
+        acc = -(p.mu_per_s + p.mu1_per_s_m2 * x2) * v
+        acc -= x * (p.wn_rad_s**2 + x2 * (p.k1_per_s2_m2 + p.k2_per_s2_m4 * x2))
+        return [v, acc + p.b_m_s2_per_v * volts * math.cos(w * t)]
+
+    period = 2 * math.pi / w
+    s0 = [amp0 * math.cos(lag0), amp0 * w * math.sin(lag0)]
+    sol = solve_ivp(
+        rhs,
+        (0, 200 * period),
+        s0,
+        method="DOP853",
+        rtol=1e-10,
+        atol=1e-15,
+        t_eval=np.linspace(180 * period, 200 * period, 4000, endpoint=False),
+    )
+    f = fundamental(sol.t, sol.y[0], w)
+    return f.amplitude, -f.phase_rad
+
+
+@pytest.mark.parametrize(("w", "volts"), [(2637.0, 3.0), (2512.0, 3.0), (2736.0, 1.0)])
+def test_harmonic_balance_matches_the_time_domain_within_half_a_percent(w, volts):
+    p = TipParams.of(PRIOR)
+    amp, lag = response(p, w, volts)
+    amp_td, lag_td = _rk4_reference(p, w, volts, amp, lag)
+    # Measured: 0.07 %, 0.29 %, 0.02 % and under 0.2 deg: the third harmonic is small.
+    assert abs(amp / amp_td - 1.0) < 0.005
+    assert abs(math.degrees(lag - lag_td)) < 0.3
+
+
+def test_the_softening_jump_has_three_branches_and_the_linear_model_one():
+    p = TipParams.of(PRIOR)
+    branches = [b for b in response_branches(p, 2512.0, 2.0) if b[0] < 150e-6]
+    assert [round(b[0] * 1e6, 1) for b in branches] == [34.7, 60.0, 84.9]
+    assert len(response_branches(p.linear(), 2512.0, 2.0)) == 1
+    # Linear resonance amplitude b V / (mu wn) at wn, lag 90 deg.
+    amp, lag = response(p.linear(), p.wn_rad_s, 0.1)
+    assert amp == pytest.approx(p.b_m_s2_per_v * 0.1 / (p.mu_per_s * p.wn_rad_s), rel=1e-9)
+    assert math.degrees(lag) == pytest.approx(90.0, abs=1e-6)
+
+
+def test_equation_error_fit_is_exact_on_exact_balance_data():
+    pts = _points(PLANT)
+    w = np.array([q.freq_rad_s for q in pts])
+    v = np.array([q.applied_v for q in pts])
+    a = np.array([q.amplitude_um for q in pts]) * 1e-6
+    lag = np.array([q.lag_rad for q in pts])
+    wn2, k1, k2, mu, mu1 = equation_error_fit(w, v, a, lag, PLANT.b_m_s2_per_v, True, 0.0)
+    assert math.sqrt(wn2) == pytest.approx(PLANT.wn_rad_s, rel=1e-9)
+    assert k1 == pytest.approx(PLANT.k1_per_s2_m2, rel=1e-6)
+    assert k2 == pytest.approx(PLANT.k2_per_s2_m4, rel=1e-4)
+    assert mu == pytest.approx(PLANT.mu_per_s, rel=1e-6)
+    assert mu1 == pytest.approx(PLANT.mu1_per_s_m2, rel=1e-6)
+
+
+def test_fundamental_recovers_amplitude_and_phase_without_whole_periods():
+    t = np.arange(1234) / 20000.0 + 0.37
+    x = 2e-5 * np.cos(2600.0 * t - 1.1) + 3e-7
+    f = fundamental(t, x, 2600.0)
+    assert f.amplitude == pytest.approx(2e-5, rel=1e-9)
+    assert f.phase_rad == pytest.approx(-1.1, abs=1e-9)
+    assert f.offset == pytest.approx(3e-7, rel=1e-6)
+    ref = fundamental(t, np.cos(2600.0 * t), 2600.0)
+    assert f.lag_behind(ref) == pytest.approx(1.1, abs=1e-9)
+
+
+def test_settle_detector_waits_for_agreeing_windows():
+    det = SettleDetector(windows=3, tol=0.002)
+    from rtctl.ident.fundamental import Fundamental
+
+    decaying = [1.0 + 0.05 * math.exp(-k) for k in range(12)]
+    settled_at = next(k for k, a in enumerate(decaying) if det.add(Fundamental(a, 0.0, 0, 0)))
+    # Windows 3-5 (deviations 0.25 %, 0.09 %, 0.03 %) are the first three within 0.2 % of
+    # their mean.
+    assert settled_at == 5
+    assert det.drift <= 0.002
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.003])
+def test_fit_recovers_a_plant_unlike_the_prior(noise):
+    fit = fit_model(_points(PLANT, noise=noise, seed=1), PRIOR, IdentifyConfig())
+    p = fit.params
+    tol = 1e-6 if noise == 0.0 else 1.0  # percent; 0.3 % / 0.17 deg noise per point
+    assert p.wn_rad_s == pytest.approx(PLANT.wn_rad_s, rel=tol / 100 / 10)
+    assert p.xi == pytest.approx(PLANT.xi, rel=tol / 100)
+    assert p.k1_per_s2_m2 == pytest.approx(PLANT.k1_per_s2_m2, rel=tol / 100)
+    assert p.mu1_per_s_m2 == pytest.approx(PLANT.mu1_per_s_m2, rel=2 * tol / 100)
+    assert fit.summary()["amplitude_error_max_pct"] < (1e-4 if noise == 0.0 else 1.5)
+    # The linear model cannot follow the softening: tens of percent off at the top.
+    assert fit.summary()["linear_amplitude_error_max_pct"] > 30.0
+
+
+def test_too_few_points_is_refused():
+    pts = _points(PLANT, freqs=(2637.0,), volts=(1.0, 2.0, 3.0))
+    with pytest.raises(IdentificationError, match="3 measured point"):
+        fit_model(pts, PRIOR, IdentifyConfig())
+
+
+def test_one_voltage_level_is_refused():
+    pts = _points(PLANT, volts=(1.0,)) + _points(PLANT, freqs=(2600.0, 2650.0), volts=(1.0,))
+    pts = [q for q in pts if q.freq_rad_s in (2512.0, 2580.0)] * 3
+    with pytest.raises(IdentificationError, match="amplitudes"):
+        fit_model(pts, PRIOR, IdentifyConfig())
+
+
+def test_a_grid_in_the_linear_range_cannot_separate_k1_and_mu1():
+    # 20-60 mV: under 4 um, where k1 moves the stiffness by 0.03 %.
+    pts = _points(PLANT, volts=(0.02, 0.04, 0.06), noise=0.002, seed=2)
+    with pytest.raises(IdentificationError, match=r"cannot separate .*k1.*mu1"):
+        fit_model(pts, PRIOR, IdentifyConfig())
+
+
+def test_k2_is_held_when_the_data_cannot_see_it():
+    pts = _points(PLANT, volts=(0.2, 0.4, 0.6, 0.8, 1.0), noise=0.003, seed=3)
+    fit = fit_model(pts, PRIOR, IdentifyConfig())
+    assert fit.k2_held
+    assert fit.params.k2_per_s2_m4 == PRIOR.k2_tip_per_s2_m4
+    assert "k2 held" in fit.notes[0]
