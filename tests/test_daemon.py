@@ -145,6 +145,19 @@ def _collect(svc: Service, topic: bytes, seconds_of_ticks: float) -> dict[str, n
                 return {k: np.concatenate(v) for k, v in cols.items()}
 
 
+def _period_rms_m(t_s: np.ndarray, err_m: np.ndarray, period_s: float) -> np.ndarray:
+    """RMS error of each whole reference period (slot time, as tests/test_rig.py's
+    _period_rms_um): a VM stall spoils a few periods, not the median."""
+    k = np.floor(t_s / period_s).astype(int)
+    return np.array(
+        [
+            np.sqrt(np.mean(err_m[k == p] ** 2))
+            for p in range(k.min() + 1, k.max())  # the partial first and last left out
+            if np.count_nonzero(k == p) > 10
+        ]
+    )
+
+
 def test_closed_loop_tracking_seen_in_full_rate_telemetry_without_gaps(service: Service) -> None:
     with Client(service.cmd) as c:
         c.set_trajectory(kind="sine", amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
@@ -160,10 +173,20 @@ def test_closed_loop_tracking_seen_in_full_rate_telemetry_without_gaps(service: 
     armed = (tel["flags"] >> 26) & 1
     on = (mode == 2) & (armed == 1)
     assert np.count_nonzero(on) > 15000
-    # Tracking from telemetry alone over the last 0.25 s (VM stalls allowed for: RMS).
+    # Tracking from telemetry alone over the last 0.25 s, judged as tests/test_rig.py
+    # judges the paced rig: the median over periods of each period's rms error, so a VM
+    # stall (seen spoiling up to 5 of 98 periods, whole-window rms up to 1.2 %) does not
+    # fail it.
     late = on & (tel["t_s"] > tel["t_s"][-1] - 0.25)
     err = tel["y_m"][late] - tel["xd_m"][late]
-    assert np.sqrt(np.mean(err**2)) / 20e-6 < 0.02
+    period_pct = _period_rms_m(tel["t_s"][late], err, 2 * np.pi / 2500.0) / 20e-6 * 100
+    assert period_pct.size > 50  # 98 whole periods of 2.5 ms in 0.25 s
+    median_pct = float(np.median(period_pct))
+    print(f"daemon: median period rms {median_pct:.4f} % of 20 um")
+    # Measured 0.0272-0.0281 % (5.5 nm) in 50 runs, idle or with both cores busy; 0.08 %
+    # (16 nm, ~3x) fails open loop or unarmed (70.8 %), K/10 (0.115 %), lambda/100
+    # (0.124 %), b_hat 2x (0.56 %) and a 10 % amplifier gain mismatch (0.09-0.12 %).
+    assert median_pct < 0.08
     assert np.max(np.abs(tel["xd_m"][late])) == pytest.approx(20e-6, rel=0.01)
 
 

@@ -8,55 +8,31 @@ that is not the prior, with noise on amplitude and phase.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from rtctl.config import ModelConfig
+from rtctl.config import ModelConfig, load_model
 from rtctl.errors import IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fit import fit_model
-from rtctl.ident.fundamental import SettleDetector, fundamental
+from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, equation_error_fit, response, response_branches
-from rtctl.ident.sweep import MeasuredPoint
+from rtctl.ident.sweep import predicted_sweep
 from rtctl.model import modal_model
-from rtctl.schema import replace
 
 PRIOR = modal_model(ModelConfig())
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 # A beam unlike the prior: stiffer, more damped, 30 % less softening, 25 % more mu1.
-PLANT_CFG = replace(
-    ModelConfig(),
-    {
-        "dynamics": {
-            "natural_freq_rad_s": 2700.0,
-            "damping_ratio": 0.013,
-            "k1_modal": -4.86e17,
-            "k2_modal": 1.2e28,
-            "mu1_modal": 7.85e13,
-        }
-    },
-)
+PLANT_CFG = load_model(EXAMPLES / "plant-identify.toml")
 PLANT = TipParams.of(modal_model(PLANT_CFG))
 FREQS = (2512.0, 2580.0, 2637.0, 2680.0, 2736.0)
-
-
 VOLTS = IdentifyConfig().amplitudes_v
 
 
 def _points(p: TipParams, freqs=FREQS, volts=VOLTS, noise=0.0, seed=0):
-    """The sweep's points as the harmonic balance predicts them: amplitudes upwards at
-    each frequency, each on the branch nearest the previous one (the path on the rig)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for w in freqs:
-        last = None
-        for v in volts:
-            amp, lag = response(p, w, v, near_m=last)
-            last = amp
-            amp *= 1.0 + noise * rng.standard_normal()
-            lag += noise * rng.standard_normal()
-            out.append(MeasuredPoint(w, v, v, amp * 1e6, lag, 0.1, 0.0, 0.0, amp * 1e6, 0.0))
-    return out
+    return predicted_sweep(p, freqs, volts, noise, seed)
 
 
 def _rk4_reference(p: TipParams, w: float, volts: float, amp0: float, lag0: float):
@@ -132,16 +108,34 @@ def test_fundamental_recovers_amplitude_and_phase_without_whole_periods():
     assert f.lag_behind(ref) == pytest.approx(1.1, abs=1e-9)
 
 
-def test_settle_detector_waits_for_agreeing_windows():
-    det = SettleDetector(windows=3, tol=0.002)
-    from rtctl.ident.fundamental import Fundamental
+def _settles_at(values: list[float], windows: int = 3, tol: float = 0.002) -> int | None:
+    det = SettleDetector(windows, tol)
+    for k, a in enumerate(values):
+        if det.add(Fundamental(a, 0.0, 0.0, 0.0)):
+            return k
+    return None
 
-    decaying = [1.0 + 0.05 * math.exp(-k) for k in range(12)]
-    settled_at = next(k for k, a in enumerate(decaying) if det.add(Fundamental(a, 0.0, 0, 0)))
-    # Windows 3-5 (deviations 0.25 %, 0.09 %, 0.03 %) are the first three within 0.2 % of
-    # their mean.
-    assert settled_at == 5
-    assert det.drift <= 0.002
+
+def test_settle_detector_waits_out_a_decay_and_not_longer():
+    decay = [1.0 + 0.3 * math.exp(-k / 1.5) for k in range(40)]
+    k = _settles_at(decay)
+    assert k is not None
+    # Settled only once the remaining transient is inside the 0.2 % tolerance, and no
+    # later than when all 9 windows of the three blocks are.
+    assert 0.3 * math.exp(-k / 1.5) < 0.002
+    first_all_inside = next(j for j in range(8, 40) if 0.3 * math.exp(-(j - 8) / 1.5) < 0.002)
+    assert k <= first_all_inside
+
+
+def test_settle_detector_accepts_scatter_it_cannot_resolve_but_not_a_drift_or_a_beat():
+    rng = np.random.default_rng(0)
+    kicks = list(1.0 + 0.015 * rng.standard_normal(40))  # 1.5 % scatter, as a stalling VM
+    assert _settles_at(kicks) is not None and _settles_at(kicks) <= 12
+    drift = [1.0 + 0.01 * k + 0.005 * rng.standard_normal() for k in range(40)]
+    assert _settles_at(drift) is None  # 1 % a window under 0.5 % scatter
+    for period in (11, 40):  # windows: a disturbance at a nearby frequency
+        beat = [1.0 + 0.3 * math.sin(2 * math.pi * k / period) for k in range(80)]
+        assert _settles_at(beat) is None, period
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.003])

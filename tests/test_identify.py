@@ -53,7 +53,9 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
 ) -> None:
     out = tmp_path / "ident"
     args = ["identify", "--config", str(_config(tmp_path)), "--plant", str(_plant_file(tmp_path))]
-    args += ["--noise-nm", "20", "--seed", "5", "--out-dir", str(out), "--no-realtime"]
+    # The default real-time setup (SCHED_FIFO as root), as on the rig: without it a busy VM
+    # stalls the loop often enough to keep the off-resonance points from settling.
+    args += ["--noise-nm", "20", "--seed", "5", "--out-dir", str(out)]
     assert main([*args, "--no-plots", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     dyn = load_model(out / "model.toml").dynamics
@@ -83,17 +85,20 @@ def _identify(tmp_path: Path, **icfg: object) -> tuple[SimDriver, Path]:
 def test_a_response_that_never_settles_is_an_error_and_its_point_is_not_kept(
     tmp_path: Path,
 ) -> None:
-    # 20 nm of noise moves a 2 um amplitude by ~0.1 % a window: 1e-5 is never reached.
-    with pytest.raises(IdentificationError, match=r"2637 rad/s, 0.2 V did not settle"):
-        _identify(
-            tmp_path,
-            freqs_rad_s=[2637.0],
-            amplitudes_v=[0.2, 0.4],
-            settle_tol=1e-5,
-            settle_timeout_s=0.2,
-        )
+    # A disturbance 30 rad/s from the drive beats with it (a 0.2 s period): the amplitude
+    # keeps swinging, which is no steady state however long one waits.
+    cfg = load_config(_config(tmp_path))
+    env = {"disturbance": {"amplitude_v": 0.2, "freq_rad_s": 2730.0}}
+    driver = SimDriver(cfg, build(SimDriverConfig, env), PLANT_CFG)
+    icfg = build(
+        IdentifyConfig,
+        {"freqs_rad_s": [2700.0], "amplitudes_v": [0.4, 0.8], "settle_timeout_s": 0.6},
+    )
+    with driver, pytest.raises(IdentificationError, match=r"2700 rad/s, 0.4 V did not settle"):
+        identify(cfg, driver, icfg, tmp_path / "ident", NO_RT)
     with (tmp_path / "ident" / "points.csv").open() as fh:
         assert list(csv.DictReader(fh)) == []
+    assert driver.fstate[F_V_NOW] == 0.0  # the sweep left the output at 0 V
 
 
 def test_a_response_over_the_limit_stops_the_sweep_with_the_output_at_zero(

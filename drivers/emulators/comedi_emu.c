@@ -104,6 +104,7 @@ int rtctl_emu_set(comedi_t *it, const char *key, double value);
 #define CLOCK_VIRTUAL_ 1
 #define CLOCK_SLOTS_ 2
 #define SLOT_REANCHOR_S 0.02 /* clock = slots: a longer gap between calls re-anchors */
+#define SLOT_EARLY 0.1        /* clock = slots: a call this early (periods) is its edge's */
 #define MAX_SUBSTEPS 1e8  /* bounds one call's work whatever substep_s says */
 #define MAX_FILE_BYTES 65536
 
@@ -859,13 +860,17 @@ static void slot_advance(comedi_t *d, const struct timespec *now)
 		d->slot = 0;
 	} else {
 		double since = seconds_between(&d->slot_anchor, now);
-		n = (long)floor(since / period + 0.5);
+		/* A tick runs at its edge plus a latency >= 0, so a call belongs to the last
+		 * edge before it. Only a call just ahead of an edge (within SLOT_EARLY) is
+		 * taken as that edge, and moves the anchor back: the first call, which set the
+		 * anchor, may itself have been late. Rounding to the nearest edge instead
+		 * took every call more than half a period late for an early one, and each
+		 * such call moved the anchor back: the beam's time ran 2 % fast on a VM. */
+		n = (long)floor(since / period + SLOT_EARLY);
 		if (n > d->slot) {
 			beam_advance(d, (double)(n - d->slot) * period);
 			d->slot = n;
 		}
-		/* A tick runs at its edge plus a latency >= 0: the earliest phase seen is the
-		 * edge, so a first call that happened to be late does not shift them all. */
 		if (since < (double)n * period)
 			timespec_add(&d->slot_anchor, since - (double)n * period);
 	}

@@ -41,16 +41,19 @@ class IdentifyConfig:
         10, integer=True, ge=2, le=1000, doc="drive periods in one steady-state window"
     )
     settle_windows: int = num(
-        3, integer=True, ge=2, le=100, doc="consecutive windows that must agree"
+        3, integer=True, ge=2, le=100, doc="windows in each of the three blocks that must agree"
     )
     settle_tol: float = num(
-        0.002, gt=0, le=0.5, doc="agreement: relative amplitude, and radians of phase"
+        0.002,
+        gt=0,
+        le=0.5,
+        doc="block agreement: relative amplitude, and radians of phase (or their scatter)",
     )
     settle_timeout_s: float = num(
         3.0, unit="s", gt=0, le=600, doc="a point that has not settled by then fails"
     )
     measure_periods: int = num(
-        40, integer=True, ge=4, le=100000, doc="periods averaged once settled"
+        80, integer=True, ge=4, le=100000, doc="periods averaged once settled"
     )
     blend_s: float = num(0.02, unit="s", gt=0, le=10, doc="voltage blend between points")
     max_response_um: float = num(

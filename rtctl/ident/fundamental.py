@@ -51,16 +51,28 @@ def fundamental(t_s: np.ndarray, x: np.ndarray, w_rad_s: float) -> Fundamental:
 
 
 class SettleDetector:
-    """Steady state when ``windows`` consecutive windows agree with their mean within
-    ``tol`` (relative amplitude, and the same figure in radians of phase).
+    """Steady state: the means of the last three blocks of ``windows`` windows agree
+    within ``tol`` (relative amplitude, and the same figure in radians of phase), or
+    within what the windows' scatter can resolve (``z`` standard errors of a difference
+    of two block means), whichever is larger.
 
     Deciding from the data, not from a fixed wait: near the jump of a softening response
-    the transient lasts many times the linear time constant 1/(xi wn).
+    the transient lasts many times the linear time constant 1/(xi wn). Three blocks, not
+    two: at the turn of a slow swing (a beat with a disturbance at a nearby frequency) two
+    blocks either side of the turn have equal means; the middle one of three does not.
+    The scatter term is for a loop that stalls: while it is late the output holds its
+    last value, which kicks the beam; on this VM (about 100 stalls a second) 10-period
+    windows scatter by 1-2 %, so a fixed 0.2 % would never be met.
     """
 
-    def __init__(self, windows: int, tol: float) -> None:
+    blocks = 3
+
+    def __init__(self, windows: int, tol: float, z: float = 3.0) -> None:
+        if windows < 2:
+            raise ValueError("a block needs at least 2 windows")
         self.windows = windows
         self.tol = tol
+        self.z = z
         self._amp: list[float] = []
         self._phase: list[float] = []
 
@@ -70,19 +82,44 @@ class SettleDetector:
         self._phase.append(f.phase_rad)
         return self.settled
 
-    @property
-    def drift(self) -> float:
-        """The largest relative deviation within the last ``windows`` windows (inf
-        before there are enough of them)."""
-        if len(self._amp) < self.windows:
-            return math.inf
-        amp = np.array(self._amp[-self.windows :])
-        ph = np.unwrap(np.array(self._phase[-self.windows :]))
+    def _series(self) -> tuple[np.ndarray, np.ndarray] | None:
+        n = self.blocks * self.windows
+        if len(self._amp) < n:
+            return None
+        amp = np.array(self._amp[-n:])
         mean = float(np.mean(amp))
         if mean <= 0.0:
+            return None
+        return amp / mean, np.unwrap(np.array(self._phase[-n:]))
+
+    @property
+    def drift(self) -> float:
+        """The spread of the last three block means (inf before there are three blocks):
+        relative amplitude, or radians of phase, whichever is larger."""
+        s = self._series()
+        if s is None:
             return math.inf
-        return float(max(np.max(np.abs(amp - mean)) / mean, np.max(np.abs(ph - np.mean(ph)))))
+        means = [np.mean(x.reshape(self.blocks, self.windows), axis=1) for x in s]
+        return float(max(np.max(m) - np.min(m) for m in means))
+
+    @property
+    def resolution(self) -> float:
+        """The smallest drift the windows' scatter can tell from none."""
+        s = self._series()
+        if s is None:
+            return math.inf
+        se = []
+        for x in s:
+            # The scatter from successive differences (von Neumann): a slow change (a
+            # decay, a beat, a drift) moves neighbours together and barely counts, so it
+            # cannot widen the allowance for itself; kicks from stalls, which decorrelate
+            # within a window or two, count in full.
+            d = np.diff(x)
+            sigma = math.sqrt(float(d @ d) / (2.0 * d.shape[0]))
+            se.append(sigma * math.sqrt(2.0 / self.windows))
+        return self.z * max(se)
 
     @property
     def settled(self) -> bool:
-        return self.drift <= self.tol
+        drift = self.drift  # inf until there are three blocks
+        return math.isfinite(drift) and drift <= max(self.tol, self.resolution)

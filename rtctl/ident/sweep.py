@@ -25,10 +25,11 @@ from rtctl.engine import Engine
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
+from rtctl.ident.harmonic import TipParams, response
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
 from rtctl.reference import VoltageWave
 
-__all__ = ["MeasuredPoint", "SweepResult", "check_grid", "sweep"]
+__all__ = ["MeasuredPoint", "SweepResult", "check_grid", "predicted_sweep", "sweep"]
 
 _POLL_S = 0.005  # how often the sweep drains the ring (the ring holds seconds of rows)
 
@@ -43,12 +44,11 @@ class MeasuredPoint:
     amplitude_um: float
     lag_rad: float  # phase lag of the tip behind the applied voltage, in (-pi, pi]
     settle_s: float  # loop time from the end of the blend to the steady state
-    amplitude_spread: float  # relative std of the amplitude over the measurement windows
-    lag_spread_rad: float
+    amplitude_spread: float  # relative standard error of the amplitude (window scatter)
+    lag_spread_rad: float  # standard error of the lag
     peak_um: float  # largest |tip| seen while measuring
     residual_um: float  # rms of what the fundamental does not explain
     skipped_slots: int = 0  # slots the loop skipped during this point (output held)
-    retries: int = 0  # measurements taken again because they disagreed with themselves
 
 
 @dataclass
@@ -179,17 +179,8 @@ class _Sweep:
         """Slots the loop skipped within these rows: the output held its last value."""
         return int(np.sum(np.diff(rows[:, 0]) - 1.0))
 
-    def _spread(self, rows: np.ndarray, n_win: int, w: float) -> float:
-        """The settle detector's figure over the measurement's own windows."""
-        parts = range(0, rows.shape[0] - n_win + 1, n_win)
-        det = SettleDetector(len(parts), self.icfg.settle_tol)
-        for i in parts:
-            det.add(fundamental(rows[i : i + n_win, 1], rows[i : i + n_win, 2], w))
-        return det.drift
-
     def point(self, w: float, volts: float) -> MeasuredPoint:
-        """Settle, then measure; a measurement that does not agree with itself (a loop
-        stall kicked the beam while it ran) is taken again once the response settled."""
+        """Blend into the sine, wait for the steady state, then measure."""
         icfg = self.icfg
         where = f"{w:g} rad/s, {volts:g} V"
         tick = self._apply(
@@ -201,7 +192,7 @@ class _Sweep:
         n_meas = max(math.ceil(icfg.measure_periods * 2.0 * math.pi / (w * self.dt)), n_win)
         det = SettleDetector(icfg.settle_windows, icfg.settle_tol)
         t_start = math.nan
-        skipped = retries = 0
+        skipped = 0
         wall_deadline = time.monotonic() + 3.0 * icfg.settle_timeout_s + 5.0
         while True:
             rows = self._windows(n_win, f"settling at {where}", icfg.settle_timeout_s)
@@ -210,26 +201,23 @@ class _Sweep:
             if math.isnan(t_start):
                 t_start = float(rows[0, 1])
             if det.add(fundamental(rows[:, 1], rows[:, 2], w)):
-                meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
-                peak_um = self._guard(meas, where)
-                skipped += self._skipped(meas)
-                if self._spread(meas, n_win, w) <= icfg.settle_tol:
-                    break
-                retries += 1
-                det = SettleDetector(icfg.settle_windows, icfg.settle_tol)
-                rows = meas
+                break
             if rows[-1, 1] - t_start > icfg.settle_timeout_s or time.monotonic() > wall_deadline:
                 stalls = f"; the loop skipped {skipped} slots meanwhile" if skipped else ""
                 raise IdentificationError(
                     f"the response at {where} did not settle within identify.settle_timeout_s "
-                    f"= {icfg.settle_timeout_s:g} s: its last {icfg.settle_windows} windows "
-                    f"differ by {min(det.drift, 9.99) * 100:.2g} % (identify.settle_tol = "
-                    f"{icfg.settle_tol * 100:g} %){stalls}; raise the timeout or the "
-                    "tolerance, check the loop's timing (`rtctl status`), or look for a "
-                    "disturbance at a nearby frequency"
+                    f"= {icfg.settle_timeout_s:g} s: its last two blocks of "
+                    f"{icfg.settle_windows} windows differ by {det.drift * 100:.2g} % "
+                    f"(identify.settle_tol = {icfg.settle_tol * 100:g} %, their scatter "
+                    f"resolves {det.resolution * 100:.2g} %){stalls}; raise the timeout, check "
+                    "the loop's timing (`rtctl status`), or look for a disturbance at a "
+                    "nearby frequency"
                 )
-        settle_s = float(meas[0, 1]) - t_start
-        return self._reduce(w, volts, meas, n_win, settle_s, peak_um, skipped, retries)
+        settle_s = float(rows[-1, 1]) - t_start
+        meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
+        peak_um = self._guard(meas, where)
+        skipped += self._skipped(meas)
+        return self._reduce(w, volts, meas, n_win, settle_s, peak_um, skipped)
 
     def _reduce(
         self,
@@ -240,7 +228,6 @@ class _Sweep:
         settle_s: float,
         peak: float,
         skipped: int,
-        retries: int,
     ) -> MeasuredPoint:
         t, y, u = rows[:, 1], rows[:, 2], rows[:, 3]
         fy = fundamental(t, y, w)
@@ -260,12 +247,11 @@ class _Sweep:
             amplitude_um=fy.amplitude * 1e6,
             lag_rad=math.atan2(math.sin(lag), math.cos(lag)),
             settle_s=settle_s,
-            amplitude_spread=float(np.std(amps) / np.mean(amps)) if len(amps) > 1 else 0.0,
-            lag_spread_rad=float(np.std(lags)) if len(lags) > 1 else 0.0,
+            amplitude_spread=_standard_error(amps / np.mean(amps)),
+            lag_spread_rad=_standard_error(lags),
             peak_um=peak,
             residual_um=fy.residual_rms * 1e6,
             skipped_slots=skipped,
-            retries=retries,
         )
 
 
@@ -275,6 +261,10 @@ class _SafetyStopError(Exception):
 
 def _lag(f: Fundamental, ref: Fundamental) -> float:
     return f.lag_behind(ref)
+
+
+def _standard_error(x: np.ndarray) -> float:
+    return float(np.std(x, ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
 def _sinc(x: float) -> float:
@@ -321,11 +311,10 @@ def sweep(
                 result.points.append(last)
                 done += 1
                 say(
-                    f"[{done}/{n_total}] {w:g} rad/s {volts:g} V: {last.amplitude_um:.2f} um, "
-                    f"lag {math.degrees(last.lag_rad):.1f} deg (settled in "
-                    f"{last.settle_s * 1e3:.0f} ms"
-                    + (f", {last.retries} retries" if last.retries else "")
-                    + ")"
+                    f"[{done}/{n_total}] {w:g} rad/s {volts:g} V: {last.amplitude_um:.2f} um "
+                    f"+-{last.amplitude_spread * 100:.2f} %, lag "
+                    f"{math.degrees(last.lag_rad):.1f} deg (settled in "
+                    f"{last.settle_s * 1e3:.0f} ms)"
                 )
     except (_SafetyStopError, IdentificationError) as stop:
         result.stopped = str(stop)
@@ -338,3 +327,27 @@ def sweep(
             engine.set_armed(False)
         result.elapsed_s = time.monotonic() - t0
     return result
+
+
+def predicted_sweep(
+    p: TipParams,
+    freqs_rad_s: tuple[float, ...],
+    amplitudes_v: tuple[float, ...],
+    noise: float = 0.0,
+    seed: int = 0,
+) -> list[MeasuredPoint]:
+    """The points a perfect sweep of the model ``p`` would measure (harmonic balance, the
+    amplitudes upwards at each frequency, each on the branch nearest the previous one, as
+    the beam goes), with relative amplitude and phase noise ``noise`` if asked: what the
+    grid will drive the beam to before it does, and the fit's noise-free baseline."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for w in freqs_rad_s:
+        last: float | None = None
+        for v in sorted(amplitudes_v):
+            amp, lag = response(p, w, v, near_m=last)
+            last = amp
+            amp *= 1.0 + noise * float(rng.standard_normal())
+            lag += noise * float(rng.standard_normal())
+            out.append(MeasuredPoint(w, v, v, amp * 1e6, lag, 0.0, 0.0, 0.0, amp * 1e6, 0.0))
+    return out
