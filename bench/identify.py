@@ -32,8 +32,6 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import format_machine, machine_info
@@ -42,8 +40,8 @@ from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
 from rtctl.engine import Engine
 from rtctl.ident.config import IdentifyConfig
+from rtctl.ident.exact import integrated_response
 from rtctl.ident.fit import FitResult, fit_model
-from rtctl.ident.fundamental import fundamental
 from rtctl.ident.harmonic import TipParams
 from rtctl.ident.sweep import predicted_sweep, sweep
 from rtctl.model import modal_model
@@ -119,39 +117,13 @@ def paced_run(
     )
 
 
-def _time_domain(
-    p: TipParams, w: float, volts: float, amp0: float, lag0: float
-) -> tuple[float, float]:
-    """The exact steady state of eq. (21) (scipy DOP853, continuous drive, started on the
-    balance's orbit, periods 180-200): amplitude m and lag rad of the fundamental."""
-    from scipy.integrate import solve_ivp
-
-    def rhs(t: float, s: np.ndarray) -> list[float]:
-        x, v = s
-        x2 = x * x
-        acc = -(p.mu_per_s + p.mu1_per_s_m2 * x2) * v
-        acc -= x * (p.wn_rad_s**2 + x2 * (p.k1_per_s2_m2 + p.k2_per_s2_m4 * x2))
-        return [v, acc + p.b_m_s2_per_v * volts * math.cos(w * t)]
-
-    period = 2 * math.pi / w
-    sol = solve_ivp(
-        rhs,
-        (0.0, 200 * period),
-        [amp0 * math.cos(lag0), amp0 * w * math.sin(lag0)],
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-15,
-        t_eval=np.linspace(180 * period, 200 * period, 4000, endpoint=False),
-    )
-    f = fundamental(sol.t, sol.y[0], w)
-    return f.amplitude, -f.phase_rad
-
-
 def fit_alone(icfg: IdentifyConfig) -> dict[str, Any]:
     """The fit on exact steady states: what harmonic balance itself costs."""
     pts = []
     for q in predicted_sweep(PLANT, icfg.freqs_rad_s, icfg.amplitudes_v):
-        amp, lag = _time_domain(PLANT, q.freq_rad_s, q.voltage_v, q.amplitude_um * 1e-6, q.lag_rad)
+        amp, lag = integrated_response(
+            PLANT, q.freq_rad_s, q.voltage_v, q.amplitude_um * 1e-6, q.lag_rad
+        )
         pts.append(replace(q, amplitude_um=amp * 1e6, peak_um=amp * 1e6, lag_rad=lag))
     t0 = time.perf_counter()
     fit = fit_model(pts, PRIOR, icfg)

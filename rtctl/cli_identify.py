@@ -48,6 +48,7 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--fit-only", type=Path, metavar="POINTS_CSV", help="refit saved points")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
+    p.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
     p.add_argument("--json", action="store_true", help="machine-readable summary")
 
 
@@ -115,6 +116,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         rt = cfg.realtime
         if args.no_realtime:
             rt = replace(rt, {"sched_fifo": False, "lock_memory": False, "cpu_dma_latency": False})
+        if args.cpu:
+            rt = replace(rt, {"cpus": args.cpu}, "realtime")
         driver = _driver(args, cfg)
         with driver:
             ident = identify(cfg, driver, icfg, args.out_dir, rt, say, not args.no_plots)

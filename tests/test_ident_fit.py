@@ -16,6 +16,7 @@ import pytest
 from rtctl.config import ModelConfig, load_model
 from rtctl.errors import IdentificationError
 from rtctl.ident.config import IdentifyConfig
+from rtctl.ident.exact import integrated_response
 from rtctl.ident.fit import fit_model
 from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, equation_error_fit, response, response_branches
@@ -35,38 +36,11 @@ def _points(p: TipParams, freqs=FREQS, volts=VOLTS, noise=0.0, seed=0):
     return predicted_sweep(p, freqs, volts, noise, seed)
 
 
-def _rk4_reference(p: TipParams, w: float, volts: float, amp0: float, lag0: float):
-    """Steady state of eq. (21) in the time domain, started on the harmonic-balance
-    orbit, after 200 periods: (amplitude m, lag rad) of the fundamental."""
-    from scipy.integrate import solve_ivp
-
-    def rhs(t, s):
-        x, v = s
-        x2 = x * x
-        acc = -(p.mu_per_s + p.mu1_per_s_m2 * x2) * v
-        acc -= x * (p.wn_rad_s**2 + x2 * (p.k1_per_s2_m2 + p.k2_per_s2_m4 * x2))
-        return [v, acc + p.b_m_s2_per_v * volts * math.cos(w * t)]
-
-    period = 2 * math.pi / w
-    s0 = [amp0 * math.cos(lag0), amp0 * w * math.sin(lag0)]
-    sol = solve_ivp(
-        rhs,
-        (0, 200 * period),
-        s0,
-        method="DOP853",
-        rtol=1e-10,
-        atol=1e-15,
-        t_eval=np.linspace(180 * period, 200 * period, 4000, endpoint=False),
-    )
-    f = fundamental(sol.t, sol.y[0], w)
-    return f.amplitude, -f.phase_rad
-
-
 @pytest.mark.parametrize(("w", "volts"), [(2637.0, 3.0), (2512.0, 3.0), (2736.0, 1.0)])
 def test_harmonic_balance_matches_the_time_domain_within_half_a_percent(w, volts):
     p = TipParams.of(PRIOR)
     amp, lag = response(p, w, volts)
-    amp_td, lag_td = _rk4_reference(p, w, volts, amp, lag)
+    amp_td, lag_td = integrated_response(p, w, volts, amp, lag)
     # Measured: 0.07 %, 0.29 %, 0.02 % and under 0.2 deg: the third harmonic is small.
     assert abs(amp / amp_td - 1.0) < 0.005
     assert abs(math.degrees(lag - lag_td)) < 0.3
