@@ -5,7 +5,7 @@ The recovery test identifies a plant unlike the prior (every coefficient changed
 types, then hands the parameter file to ``rtctl sim --model``.
 
 Stated tolerances (measured values in ``bench/identify.py``'s output and the issue's
-closing note): wn 0.5 %, xi 5 %, k1 5 %, mu1 8 %; model error mean below 1 % and max
+closing note): wn 0.5 %, xi 5 %, k1 5 %, mu1 6 %; model error mean below 1 % and max
 below the paper's 7 %.
 """
 
@@ -14,21 +14,24 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pytest
 from test_ident_fit import PLANT, PLANT_CFG, PRIOR, _points
 
-from drivers.sim import F_V_NOW, SimDriver, SimDriverConfig
+from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.cli import main
 from rtctl.config import load_config, load_model
+from rtctl.engine import Engine, EngineStatus
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.files import read_points, write_model, write_points
 from rtctl.ident.run import identify
+from rtctl.ident.sweep import SweepResult, sweep
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
+from rtctl.reference import Trajectory
 from rtctl.schema import build
 
 LENIENT = "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
@@ -55,7 +58,8 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
     args = ["identify", "--config", str(_config(tmp_path)), "--plant", str(_plant_file(tmp_path))]
     # The default real-time setup (SCHED_FIFO as root), as on the rig: without it a busy VM
     # stalls the loop often enough to keep the off-resonance points from settling.
-    args += ["--noise-nm", "20", "--seed", "5", "--out-dir", str(out)]
+    # The 2580 rad/s, 3 V point jumps to 98 um: 120 um keeps that point (130 um trips).
+    args += ["--noise-nm", "20", "--seed", "5", "--out-dir", str(out), "--max-response-um", "120"]
     assert main([*args, "--no-plots", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     dyn = load_model(out / "model.toml").dynamics
@@ -63,7 +67,7 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
     assert dyn.natural_freq_rad_s == pytest.approx(truth.natural_freq_rad_s, rel=0.005)
     assert dyn.damping_ratio == pytest.approx(truth.damping_ratio, rel=0.05)
     assert dyn.k1_modal == pytest.approx(truth.k1_modal, rel=0.05)
-    assert dyn.mu1_modal == pytest.approx(truth.mu1_modal, rel=0.08)
+    assert dyn.mu1_modal == pytest.approx(truth.mu1_modal, rel=0.06)
     assert doc["errors"]["amplitude_error_mean_pct"] < 1.0
     assert doc["errors"]["amplitude_error_max_pct"] < 7.0
     assert doc["points"] == 45
@@ -73,76 +77,90 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
     assert main(["sim", "--model", str(out / "model.toml"), "--seconds", "0.05"]) == 0
 
 
-def _identify(tmp_path: Path, **icfg: object) -> tuple[SimDriver, Path]:
+@dataclass
+class _Swept:
+    result: SweepResult
+    status: EngineStatus  # the loop 200 ticks after the sweep returned, engine running
+
+
+def _sweep(tmp_path: Path, env: dict[str, object], **icfg: object) -> _Swept:
+    """sweep() on a started engine, and the loop's state after it, before the engine's
+    stop writes the driver's safe value (which would hide what the sweep left)."""
     cfg = load_config(_config(tmp_path))
-    driver = SimDriver(cfg, build(SimDriverConfig, {"sensor": {"noise_nm_rms": 20.0}}), PLANT_CFG)
-    out = tmp_path / "ident"
+    driver = SimDriver(cfg, build(SimDriverConfig, env), PLANT_CFG)
     with driver:
-        identify(cfg, driver, build(IdentifyConfig, icfg), out, NO_RT)
-    return driver, out
+        engine = Engine(cfg, driver, Trajectory(kind="hold"), NO_RT, mode="off", armed=False)
+        engine.start()
+        try:
+            result = sweep(engine, cfg, build(IdentifyConfig, icfg))
+            end = engine.status().tick
+            assert engine.wait_for("tick", end + 200, 5.0)
+            status = engine.status()
+        finally:
+            engine.stop()
+    return _Swept(result, status)
 
 
-def test_a_response_that_never_settles_is_an_error_and_its_point_is_not_kept(
+def test_a_response_that_never_settles_is_an_error_and_the_output_goes_to_zero(
     tmp_path: Path,
 ) -> None:
     # A disturbance 30 rad/s from the drive beats with it (a 0.2 s period): the amplitude
     # keeps swinging, which is no steady state however long one waits.
-    cfg = load_config(_config(tmp_path))
     env = {"disturbance": {"amplitude_v": 0.2, "freq_rad_s": 2730.0}}
-    driver = SimDriver(cfg, build(SimDriverConfig, env), PLANT_CFG)
-    icfg = build(
-        IdentifyConfig,
-        {"freqs_rad_s": [2700.0], "amplitudes_v": [0.4, 0.8], "settle_timeout_s": 0.6},
+    grid = {"freqs_rad_s": [2700.0], "amplitudes_v": [0.4, 0.8], "settle_timeout_s": 0.6}
+    swept = _sweep(tmp_path, env, **grid)
+    assert "2700 rad/s, 0.4 V did not settle" in swept.result.stopped
+    assert swept.result.points == []
+    # Left off, disarmed, at 0 V (the sweep's own doing: the engine still runs).
+    assert (swept.status.mode, swept.status.armed, swept.status.state) == (
+        "off",
+        False,
+        "running",
     )
-    with driver, pytest.raises(IdentificationError, match=r"2700 rad/s, 0.4 V did not settle"):
-        identify(cfg, driver, icfg, tmp_path / "ident", NO_RT)
+    assert swept.status.output_v == 0.0
+    # Through identify(): the same, as an error, with the (empty) points file written.
+    cfg = load_config(_config(tmp_path))
+    driver = SimDriver(cfg, build(SimDriverConfig, env), PLANT_CFG)
+    with driver, pytest.raises(IdentificationError, match=r"0 point\(s\) kept in .*points"):
+        identify(cfg, driver, build(IdentifyConfig, grid), tmp_path / "ident", NO_RT)
     with (tmp_path / "ident" / "points.csv").open() as fh:
         assert list(csv.DictReader(fh)) == []
-    assert driver.fstate[F_V_NOW] == 0.0  # the sweep left the output at 0 V
 
 
 def test_a_response_over_the_limit_stops_the_sweep_with_the_output_at_zero(
     tmp_path: Path,
 ) -> None:
-    cfg = load_config(_config(tmp_path))
-    driver = SimDriver(cfg, SimDriverConfig(), PLANT_CFG)
     # 0.6 V at the plant's resonance rises to about 20 um: the first window over 12 um
     # ends the sweep.
-    icfg = build(
-        IdentifyConfig,
-        {"freqs_rad_s": [2700.0], "amplitudes_v": [0.6], "max_response_um": 12.0},
-    )
-    with driver, pytest.raises(IdentificationError, match=r"exceeds identify\.max_response_um"):
-        identify(cfg, driver, icfg, tmp_path / "ident", NO_RT)
-    assert driver.fstate[F_V_NOW] == 0.0  # the voltage acting on the beam
+    swept = _sweep(tmp_path, {}, freqs_rad_s=[2700.0], amplitudes_v=[0.6], max_response_um=12.0)
+    assert "exceeds identify.max_response_um = 12 um" in swept.result.stopped
+    assert swept.result.safety_stop
+    assert (swept.status.mode, swept.status.armed) == ("off", False)
+    assert swept.status.output_v == 0.0
+    assert abs(swept.status.position_um) < 12.0
 
 
-def test_a_skipped_amplitude_is_reported_not_driven(tmp_path: Path) -> None:
+def test_an_amplitude_predicted_over_the_limit_is_skipped_not_driven(tmp_path: Path) -> None:
     """0.2 V gives ~7 um at 2700 rad/s; 3 V would be ~100 um linearly: skipped, noted."""
-    cfg = load_config(_config(tmp_path))
-    driver = SimDriver(cfg, SimDriverConfig(), PLANT_CFG)
-    icfg = build(
-        IdentifyConfig,
-        {"freqs_rad_s": [2700.0], "amplitudes_v": [0.2, 3.0], "max_response_um": 50.0},
+    swept = _sweep(
+        tmp_path, {}, freqs_rad_s=[2700.0], amplitudes_v=[0.2, 3.0], max_response_um=50.0
     )
-    from rtctl.engine import Engine
-    from rtctl.ident.sweep import sweep
-    from rtctl.reference import Trajectory
+    assert swept.result.stopped == ""
+    assert [p.voltage_v for p in swept.result.points] == [0.2]
+    assert "skipped 1 amplitude(s) from 3 V" in swept.result.notes[0]
+    assert swept.result.points[0].peak_um < 12.0
+    assert swept.status.output_v == 0.0
 
-    with driver:
-        engine = Engine(cfg, driver, Trajectory(kind="hold"), NO_RT, mode="off", armed=False)
-        engine.start()
-        try:
-            result = sweep(engine, cfg, icfg)
-            peak_after = float(np.max(np.abs(engine.ring.drain()[:, 3]))) * 1e6
-        finally:
-            engine.stop()
-    assert result.stopped == ""
-    assert [p.voltage_v for p in result.points] == [0.2]
-    assert result.stopped == ""
-    assert "skipped 1 amplitude(s) from 3 V" in result.notes[0]
-    assert result.points[0].peak_um < 12.0
-    assert peak_after < 12.0
+
+def test_the_skip_rule_sees_a_softening_jump_coming() -> None:
+    """Below resonance the prior model predicts the jump that a linear extrapolation
+    misses (2580 rad/s: 43.7 um at 2.5 V, 97.7 um at 3 V; linear: 52 um)."""
+    from rtctl.ident.sweep import _predicted_um, predicted_sweep
+
+    pts = predicted_sweep(PLANT, (2580.0,), (2.5, 3.0))
+    prior = {(q.freq_rad_s, q.voltage_v): q.amplitude_um for q in pts}
+    guess = _predicted_um(pts[0], 3.0, prior)
+    assert pts[0].amplitude_um * 3.0 / 2.5 < 60.0 < 90.0 < guess
 
 
 def test_amplitudes_beyond_the_voltage_limits_are_refused_before_anything_moves(
@@ -218,3 +236,43 @@ def test_the_fitted_model_converts_to_modal_units_exactly() -> None:
 
 PRIOR_CFG = load_config(None).model
 assert modal_model(PRIOR_CFG) == PRIOR
+
+
+def test_points_out_of_range_and_a_spreadsheet_bom_are_handled(tmp_path: Path) -> None:
+    pts = _points(PLANT, freqs=(2637.0,), volts=(0.5, 1.0))
+    path = tmp_path / "p.csv"
+    write_points(path, pts)
+    path.write_text("\ufeff" + path.read_text())  # as Excel saves UTF-8
+    assert read_points(path) == pts
+    lines = path.read_text().splitlines()
+    lines[1] = "-" + lines[1].lstrip("\ufeff")
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(ConfigError, match=r"p.csv:2:freq_rad_s: '-2637.0': allowed \(0, 100000\]"):
+        read_points(path)
+
+
+def test_a_model_that_does_not_fit_is_refused_as_such() -> None:
+    """Points with an unmodelled 50 us sensor delay (7.7 deg at 2700 rad/s): the fit must
+    say the model does not fit, not blame the grid."""
+    from dataclasses import replace
+
+    from rtctl.ident.fit import fit_model
+
+    pts = [replace(q, lag_rad=q.lag_rad + q.freq_rad_s * 50e-6) for q in _points(PLANT)]
+    with pytest.raises(IdentificationError, match="the model does not fit the points"):
+        fit_model(pts, PRIOR, IdentifyConfig())
+
+
+@pytest.mark.parametrize(
+    ("grid", "message"),
+    [
+        ({"freqs_rad_s": [100.0]}, r"identify\.freqs_rad_s: element \[0\] = 100 rad/s"),
+        ({"amplitudes_v": [80.0]}, r"identify\.amplitudes_v: 80 V at 2736 rad/s changes"),
+    ],
+)
+def test_grids_the_loop_cannot_play_are_refused(
+    tmp_path: Path, grid: dict[str, object], message: str
+) -> None:
+    cfg = load_config(_config(tmp_path, "[limits]\nslew_v_per_s = 1e5\n"))
+    with pytest.raises(ConfigError, match=message):
+        identify(cfg, SimDriver(cfg), build(IdentifyConfig, grid), tmp_path, NO_RT)

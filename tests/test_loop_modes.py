@@ -332,7 +332,13 @@ def test_rearming_in_closed_loop_resumes_tracking_bumplessly() -> None:
 
     rows, off, on = _rerun(
         run,
-        lambda r: _velocity_quiet(r[0], r[1], r[2]) and _tracking_quiet(r[0], r[2] + 1500),
+        # The precondition too: the output held away from 0 V just before disarming (a
+        # run where it was not, seen once in CI with a cold numba cache, shows no ramp).
+        lambda r: (
+            abs(r[0][r[1] - 1, TEL_U]) > 1.5 * SLEW_V
+            and _velocity_quiet(r[0], r[1], r[2])
+            and _tracking_quiet(r[0], r[2] + 1500)
+        ),
         "while disarmed or after re-arming",
     )
     u, y = rows[:, TEL_U], rows[:, TEL_Y]

@@ -30,6 +30,14 @@ __all__ = ["fitted_model", "read_points", "write_model", "write_points", "write_
 
 _POINT_FIELDS = [f.name for f in dataclasses.fields(MeasuredPoint)]
 _REQUIRED_COLUMNS = ("freq_rad_s", "voltage_v", "applied_v", "amplitude_um", "lag_rad")
+# (low, high, low included) per column; any other column: [0, inf)
+_RANGES = {
+    "freq_rad_s": (0.0, 1e5, False),
+    "voltage_v": (0.0, 1e4, False),
+    "applied_v": (0.0, 1e4, False),
+    "amplitude_um": (0.0, 5000.0, False),
+    "lag_rad": (-math.pi, math.pi, True),
+}
 
 
 def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
@@ -80,7 +88,7 @@ def read_points(path: Path) -> list[MeasuredPoint]:
     """Points written by ``write_points`` (extra columns ignored, optional ones defaulted);
     a malformed file names its line and column."""
     try:
-        fh = path.open(newline="")
+        fh = path.open(newline="", encoding="utf-8-sig")  # a spreadsheet's BOM is no column
     except FileNotFoundError:
         raise ConfigError(str(path), "file not found") from None
     with fh:
@@ -104,8 +112,13 @@ def read_points(path: Path) -> list[MeasuredPoint]:
                 values[name] = int(raw) if types[name] in (int, "int") else float(raw)
             except ValueError:
                 raise ConfigError(f"{path}:{n}:{name}", f"{raw!r} is not a number") from None
-            if not math.isfinite(values[name]):
-                raise ConfigError(f"{path}:{n}:{name}", f"{raw!r} is not finite")
+            lo, hi, closed = _RANGES.get(name, (0.0, math.inf, True))
+            x = values[name]
+            if not (math.isfinite(x) and (lo <= x if closed else lo < x) and x <= hi):
+                bracket = "[" if closed else "("
+                raise ConfigError(
+                    f"{path}:{n}:{name}", f"{raw!r}: allowed {bracket}{lo:g}, {hi:g}]"
+                )
         defaults = {f: 0.0 for f in ("settle_s", "amplitude_spread", "lag_spread_rad")}
         defaults |= {"peak_um": values["amplitude_um"], "residual_um": 0.0}
         out.append(MeasuredPoint(**{**defaults, **values}))
@@ -113,4 +126,7 @@ def read_points(path: Path) -> list[MeasuredPoint]:
 
 
 def write_report(path: Path, doc: dict[str, Any]) -> None:
-    path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    """JSON; a non-finite figure (an undetermined standard error) becomes null."""
+    from rtctl.sim import json_safe
+
+    path.write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")

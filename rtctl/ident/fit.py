@@ -39,6 +39,7 @@ _REQUIRED = ("wn", "xi", "k1", "mu1")  # k2 may be held when the data cannot see
 _K2_AUTO_REL_STD = 0.3  # auto mode fits k2 only when its standard error is below this
 _RESIDUAL_FLOOR = 2e-3  # harmonic balance and sampling error: 0.2 % and 0.1 deg
 _MAX_ITER = 60
+_MISFIT_RMS = 0.02  # rms of ln(A ratio) and phase (rad) beyond which the model is wrong
 
 
 @dataclass
@@ -92,9 +93,25 @@ def model_errors(
     am = np.empty_like(a)
     pm = np.empty_like(a)
     for i in range(a.shape[0]):
-        am[i], pm[i] = response(p, w[i], v[i], near_m=a[i])
+        try:
+            am[i], pm[i] = response(p, w[i], v[i], near_m=a[i])
+        except ValueError:
+            raise IdentificationError(
+                f"the fitted model has no steady state at {w[i]:g} rad/s, {v[i]:g} V "
+                "(beyond its fold): the fit went outside the model's valid range"
+            ) from None
     dphi = np.angle(np.exp(1j * (pm - lag)))
     return am, pm, 100.0 * np.abs(am - a) / a, np.degrees(dphi)
+
+
+def _weights(points: list[MeasuredPoint]) -> np.ndarray:
+    """Per residual, floor / max(standard error, floor): a point the loop's stalls made
+    uncertain counts less; points better than the floor all count alike."""
+    wts = np.empty(2 * len(points))
+    for i, p in enumerate(points):
+        wts[2 * i] = _RESIDUAL_FLOOR / max(p.amplitude_spread, _RESIDUAL_FLOOR)
+        wts[2 * i + 1] = _RESIDUAL_FLOOR / max(p.lag_spread_rad, _RESIDUAL_FLOOR)
+    return wts
 
 
 def _residuals(
@@ -177,7 +194,8 @@ def _check_data(points: list[MeasuredPoint]) -> None:
     if len(levels) < 2:
         raise IdentificationError(
             f"1 voltage level at {len(freqs)} frequency(ies): the nonlinear terms show as "
-            "the response's change with amplitude; give at least 3 in identify.amplitudes_v"
+            "the response's change with amplitude; give at least 2 in identify.amplitudes_v "
+            "(the paper uses 9)"
         )
     bad = [p for p in points if not (p.amplitude_um > 0.0 and p.applied_v > 0.0)]
     if bad:
@@ -204,8 +222,10 @@ def _fit_once(
     scale = np.where(np.abs(ref) > 0.0, np.abs(ref), np.maximum(np.abs(theta0), 1.0))
     free = np.array([True, True, True, fit_k2, True])
 
+    wts = _weights(points)
+
     def fun(x: np.ndarray) -> np.ndarray:
-        return _residuals(x * scale, b, w, v, a, lag)
+        return np.asarray(wts * _residuals(x * scale, b, w, v, a, lag))
 
     x, r, jac, it = _levenberg_marquardt(fun, theta0 / scale, free)
     dof = max(r.shape[0] - int(free.sum()), 1)
@@ -240,11 +260,14 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
         for i, n in enumerate(_NAMES)
         if fit_k2 or n != "k2"  # a held k2 has no standard error
     }
-    _check_identifiable(theta, rel, points, icfg.max_rel_std)
     p = _params(theta, prior.b_m_s2_per_v)
-    lin = p.linear()
     _, _, amp_err, ph_err = model_errors(p, points)
+    _check_fits(amp_err, ph_err)
+    _check_identifiable(theta, rel, points, icfg.max_rel_std)
+    lin = p.linear()
     _, _, lin_amp, lin_ph = model_errors(lin, points)
+    if it >= _MAX_ITER:
+        notes.append(f"the fit stopped at its {_MAX_ITER}-iteration limit")
     return FitResult(
         params=p,
         linear=lin,
@@ -258,6 +281,22 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
         iterations=it,
         notes=notes,
     )
+
+
+def _check_fits(amp_err_pct: np.ndarray, phase_err_deg: np.ndarray) -> None:
+    """The model must explain the data before its parameters mean anything: an rms
+    misfit over 2 % (1.1 deg) is not noise but a wrong delay, gain or sign."""
+    rms = math.sqrt(
+        float(np.mean((amp_err_pct / 100.0) ** 2 + np.radians(phase_err_deg) ** 2) / 2.0)
+    )
+    if rms > _MISFIT_RMS:
+        raise IdentificationError(
+            f"the model does not fit the points (amplitude error mean "
+            f"{np.mean(amp_err_pct):.1f} %, max {np.max(amp_err_pct):.1f} %; phase error max "
+            f"{np.max(np.abs(phase_err_deg)):.1f} deg): check identify.sensor_delay_us, the "
+            "amplifier's gain and the [actuator] (they set the input gain b), and the "
+            "sensor's sign"
+        )
 
 
 def _check_identifiable(

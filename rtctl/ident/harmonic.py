@@ -118,15 +118,16 @@ def response_branches(p: TipParams, w_rad_s: float, volts: float) -> list[tuple[
 def response(
     p: TipParams, w_rad_s: float, volts: float, near_m: float | None = None
 ) -> tuple[float, float]:
-    """One steady state: the branch nearest ``near_m`` (in log amplitude), else the
+    """One stable steady state: the one nearest ``near_m`` (in log amplitude), else the
     largest one. Raises ValueError when there is none below the fold (a drive the model
     cannot hold, or parameters outside any physical range, as during a wild fit step)."""
     branches = response_branches(p, w_rad_s, volts)
     if not branches:
         raise ValueError("no steady state")
-    if near_m is None or near_m <= 0.0 or len(branches) == 1:
-        return branches[-1]
-    return min(branches, key=lambda b: abs(math.log(max(b[0], 1e-30) / near_m)))
+    stable = branches[::2]  # counting from the smallest, every second one is unstable
+    if near_m is None or near_m <= 0.0 or len(stable) == 1:
+        return stable[-1]
+    return min(stable, key=lambda b: abs(math.log(max(b[0], 1e-30) / near_m)))
 
 
 def equation_error_fit(

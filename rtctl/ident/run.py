@@ -74,14 +74,17 @@ def identify(
     out_dir.mkdir(parents=True, exist_ok=True)
     engine = Engine(cfg, driver, Trajectory(kind="hold"), realtime, mode="off", armed=False)
     say(f"compiling and starting the loop on {driver.backend} ...")
+    points_path = out_dir / POINTS_FILE
+    result = SweepResult(points=[])
     engine.start()
     try:
-        result = sweep(engine, cfg, icfg, say)
+        result = sweep(engine, cfg, icfg, say, into=result)
     finally:
-        engine.stop()
+        try:
+            engine.stop()
+        finally:  # Ctrl-C or an engine error: what was measured is still written
+            write_points(points_path, result.points)
     stats = engine.stats()
-    points_path = out_dir / POINTS_FILE
-    write_points(points_path, result.points)
     if result.stopped:
         raise IdentificationError(
             f"{result.stopped} ({len(result.points)} point(s) kept in {points_path}; "

@@ -27,6 +27,7 @@ from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, response
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
+from rtctl.model import modal_model
 from rtctl.reference import VoltageWave
 
 __all__ = ["MeasuredPoint", "SweepResult", "check_grid", "predicted_sweep", "sweep"]
@@ -83,12 +84,35 @@ def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
                 f"element [{i}] = {w:g} rad/s: allowed up to {nyquist / 4.0:g} rad/s "
                 f"(8 samples a period at {cfg.loop.rate_hz:g} Hz)",
             )
+    for i, w in enumerate(icfg.freqs_rad_s):
+        needed_s = _periods_needed(icfg) * 2.0 * math.pi / w
+        if needed_s > icfg.settle_timeout_s:
+            raise ConfigError(
+                "identify.freqs_rad_s",
+                f"element [{i}] = {w:g} rad/s: three blocks of identify.settle_windows x "
+                f"identify.window_periods periods take {needed_s:.3g} s, over "
+                f"identify.settle_timeout_s = {icfg.settle_timeout_s:g} s: allowed from "
+                f"{_periods_needed(icfg) * 2.0 * math.pi / icfg.settle_timeout_s:.4g} rad/s",
+            )
+    peak_rate = max(icfg.freqs_rad_s) * max(icfg.amplitudes_v)
+    if peak_rate > lim.slew_v_per_s:
+        raise ConfigError(
+            "identify.amplitudes_v",
+            f"{max(icfg.amplitudes_v):g} V at {max(icfg.freqs_rad_s):g} rad/s changes at "
+            f"{peak_rate:.4g} V/s, over limits.slew_v_per_s = {lim.slew_v_per_s:g} V/s (the "
+            "sine would be distorted)",
+        )
     if icfg.max_response_um > lim.position_limit_um:
         raise ConfigError(
             "identify.max_response_um",
             f"{icfg.max_response_um:g} um: allowed up to limits.position_limit_um = "
             f"{lim.position_limit_um:g} um",
         )
+
+
+def _periods_needed(icfg: IdentifyConfig) -> int:
+    """Drive periods a point needs at the least before it can count as settled."""
+    return SettleDetector.blocks * icfg.settle_windows * icfg.window_periods
 
 
 class _Rows:
@@ -259,6 +283,35 @@ class _SafetyStopError(Exception):
     """A safety stop inside the sweep (caught there, reported as ``stopped``)."""
 
 
+def _predicted_um(
+    last: MeasuredPoint, volts: float, prior_um: dict[tuple[float, float], float]
+) -> float:
+    """The next point's amplitude, guessed before driving it: the larger of the linear
+    extrapolation from the last point and the prior model's prediction scaled to the last
+    point. Below resonance a softening beam grows faster than linearly (and may jump up),
+    which only the model sees coming."""
+    linear = last.amplitude_um * volts / last.voltage_v
+    then = prior_um.get((last.freq_rad_s, last.voltage_v), 0.0)
+    if then <= 0.0:
+        return linear
+    # No prediction for the next one: the prior cannot hold that drive below its fold.
+    nxt = prior_um.get((last.freq_rad_s, volts), math.inf)
+    return max(linear, nxt * last.amplitude_um / then)
+
+
+def _leave_safe(engine: Engine, sw: _Sweep) -> None:
+    """Voltage blended to 0, then off and disarmed, whatever failed before; an error here
+    still sets off and disarmed (the engine's stop writes the driver's safe value)."""
+    if not engine.running:
+        return
+    try:
+        if not engine.tripped:
+            sw.safe_off()
+    finally:
+        engine.set_mode("off")
+        engine.set_armed(False)
+
+
 def _lag(f: Fundamental, ref: Fundamental) -> float:
     return f.lag_behind(ref)
 
@@ -276,27 +329,32 @@ def sweep(
     cfg: RtctlConfig,
     icfg: IdentifyConfig,
     progress: Progress | None = None,
+    into: SweepResult | None = None,
 ) -> SweepResult:
     """Run the grid on a started engine (any mode: this sets open_loop and arms it), and
     leave it off with the voltage ramped to 0. A point that does not settle, a loop that
     trips and a safety stop end the sweep with ``stopped`` saying why, and the points
-    measured until then kept."""
+    measured until then kept (in ``into``, if given, also when an exception escapes)."""
     check_grid(cfg, icfg)
     say = progress or (lambda _: None)
     sw = _Sweep(engine, cfg, icfg, say)
-    result = SweepResult(points=[])
+    result = into if into is not None else SweepResult(points=[])
     t0 = time.monotonic()
     engine.publish_voltage(VoltageWave(kind="hold"), icfg.blend_s)
     engine.set_mode("open_loop")
     engine.set_armed(True)
     n_total = icfg.points
     done = 0
+    prior = predicted_sweep(
+        TipParams.of(modal_model(cfg.model)), icfg.freqs_rad_s, icfg.amplitudes_v
+    )
+    prior_um = {(q.freq_rad_s, q.voltage_v): q.amplitude_um for q in prior}
     try:
         for w in icfg.freqs_rad_s:
             last: MeasuredPoint | None = None
             for k, volts in enumerate(sorted(icfg.amplitudes_v)):
                 if last is not None:
-                    predicted = last.amplitude_um * volts / last.voltage_v
+                    predicted = _predicted_um(last, volts, prior_um)
                     if predicted > icfg.max_response_um:
                         rest = len(icfg.amplitudes_v) - k
                         note = (
@@ -321,11 +379,8 @@ def sweep(
         result.safety_stop = isinstance(stop, _SafetyStopError)
         say(result.stopped)
     finally:
-        if engine.running and not engine.tripped:
-            sw.safe_off()
-            engine.set_mode("off")
-            engine.set_armed(False)
         result.elapsed_s = time.monotonic() - t0
+        _leave_safe(engine, sw)
     return result
 
 
@@ -339,13 +394,17 @@ def predicted_sweep(
     """The points a perfect sweep of the model ``p`` would measure (harmonic balance, the
     amplitudes upwards at each frequency, each on the branch nearest the previous one, as
     the beam goes), with relative amplitude and phase noise ``noise`` if asked: what the
-    grid will drive the beam to before it does, and the fit's noise-free baseline."""
+    grid will drive the beam to before it does, and the fit's noise-free baseline. A
+    frequency's list ends where the model has no steady state below its fold."""
     rng = np.random.default_rng(seed)
     out = []
     for w in freqs_rad_s:
         last: float | None = None
         for v in sorted(amplitudes_v):
-            amp, lag = response(p, w, v, near_m=last)
+            try:
+                amp, lag = response(p, w, v, near_m=last)
+            except ValueError:  # beyond the fold: no steady state for this or more
+                break
             last = amp
             amp *= 1.0 + noise * float(rng.standard_normal())
             lag += noise * float(rng.standard_normal())
