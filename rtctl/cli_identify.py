@@ -123,7 +123,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             ident = identify(cfg, driver, icfg, args.out_dir, rt, say, not args.no_plots)
     doc = {"files": {k: str(v) for k, v in ident.files.items()}, **ident.report}
     if args.json:
-        print(json.dumps(doc, indent=2, allow_nan=False))
+        from rtctl.sim import json_safe
+
+        print(json.dumps(json_safe(doc), indent=2, allow_nan=False))
     else:
         print(_format(doc))
     return 0
@@ -144,7 +146,8 @@ def _format(doc: dict[str, Any]) -> str:
     lines = ["identified (modal units of [model.dynamics]; +- one standard error):"]
     for key, short in names.items():
         held = short == "k2" and doc["k2_held"]
-        unc = "held" if held else f"+- {rel[short] * 100:.2g} %"
+        r = rel.get(short)
+        unc = "held" if held else (f"+- {r * 100:.2g} %" if r is not None else "undetermined")
         lines.append(f"  {short:4s} {d[key]:12.5g}   {unc:12s} (prior {prior[key]:.5g})")
     lines.append(
         f"model error: amplitude mean {e['amplitude_error_mean_pct']:.2f} %, max "

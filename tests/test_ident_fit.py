@@ -152,3 +152,18 @@ def test_k2_is_held_when_the_data_cannot_see_it():
     assert fit.k2_held
     assert fit.params.k2_per_s2_m4 == PRIOR.k2_tip_per_s2_m4
     assert "k2 held" in fit.notes[0]
+
+
+def test_one_spoiled_point_neither_fails_the_fit_nor_drags_it():
+    """A point 10 % and 10 deg off (a stall during its measurement) is down-weighted by
+    the fit's Huber passes: the parameters stay where the other 44 points put them.
+    Measured: mu1 +0.01 %, xi -0.25 %; plain least squares gives +2.8 % and -1.35 %."""
+    from dataclasses import replace
+
+    pts = _points(PLANT, noise=0.003, seed=7)
+    bad = pts[30]  # 2680 rad/s, 0.8 V: near resonance, where it pulls hardest
+    pts[30] = replace(bad, amplitude_um=bad.amplitude_um * 1.1, lag_rad=bad.lag_rad + 0.17)
+    fit = fit_model(pts, PRIOR, IdentifyConfig())
+    assert fit.params.mu1_per_s_m2 == pytest.approx(PLANT.mu1_per_s_m2, rel=0.01)
+    assert fit.params.xi == pytest.approx(PLANT.xi, rel=0.007)
+    assert fit.amplitude_error_pct[30] > 8.0  # the spoiled point is not fitted

@@ -64,6 +64,11 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
     doc = json.loads(capsys.readouterr().out)
     dyn = load_model(out / "model.toml").dynamics
     truth = PLANT_CFG.dynamics
+    errors = {
+        k: 100 * (getattr(dyn, k) / getattr(truth, k) - 1)
+        for k in ("natural_freq_rad_s", "damping_ratio", "k1_modal", "mu1_modal")
+    }
+    print("identify errors %:", {k: round(v, 3) for k, v in errors.items()}, doc["errors"])
     assert dyn.natural_freq_rad_s == pytest.approx(truth.natural_freq_rad_s, rel=0.005)
     assert dyn.damping_ratio == pytest.approx(truth.damping_ratio, rel=0.05)
     assert dyn.k1_modal == pytest.approx(truth.k1_modal, rel=0.05)

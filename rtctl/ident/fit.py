@@ -39,7 +39,9 @@ _REQUIRED = ("wn", "xi", "k1", "mu1")  # k2 may be held when the data cannot see
 _K2_AUTO_REL_STD = 0.3  # auto mode fits k2 only when its standard error is below this
 _RESIDUAL_FLOOR = 2e-3  # harmonic balance and sampling error: 0.2 % and 0.1 deg
 _MAX_ITER = 60
-_MISFIT_RMS = 0.02  # rms of ln(A ratio) and phase (rad) beyond which the model is wrong
+_ROBUST_PASSES = 2
+_HUBER_K = 3.0  # points beyond 3 robust sigmas weigh as k / |r|
+_MISFIT_RMS = 0.02  # a point's rms of ln(A ratio) and phase (rad): the median's limit
 
 
 @dataclass
@@ -222,12 +224,24 @@ def _fit_once(
     scale = np.where(np.abs(ref) > 0.0, np.abs(ref), np.maximum(np.abs(theta0), 1.0))
     free = np.array([True, True, True, fit_k2, True])
 
-    wts = _weights(points)
+    base = _weights(points)
+    robust = np.ones_like(base)
 
     def fun(x: np.ndarray) -> np.ndarray:
-        return np.asarray(wts * _residuals(x * scale, b, w, v, a, lag))
+        return np.asarray(base * robust * _residuals(x * scale, b, w, v, a, lag))
 
     x, r, jac, it = _levenberg_marquardt(fun, theta0 / scale, free)
+    for _ in range(_ROBUST_PASSES):
+        # Huber reweighting, per point: a point the model cannot follow (a stall during its
+        # measurement, a point on the steep side of a fold) is down-weighted instead of
+        # dragging every parameter; the others keep their full weight.
+        per_point = np.hypot(r[0::2], r[1::2]) / np.maximum(np.hypot(base[0::2], base[1::2]), 1e-12)
+        scale_r = max(1.4826 * float(np.median(per_point)), _RESIDUAL_FLOOR)
+        k = _HUBER_K * scale_r
+        w_pt = np.minimum(1.0, k / np.maximum(per_point, 1e-300))
+        robust = np.repeat(w_pt, 2)
+        x, r, jac, it_more = _levenberg_marquardt(fun, x, free)
+        it += it_more
     dof = max(r.shape[0] - int(free.sum()), 1)
     sigma = max(math.sqrt(float(r @ r) / dof), _RESIDUAL_FLOOR)
     std = np.zeros(5)
@@ -284,12 +298,11 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
 
 
 def _check_fits(amp_err_pct: np.ndarray, phase_err_deg: np.ndarray) -> None:
-    """The model must explain the data before its parameters mean anything: an rms
-    misfit over 2 % (1.1 deg) is not noise but a wrong delay, gain or sign."""
-    rms = math.sqrt(
-        float(np.mean((amp_err_pct / 100.0) ** 2 + np.radians(phase_err_deg) ** 2) / 2.0)
-    )
-    if rms > _MISFIT_RMS:
+    """The model must explain the data before its parameters mean anything: a typical
+    (median) point misfit over 2 % (1.1 deg) is not noise but a wrong delay, gain or sign.
+    The median, so one point a stall spoiled cannot fail a fit the rest supports."""
+    per_point = np.sqrt(((amp_err_pct / 100.0) ** 2 + np.radians(phase_err_deg) ** 2) / 2.0)
+    if float(np.median(per_point)) > _MISFIT_RMS:
         raise IdentificationError(
             f"the model does not fit the points (amplitude error mean "
             f"{np.mean(amp_err_pct):.1f} %, max {np.max(amp_err_pct):.1f} %; phase error max "
