@@ -147,7 +147,7 @@ def _print(paced: list[dict[str, Any]], alone: dict[str, Any], args: argparse.Na
     for n in NAMES:
         print(
             f"{n:10s} {_median(ok, n + '_err_pct'):+12.3f} {_median(ok, n + '_std_pct'):12.3f} "
-            f"{alone[n + '_err_pct']:+16.2e}"
+            f"{alone[n + '_err_pct']:+16.3f}"
         )
     for key, label in (
         ("amplitude_error_mean_pct", "model error mean % (paper 5.5)"),
