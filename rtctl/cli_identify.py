@@ -46,6 +46,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--fit-k2", choices=("auto", "fit", "hold"))
     p.add_argument("--out-dir", type=Path, default=Path("identification"))
     p.add_argument("--fit-only", type=Path, metavar="POINTS_CSV", help="refit saved points")
+    p.add_argument(
+        "--connect", action="store_true", help="drive the running daemon (its config applies)"
+    )
+    p.add_argument("--endpoint", help="--connect: command endpoint (default: this machine's)")
+    p.add_argument("--telemetry-endpoint", help="--connect: telemetry endpoint")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
     p.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
@@ -102,13 +107,18 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from rtctl.ident.files import read_points
     from rtctl.ident.run import fit_points, identify
 
-    cfg = apply_model_option(load_config(args.config), args.model)
+    if args.connect and args.config:
+        raise ConfigError("--config", "with --connect the daemon's own configuration applies")
+    base = _daemon_config(args) if args.connect else load_config(args.config)
+    cfg = apply_model_option(base, args.model)
     over = _identify_overrides(args)
     if over:
         cfg = replace(cfg, {"identify": over})
     icfg = cfg.identify
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    if args.fit_only:
+    if args.connect:
+        ident = _identify_daemon(args, cfg, say)
+    elif args.fit_only:
         ident = fit_points(
             cfg, icfg, read_points(args.fit_only), args.out_dir, say, not args.no_plots
         )
@@ -129,6 +139,34 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     else:
         print(_format(doc))
     return 0
+
+
+def _daemon_config(args: argparse.Namespace) -> RtctlConfig:
+    from rtctl.client import Client
+
+    with Client(args.endpoint) as client:
+        return build(RtctlConfig, client.config(), "daemon config")
+
+
+def _identify_daemon(args: argparse.Namespace, cfg: RtctlConfig, say: Any) -> Any:
+    """The sweep through the daemon's loop: its driver, its limits, its trips."""
+    from rtctl.client import Client
+    from rtctl.ident.run import identify_remote
+    from rtctl.ident.target import DaemonTarget
+    from rtctl.telemetry import Subscriber, telemetry_endpoint
+
+    endpoint = telemetry_endpoint(args.telemetry_endpoint)
+    with Client(args.endpoint) as client, Subscriber(endpoint, ("samples",)) as sub:
+        say(f"driving the daemon at {client.endpoint}, telemetry {endpoint}")
+
+        def stats() -> dict[str, Any]:
+            result: dict[str, Any] = client.status()["stats"]
+            return result
+
+        target = DaemonTarget(client, sub)
+        return identify_remote(
+            cfg, target, cfg.identify, args.out_dir, say, not args.no_plots, stats
+        )
 
 
 def _format(doc: dict[str, Any]) -> str:

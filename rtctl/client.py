@@ -94,6 +94,11 @@ class Client:
     def status(self) -> dict[str, Any]:
         return self.call("status")
 
+    def config(self) -> dict[str, Any]:
+        """The daemon's whole configuration (the ``config`` command's ``config`` field)."""
+        result: dict[str, Any] = self.call("config")["config"]
+        return result
+
     def set_trajectory(self, **trajectory: Any) -> dict[str, Any]:
         return self.call("set_trajectory", **trajectory)
 

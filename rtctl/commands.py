@@ -65,6 +65,7 @@ class CommandHandler:
             "clear_trip": lambda a: self._apply(self.engine.clear_trip()),
             "reset_stats": lambda a: self._apply(self.engine.reset_stats()),
             "safe_off": self._safe_off,
+            "config": self._config,
         }
 
     def handle(self, data: bytes) -> bytes:
@@ -115,6 +116,12 @@ class CommandHandler:
     def _status(self, args: dict[str, Any]) -> tuple[int, dict[str, Any]]:
         _no_args(args)
         return self.engine.status().tick, status_dict(self.engine)
+
+    def _config(self, args: dict[str, Any]) -> tuple[int, dict[str, Any]]:
+        """The configuration the loop runs with (gains as last set): what a client that
+        drives the loop (rtctl identify --connect) must know of its limits and model."""
+        _no_args(args)
+        return self.engine.status().tick, {"config": to_dict(self.engine.cfg)}
 
     def _set_trajectory(self, args: dict[str, Any]) -> tuple[int, dict[str, Any]]:
         args = dict(args)

@@ -24,6 +24,7 @@ from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.files import fitted_model, write_model, write_points, write_report
 from rtctl.ident.fit import FitResult, fit_model
 from rtctl.ident.sweep import MeasuredPoint, SweepResult, check_grid, sweep
+from rtctl.ident.target import SweepTarget
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
@@ -35,6 +36,7 @@ __all__ = [
     "Identification",
     "fit_points",
     "identify",
+    "identify_remote",
 ]
 
 PAPER_ERROR_MEAN_PCT = 5.5  # section 4.2: the model's error inside the identified region
@@ -74,7 +76,6 @@ def identify(
     out_dir.mkdir(parents=True, exist_ok=True)
     engine = Engine(cfg, driver, Trajectory(kind="hold"), realtime, mode="off", armed=False)
     say(f"compiling and starting the loop on {driver.backend} ...")
-    points_path = out_dir / POINTS_FILE
     result = SweepResult(points=[])
     engine.start()
     try:
@@ -83,8 +84,71 @@ def identify(
         try:
             engine.stop()
         finally:  # Ctrl-C or an engine error: what was measured is still written
-            write_points(points_path, result.points)
+            write_points(out_dir / POINTS_FILE, result.points)
     stats = engine.stats()
+    return _fit_sweep(
+        cfg,
+        icfg,
+        result,
+        out_dir,
+        say,
+        plots,
+        driver.backend,
+        stats.skipped_slots,
+        stats.missed,
+    )
+
+
+def identify_remote(
+    cfg: RtctlConfig,
+    target: SweepTarget,
+    icfg: IdentifyConfig,
+    out_dir: Path,
+    progress: Progress | None = None,
+    plots: bool = True,
+    loop_stats: Callable[[], dict[str, Any]] | None = None,
+) -> Identification:
+    """The same on a loop that runs elsewhere (the daemon): ``cfg`` must be the one it
+    runs with (its limits, delay and model); ``loop_stats`` its timing statistics."""
+    say = progress or (lambda _: None)
+    check_grid(cfg, icfg)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    before = loop_stats() if loop_stats else {}
+    result = SweepResult(points=[])
+    try:
+        result = sweep(target, cfg, icfg, say, into=result)
+    finally:
+        write_points(out_dir / POINTS_FILE, result.points)
+    after = loop_stats() if loop_stats else {}
+
+    def delta(key: str) -> int:
+        return int(after.get(key, 0)) - int(before.get(key, 0))
+
+    return _fit_sweep(
+        cfg,
+        icfg,
+        result,
+        out_dir,
+        say,
+        plots,
+        "daemon",
+        delta("skipped_slots"),
+        delta("missed"),
+    )
+
+
+def _fit_sweep(
+    cfg: RtctlConfig,
+    icfg: IdentifyConfig,
+    result: SweepResult,
+    out_dir: Path,
+    say: Progress,
+    plots: bool,
+    where: str,
+    skipped_slots: int,
+    missed: int,
+) -> Identification:
+    points_path = out_dir / POINTS_FILE
     if result.stopped:
         raise IdentificationError(
             f"{result.stopped} ({len(result.points)} point(s) kept in {points_path}; "
@@ -92,7 +156,7 @@ def identify(
         )
     say(
         f"swept {len(result.points)} points in {result.elapsed_s:.1f} s "
-        f"({stats.skipped_slots} skipped slots); fitting ..."
+        f"({skipped_slots} skipped slots); fitting ..."
     )
     ident = fit_points(cfg, icfg, result.points, out_dir, say, plots)
     ident.sweep = result
@@ -100,9 +164,9 @@ def identify(
     ident.report["sweep"] = {
         "elapsed_s": result.elapsed_s,
         "notes": result.notes,
-        "skipped_slots": stats.skipped_slots,
-        "missed_ticks": stats.missed,
-        "driver": driver.backend,
+        "skipped_slots": skipped_slots,
+        "missed_ticks": missed,
+        "driver": where,
     }
     write_report(ident.files["report"], ident.report)
     return ident

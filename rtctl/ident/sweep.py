@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -26,6 +26,7 @@ from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, response
+from rtctl.ident.target import EngineTarget, SweepTarget
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
 from rtctl.model import modal_model
 from rtctl.reference import VoltageWave
@@ -116,21 +117,21 @@ def _periods_needed(icfg: IdentifyConfig) -> int:
 
 
 class _Rows:
-    """The engine's telemetry ring, drained by the sweep alone: rows of (slot, time s,
+    """The loop's telemetry, drained by the sweep alone: rows of (slot, time s,
     position m, voltage V)."""
 
-    def __init__(self, engine: Engine) -> None:
-        self._engine = engine
+    def __init__(self, target: SweepTarget) -> None:
+        self._target = target
         self._buf = np.zeros((0, 4))
 
     def drain(self, from_tick: int) -> None:
-        rows = self._engine.ring.drain()
+        rows = self._target.drain()
         if rows.shape[0]:
             new = rows[rows[:, TEL_SEQ] >= from_tick][:, [TEL_SLOT, TEL_T, TEL_Y, TEL_U]]
             self._buf = np.concatenate([self._buf, new])
 
     def discard(self) -> None:
-        self._engine.ring.drain()
+        self._target.drain()
         self._buf = np.zeros((0, 4))
 
     def __len__(self) -> int:
@@ -143,9 +144,9 @@ class _Rows:
 
 class _Sweep:
     def __init__(
-        self, engine: Engine, cfg: RtctlConfig, icfg: IdentifyConfig, progress: Progress
+        self, target: SweepTarget, cfg: RtctlConfig, icfg: IdentifyConfig, progress: Progress
     ) -> None:
-        self.engine = engine
+        self.target = target
         self.cfg = cfg
         self.icfg = icfg
         self.progress = progress
@@ -154,23 +155,21 @@ class _Sweep:
         # lags the samples by (d + 1/2) dt; the sensor's latency delays the tip's.
         self.delay_s = (cfg.loop.computation_delay_samples + 0.5) * self.dt
         self.delay_s += icfg.sensor_delay_us * 1e-6
-        self.rows = _Rows(engine)
+        self.rows = _Rows(target)
         self._from_tick = 0
 
     def _check_loop(self, where: str) -> None:
-        if self.engine.tripped:
-            st = self.engine.status()
-            raise IdentificationError(f"the loop tripped ({st.trip_reason}) {where}")
-        if not self.engine.running:
+        if self.target.tripped:
+            raise IdentificationError(f"the loop tripped ({self.target.tripped}) {where}")
+        if not self.target.running:
             raise IdentificationError(f"the loop stopped {where}")
 
     def _apply(self, wave: VoltageWave) -> int:
-        seq = self.engine.publish_voltage(wave, self.icfg.blend_s)
-        tick = self.engine.applied_tick(seq, timeout_s=2.0)
-        if tick is None:
+        try:
+            return self.target.publish_voltage(replace(wave, ramp_s=self.icfg.blend_s))
+        except IdentificationError:
             self._check_loop("while applying a point")
-            raise IdentificationError("the loop did not take the new voltage within 2 s")
-        return tick
+            raise
 
     def _windows(self, n_rows: int, what: str, limit_s: float) -> np.ndarray:
         """Wait for ``n_rows`` rows (loop time allows ``limit_s``); returns them."""
@@ -196,7 +195,7 @@ class _Sweep:
     def safe_off(self) -> None:
         """Blend the voltage to 0 V and wait for the blend to end (bounded)."""
         tick = self._apply(VoltageWave(kind="hold"))
-        self.engine.wait_for("tick", tick + math.ceil(self.icfg.blend_s / self.dt) + 1, 2.0)
+        self.target.wait_tick(tick + math.ceil(self.icfg.blend_s / self.dt) + 1, 2.0)
 
     @staticmethod
     def _skipped(rows: np.ndarray) -> int:
@@ -299,17 +298,17 @@ def _predicted_um(
     return max(linear, nxt * last.amplitude_um / then)
 
 
-def _leave_safe(engine: Engine, sw: _Sweep) -> None:
+def _leave_safe(target: SweepTarget, sw: _Sweep) -> None:
     """Voltage blended to 0, then off and disarmed, whatever failed before; an error here
     still sets off and disarmed (the engine's stop writes the driver's safe value)."""
-    if not engine.running:
+    if not target.running:
         return
     try:
-        if not engine.tripped:
+        if not target.tripped:
             sw.safe_off()
     finally:
-        engine.set_mode("off")
-        engine.set_armed(False)
+        target.set_mode("off")
+        target.set_armed(False)
 
 
 def _lag(f: Fundamental, ref: Fundamental) -> float:
@@ -325,24 +324,26 @@ def _sinc(x: float) -> float:
 
 
 def sweep(
-    engine: Engine,
+    loop: Engine | SweepTarget,
     cfg: RtctlConfig,
     icfg: IdentifyConfig,
     progress: Progress | None = None,
     into: SweepResult | None = None,
 ) -> SweepResult:
-    """Run the grid on a started engine (any mode: this sets open_loop and arms it), and
+    """Run the grid on a running loop, an Engine here or a target (the daemon: any mode,
+    this sets open_loop and arms it), and
     leave it off with the voltage ramped to 0. A point that does not settle, a loop that
     trips and a safety stop end the sweep with ``stopped`` saying why, and the points
     measured until then kept (in ``into``, if given, also when an exception escapes)."""
     check_grid(cfg, icfg)
     say = progress or (lambda _: None)
-    sw = _Sweep(engine, cfg, icfg, say)
+    target = EngineTarget(loop) if isinstance(loop, Engine) else loop
+    sw = _Sweep(target, cfg, icfg, say)
     result = into if into is not None else SweepResult(points=[])
     t0 = time.monotonic()
-    engine.publish_voltage(VoltageWave(kind="hold"), icfg.blend_s)
-    engine.set_mode("open_loop")
-    engine.set_armed(True)
+    sw.safe_off()  # from whatever it played: a held 0 V first, then open loop, armed
+    target.set_mode("open_loop")
+    target.set_armed(True)
     n_total = icfg.points
     done = 0
     prior = predicted_sweep(
@@ -380,7 +381,7 @@ def sweep(
         say(result.stopped)
     finally:
         result.elapsed_s = time.monotonic() - t0
-        _leave_safe(engine, sw)
+        _leave_safe(target, sw)
     return result
 
 
