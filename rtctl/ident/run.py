@@ -86,17 +86,8 @@ def identify(
         finally:  # Ctrl-C or an engine error: what was measured is still written
             write_points(out_dir / POINTS_FILE, result.points)
     stats = engine.stats()
-    return _fit_sweep(
-        cfg,
-        icfg,
-        result,
-        out_dir,
-        say,
-        plots,
-        driver.backend,
-        stats.skipped_slots,
-        stats.missed,
-    )
+    loop = {"driver": driver.backend, "skipped_slots": stats.skipped_slots}
+    return _fit_sweep(cfg, icfg, result, out_dir, say, plots, loop | {"missed": stats.missed})
 
 
 def identify_remote(
@@ -121,20 +112,10 @@ def identify_remote(
         write_points(out_dir / POINTS_FILE, result.points)
     after = loop_stats() if loop_stats else {}
 
-    def delta(key: str) -> int:
-        return int(after.get(key, 0)) - int(before.get(key, 0))
-
-    return _fit_sweep(
-        cfg,
-        icfg,
-        result,
-        out_dir,
-        say,
-        plots,
-        "daemon",
-        delta("skipped_slots"),
-        delta("missed"),
-    )
+    loop: dict[str, Any] = {"driver": "daemon"}
+    for key in ("skipped_slots", "missed"):
+        loop[key] = int(after.get(key, 0)) - int(before.get(key, 0))
+    return _fit_sweep(cfg, icfg, result, out_dir, say, plots, loop)
 
 
 def _fit_sweep(
@@ -144,10 +125,10 @@ def _fit_sweep(
     out_dir: Path,
     say: Progress,
     plots: bool,
-    where: str,
-    skipped_slots: int,
-    missed: int,
+    loop: dict[str, Any],
 ) -> Identification:
+    """Refuse a sweep that stopped early, else fit it; ``loop``: driver, skipped slots and
+    missed ticks during the sweep, for the report."""
     points_path = out_dir / POINTS_FILE
     if result.stopped:
         raise IdentificationError(
@@ -156,18 +137,12 @@ def _fit_sweep(
         )
     say(
         f"swept {len(result.points)} points in {result.elapsed_s:.1f} s "
-        f"({skipped_slots} skipped slots); fitting ..."
+        f"({loop['skipped_slots']} skipped slots); fitting ..."
     )
     ident = fit_points(cfg, icfg, result.points, out_dir, say, plots)
     ident.sweep = result
     ident.files["points"] = points_path
-    ident.report["sweep"] = {
-        "elapsed_s": result.elapsed_s,
-        "notes": result.notes,
-        "skipped_slots": skipped_slots,
-        "missed_ticks": missed,
-        "driver": where,
-    }
+    ident.report["sweep"] = {"elapsed_s": result.elapsed_s, "notes": result.notes, **loop}
     write_report(ident.files["report"], ident.report)
     return ident
 
