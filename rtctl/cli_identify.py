@@ -44,6 +44,12 @@ def add_parsers(sub: Any) -> None:
     for name, typ in _NUMBERS.items():
         p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ)
     p.add_argument("--fit-k2", choices=("auto", "fit", "hold"))
+    p.add_argument(
+        "--fit-gain",
+        action="store_const",
+        const=True,
+        help="also fit the input gain b (amplifier gain x mpi), written as a scaled e31",
+    )
     p.add_argument("--out-dir", type=Path, default=Path("identification"))
     p.add_argument("--fit-only", type=Path, metavar="POINTS_CSV", help="refit saved points")
     p.add_argument(
@@ -75,7 +81,7 @@ def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
                 raise ConfigError(
                     f"identify.{name} (--{opt})", f"{raw!r}: numbers, comma-separated"
                 ) from None
-    for name in (*_NUMBERS, "fit_k2"):
+    for name in (*_NUMBERS, "fit_k2", "fit_gain"):
         value = getattr(args, name)
         if value is not None:
             over[name] = value
@@ -187,6 +193,11 @@ def _format(doc: dict[str, Any]) -> str:
         r = rel.get(short)
         unc = "held" if held else (f"+- {r * 100:.2g} %" if r is not None else "undetermined")
         lines.append(f"  {short:4s} {d[key]:12.5g}   {unc:12s} (prior {prior[key]:.5g})")
+    if doc.get("gain_ratio", 1.0) != 1.0:
+        lines.append(
+            f"  gain {doc['gain_ratio']:12.5g}   +- {rel['gain'] * 100:.2g} %      (b / the "
+            "prior's b; the written [actuator] e31 carries it)"
+        )
     lines.append(
         f"model error: amplitude mean {e['amplitude_error_mean_pct']:.2f} %, max "
         f"{e['amplitude_error_max_pct']:.2f} % (paper: {doc['paper_errors']['mean_pct']} %, "

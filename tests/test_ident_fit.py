@@ -167,3 +167,24 @@ def test_one_spoiled_point_neither_fails_the_fit_nor_drags_it():
     assert fit.params.mu1_per_s_m2 == pytest.approx(PLANT.mu1_per_s_m2, rel=0.01)
     assert fit.params.xi == pytest.approx(PLANT.xi, rel=0.007)
     assert fit.amplitude_error_pct[30] > 8.0  # the spoiled point is not fitted
+
+
+def test_a_gain_error_is_refused_as_a_misfit_or_fitted_when_asked():
+    """An amplifier 10 % weaker than configured: with b held the model cannot fit (and
+    says where to look); with fit_gain the gain comes back, the rest with it."""
+    from dataclasses import replace
+
+    from rtctl.ident.files import fitted_model
+    from rtctl.schema import build
+
+    weak = replace(PLANT, b_m_s2_per_v=0.9 * PLANT.b_m_s2_per_v)
+    pts = _points(weak, noise=0.003, seed=3)
+    with pytest.raises(IdentificationError, match="the amplifier's gain"):
+        fit_model(pts, PRIOR, IdentifyConfig())
+    fit = fit_model(pts, PRIOR, build(IdentifyConfig, {"fit_gain": True}))
+    assert fit.gain_ratio == pytest.approx(0.9, rel=0.003)  # measured 0.9007
+    assert fit.params.mu1_per_s_m2 == pytest.approx(weak.mu1_per_s_m2, rel=0.02)
+    assert fit.params.xi == pytest.approx(weak.xi, rel=0.01)
+    # The parameter file carries it in e31 (Mp = Y e31 (tp + tb) enters only b).
+    model = modal_model(fitted_model(ModelConfig(), fit))
+    assert model.b_tip_m_s2_per_v == pytest.approx(fit.params.b_m_s2_per_v, rel=1e-12)

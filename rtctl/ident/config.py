@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from rtctl.errors import ConfigError
-from rtctl.schema import choice, float_list, num
+from rtctl.schema import choice, flag, float_list, num
 
 __all__ = ["PAPER_AMPLITUDES_V", "PAPER_FREQS_RAD_S", "IdentifyConfig"]
 
@@ -74,6 +74,10 @@ class IdentifyConfig:
         "auto",
         ("auto", "fit", "hold"),
         doc="auto: fit k2 when the data determines it, else hold the configured value",
+    )
+    fit_gain: bool = flag(
+        False,
+        doc="also fit the input gain b (amplifier gain x mpi); written as a scaled e31",
     )
     max_rel_std: float = num(
         0.1, gt=0, le=10, doc="a fitted wn, xi, k1 or mu1 less certain than this fails"

@@ -42,7 +42,8 @@ _RANGES = {
 
 def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
     """``base`` with the fitted dynamics, in the modal units of the configuration
-    (tip coefficients times phi1(l)^2 or ^4); validated like any model file."""
+    (tip coefficients times phi1(l)^2 or ^4), and a fitted input gain as a scaled e31;
+    validated like any model file."""
     phi = modal_model(base).tip_mode_phi_l
     p = fit.params
     dyn = {
@@ -52,7 +53,12 @@ def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
         "k2_modal": p.k2_per_s2_m4 * phi**4,
         "mu1_modal": p.mu1_per_s_m2 * phi**2,
     }
-    return replace(base, {"dynamics": dyn}, "identified")
+    over: dict[str, Any] = {"dynamics": dyn}
+    if fit.gain_ratio != 1.0:
+        # b = phi1(l) Mp phi1'(l) with Mp = Y e31 (tp + tb): e31 enters nothing else (eps33
+        # is reported only), so scaling it carries the fitted gain exactly.
+        over["actuator"] = {"e31_c_m2": base.actuator.e31_c_m2 * fit.gain_ratio}
+    return replace(base, over, "identified")
 
 
 def _toml_value(v: Any) -> str:

@@ -34,7 +34,7 @@ from rtctl.model import ModalModel
 __all__ = ["MIN_POINTS", "FitResult", "fit_model", "model_errors"]
 
 MIN_POINTS = 6
-_NAMES = ("wn", "xi", "k1", "k2", "mu1")
+_NAMES = ("wn", "xi", "k1", "k2", "mu1", "gain")  # gain: b / the prior's b
 _REQUIRED = ("wn", "xi", "k1", "mu1")  # k2 may be held when the data cannot see it
 _K2_AUTO_REL_STD = 0.3  # auto mode fits k2 only when its standard error is below this
 _RESIDUAL_FLOOR = 2e-3  # harmonic balance and sampling error: 0.2 % and 0.1 deg
@@ -53,6 +53,7 @@ class FitResult:
     std: dict[str, float]  # standard error of each fitted parameter (tip units; xi bare)
     rel_std: dict[str, float]
     k2_held: bool
+    gain_ratio: float  # fitted b / the prior's b (1.0 when b is held)
     amplitude_error_pct: np.ndarray  # per point, 100 |A_model - A_meas| / A_meas
     phase_error_deg: np.ndarray  # per point, phi_model - phi_meas
     linear_amplitude_error_pct: np.ndarray
@@ -82,8 +83,8 @@ def _arrays(points: list[MeasuredPoint]) -> tuple[np.ndarray, ...]:
 
 
 def _params(theta: np.ndarray, b: float) -> TipParams:
-    wn, xi, k1, k2, mu1 = (float(x) for x in theta)
-    return TipParams(wn, 2.0 * xi * wn, k1, k2, mu1, b)
+    wn, xi, k1, k2, mu1, gain = (float(x) for x in theta)
+    return TipParams(wn, 2.0 * xi * wn, k1, k2, mu1, gain * b)
 
 
 def model_errors(
@@ -208,21 +209,21 @@ def _check_data(points: list[MeasuredPoint]) -> None:
 
 
 def _fit_once(
-    points: list[MeasuredPoint], prior: TipParams, fit_k2: bool
+    points: list[MeasuredPoint], prior: TipParams, fit_k2: bool, fit_gain: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
     w, v, a, lag = _arrays(points)
     b = prior.b_m_s2_per_v
     wn2, k1, k2, mu, mu1 = equation_error_fit(w, v, a, lag, b, fit_k2, prior.k2_per_s2_m4)
     wn = math.sqrt(wn2) if wn2 > 0.0 else prior.wn_rad_s
     xi = mu / (2.0 * wn) if mu > 0.0 else prior.xi
-    theta0 = np.array([wn, xi, k1, k2, max(mu1, 0.0)])
+    theta0 = np.array([wn, xi, k1, k2, max(mu1, 0.0), 1.0])  # the gain starts at the prior
     # Scales from the prior (or the start, when the prior's value is 0): the solver works
     # on O(1) numbers whatever the units.
     ref = np.array(
-        [prior.wn_rad_s, prior.xi, prior.k1_per_s2_m2, prior.k2_per_s2_m4, prior.mu1_per_s_m2]
+        [prior.wn_rad_s, prior.xi, prior.k1_per_s2_m2, prior.k2_per_s2_m4, prior.mu1_per_s_m2, 1.0]
     )
     scale = np.where(np.abs(ref) > 0.0, np.abs(ref), np.maximum(np.abs(theta0), 1.0))
-    free = np.array([True, True, True, fit_k2, True])
+    free = np.array([True, True, True, fit_k2, True, fit_gain])
 
     base = _weights(points)
     robust = np.ones_like(base)
@@ -244,7 +245,7 @@ def _fit_once(
         it += it_more
     dof = max(r.shape[0] - int(free.sum()), 1)
     sigma = max(math.sqrt(float(r @ r) / dof), _RESIDUAL_FLOOR)
-    std = np.zeros(5)
+    std = np.zeros(len(_NAMES))
     try:
         cov = np.linalg.inv(jac.T @ jac) * sigma**2
         std[free] = np.sqrt(np.maximum(np.diag(cov), 0.0)) * scale[free]
@@ -260,7 +261,8 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
     prior = TipParams.of(model)
     notes: list[str] = []
     fit_k2 = icfg.fit_k2 != "hold"
-    theta, std, _, _, it = _fit_once(points, prior, fit_k2)
+    fit_gain = icfg.fit_gain
+    theta, std, _, _, it = _fit_once(points, prior, fit_k2, fit_gain)
     k2_rel = std[3] / abs(theta[3]) if theta[3] != 0.0 else math.inf
     if icfg.fit_k2 == "auto" and not k2_rel <= _K2_AUTO_REL_STD:
         notes.append(
@@ -268,16 +270,16 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
             f"+-{min(k2_rel, 99.0) * 100:.0f} % (its effect is the A^4 term of the stiffness)"
         )
         fit_k2 = False
-        theta, std, _, _, it = _fit_once(points, prior, False)
+        theta, std, _, _, it = _fit_once(points, prior, False, fit_gain)
     rel = {
         n: (std[i] / abs(theta[i]) if theta[i] != 0.0 else math.inf)
         for i, n in enumerate(_NAMES)
-        if fit_k2 or n != "k2"  # a held k2 has no standard error
+        if (fit_k2 or n != "k2") and (fit_gain or n != "gain")  # held: no standard error
     }
     p = _params(theta, prior.b_m_s2_per_v)
     _, _, amp_err, ph_err = model_errors(p, points)
     _check_fits(amp_err, ph_err)
-    _check_identifiable(theta, rel, points, icfg.max_rel_std)
+    _check_identifiable(theta, rel, points, icfg.max_rel_std, fit_gain)
     lin = p.linear()
     _, _, lin_amp, lin_ph = model_errors(lin, points)
     if it >= _MAX_ITER:
@@ -288,6 +290,7 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
         std={n: float(std[i]) for i, n in enumerate(_NAMES)},
         rel_std={n: float(v) for n, v in rel.items()},
         k2_held=not fit_k2,
+        gain_ratio=float(theta[5]),
         amplitude_error_pct=amp_err,
         phase_error_deg=ph_err,
         linear_amplitude_error_pct=lin_amp,
@@ -313,9 +316,13 @@ def _check_fits(amp_err_pct: np.ndarray, phase_err_deg: np.ndarray) -> None:
 
 
 def _check_identifiable(
-    theta: np.ndarray, rel: dict[str, float], points: list[MeasuredPoint], max_rel: float
+    theta: np.ndarray,
+    rel: dict[str, float],
+    points: list[MeasuredPoint],
+    max_rel: float,
+    fit_gain: bool,
 ) -> None:
-    weak = [n for n in _REQUIRED if not rel[n] <= max_rel]
+    weak = [n for n in (*_REQUIRED, *(("gain",) if fit_gain else ())) if not rel[n] <= max_rel]
     if theta[1] <= 0.0:
         raise IdentificationError(
             f"the fitted damping ratio is {theta[1]:.3g} (not positive): the phases do not "

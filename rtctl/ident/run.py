@@ -176,6 +176,7 @@ def fit_points(
         "prior_dynamics": to_dict(cfg.model.dynamics),
         "rel_std": fit.rel_std,
         "k2_held": fit.k2_held,
+        "gain_ratio": fit.gain_ratio,
         "notes": fit.notes,
         "errors": summary,
         "paper_errors": {"mean_pct": PAPER_ERROR_MEAN_PCT, "max_pct": PAPER_ERROR_MAX_PCT},
@@ -215,7 +216,11 @@ def _header(fit: FitResult, points: list[MeasuredPoint], s: dict[str, float]) ->
         "Standard errors: "
         + ", ".join(f"{n} {_pct(rel[n])}" for n in ("wn", "xi", "k1", "mu1"))
         + (", k2 held (not identifiable)" if fit.k2_held else f", k2 {_pct(rel['k2'])}"),
-        "The fitted damping belongs with this [actuator] (it sets the input gain b).",
+        (
+            f"Input gain b fitted: {fit.gain_ratio:.5g} x the prior's, carried by e31_c_m2."
+            if fit.gain_ratio != 1.0
+            else "The fitted damping belongs with this [actuator] (it sets the input gain b)."
+        ),
     ]
 
 
