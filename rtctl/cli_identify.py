@@ -55,6 +55,9 @@ def add_parsers(sub: Any) -> None:
     p.add_argument(
         "--connect", action="store_true", help="drive the running daemon (its config applies)"
     )
+    p.add_argument(
+        "--dry-run", action="store_true", help="print what the grid would do; drive nothing"
+    )
     p.add_argument("--endpoint", help="--connect: command endpoint (default: this machine's)")
     p.add_argument("--telemetry-endpoint", help="--connect: telemetry endpoint")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
@@ -122,6 +125,12 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         cfg = replace(cfg, {"identify": over})
     icfg = cfg.identify
     say = (lambda s: None) if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    if args.dry_run:
+        from rtctl.ident.plan import format_plan, plan_sweep
+
+        planned, least_s = plan_sweep(cfg, icfg)
+        print(format_plan(planned, least_s, icfg))
+        return 0
     if args.connect:
         ident = _identify_daemon(args, cfg, say)
     elif args.fit_only:

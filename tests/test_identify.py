@@ -281,3 +281,16 @@ def test_grids_the_loop_cannot_play_are_refused(
     cfg = load_config(_config(tmp_path, "[limits]\nslew_v_per_s = 1e5\n"))
     with pytest.raises(ConfigError, match=message):
         identify(cfg, SimDriver(cfg), build(IdentifyConfig, grid), tmp_path, NO_RT)
+
+
+def test_dry_run_shows_the_grid_s_responses_and_skips_and_drives_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "ident"
+    args = ["identify", "--dry-run", "--out-dir", str(out), "--max-response-um", "60"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    # The default beam at 2512 rad/s, 3 V: 91.7 um after the jump (harmonic balance).
+    assert "    2512      3    91.67" in text and "skipped: over identify.max_response_um" in text
+    assert "of 45 points driven" in text
+    assert not out.exists()  # nothing opened, nothing written
