@@ -43,6 +43,7 @@ from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.exact import integrated_response
 from rtctl.ident.fit import FitResult, fit_model
 from rtctl.ident.harmonic import TipParams
+from rtctl.ident.plan import plan_sweep
 from rtctl.ident.sweep import predicted_sweep, sweep
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
@@ -75,18 +76,6 @@ def _row(fit: FitResult, seconds: float, extra: dict[str, Any]) -> dict[str, Any
     return row
 
 
-def _minimum_wait_s(icfg: IdentifyConfig) -> float:
-    """The least time the grid can take: blend, the settle windows, the measurement."""
-    total = 0.0
-    for w in icfg.freqs_rad_s:
-        period = 2 * math.pi / w
-        per_point = icfg.blend_s + period * (
-            icfg.settle_windows * icfg.window_periods + icfg.measure_periods
-        )
-        total += per_point * len(icfg.amplitudes_v)
-    return total
-
-
 def paced_run(
     cfg: RtctlConfig, icfg: IdentifyConfig, noise_nm: float, seed: int, rt: RealtimeConfig
 ) -> dict[str, Any]:
@@ -110,7 +99,7 @@ def paced_run(
         result.elapsed_s,
         {
             "fit_s": fit_s,
-            "sweep_over_minimum": result.elapsed_s / _minimum_wait_s(icfg),
+            "sweep_over_minimum": result.elapsed_s / plan_sweep(cfg, icfg)[1],
             "skipped_slots": stats.skipped_slots,
             "amplitude_se_pct": 100 * statistics.median(p.amplitude_spread for p in result.points),
         },

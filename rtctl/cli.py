@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rtctl import cli_identify, cli_service, cli_telemetry
+from rtctl.cli_common import apply_model_option, realtime_option
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
 from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
 from rtctl.reference import Trajectory
@@ -134,7 +135,7 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
         value = getattr(args, opt)
         if value is not None:
             _set(over, path, value)
-    cfg = cli_identify.apply_model_option(load_config(args.config), args.model)
+    cfg = apply_model_option(load_config(args.config), args.model)
     if "config" in over:
         cfg = replace(cfg, over["config"])
     base = to_dict(cfg.trajectory)
@@ -172,11 +173,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from rtctl.runner import run_paced
 
     cfg, traj, sim, plant = _sim_inputs(args)
-    rt = cfg.realtime
-    if args.no_realtime:
-        rt = replace(rt, {"sched_fifo": False, "lock_memory": False, "cpu_dma_latency": False})
-    if args.cpu:
-        rt = replace(rt, {"cpus": args.cpu}, "realtime")
+    rt = realtime_option(cfg, args)
     args.driver = args.driver or cfg.driver.backend
     if args.driver == "sim":
         from drivers.sim import SimDriverConfig

@@ -14,11 +14,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rtctl.cli_common import apply_model_option, realtime_option
 from rtctl.config import RtctlConfig, load_config, load_model
 from rtctl.errors import ConfigError
 from rtctl.schema import build, replace, to_dict
 
-__all__ = ["HANDLERS", "add_parsers", "apply_model_option"]
+__all__ = ["HANDLERS", "add_parsers"]
 
 # option -> field of [identify]; lists are comma-separated
 _LISTS = {"freqs": "freqs_rad_s", "amplitudes": "amplitudes_v"}
@@ -64,13 +65,6 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
     p.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
     p.add_argument("--json", action="store_true", help="machine-readable summary")
-
-
-def apply_model_option(cfg: RtctlConfig, model_file: Path | None) -> RtctlConfig:
-    """``cfg`` with its [model] replaced by a model TOML (``--model``), validated whole."""
-    if model_file is None:
-        return cfg
-    return replace(cfg, {"model": to_dict(load_model(model_file))})
 
 
 def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -138,11 +132,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
             cfg, icfg, read_points(args.fit_only), args.out_dir, say, not args.no_plots
         )
     else:
-        rt = cfg.realtime
-        if args.no_realtime:
-            rt = replace(rt, {"sched_fifo": False, "lock_memory": False, "cpu_dma_latency": False})
-        if args.cpu:
-            rt = replace(rt, {"cpus": args.cpu}, "realtime")
+        rt = realtime_option(cfg, args)
         driver = _driver(args, cfg)
         with driver:
             ident = identify(cfg, driver, icfg, args.out_dir, rt, say, not args.no_plots)

@@ -169,7 +169,7 @@ def _format_status(r: dict[str, Any]) -> str:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from drivers.registry import create_driver
-    from rtctl.cli_identify import apply_model_option
+    from rtctl.cli_common import apply_model_option
     from rtctl.daemon import Daemon
     from rtctl.schema import replace
 

@@ -210,7 +210,8 @@ def _check_data(points: list[MeasuredPoint]) -> None:
 
 def _fit_once(
     points: list[MeasuredPoint], prior: TipParams, fit_k2: bool, fit_gain: bool
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """(parameters, their standard errors, iterations)."""
     w, v, a, lag = _arrays(points)
     b = prior.b_m_s2_per_v
     wn2, k1, k2, mu, mu1 = equation_error_fit(w, v, a, lag, b, fit_k2, prior.k2_per_s2_m4)
@@ -251,7 +252,7 @@ def _fit_once(
         std[free] = np.sqrt(np.maximum(np.diag(cov), 0.0)) * scale[free]
     except np.linalg.LinAlgError:
         std[free] = math.inf
-    return x * scale, std, r, jac, it
+    return x * scale, std, it
 
 
 def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConfig) -> FitResult:
@@ -262,7 +263,7 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
     notes: list[str] = []
     fit_k2 = icfg.fit_k2 != "hold"
     fit_gain = icfg.fit_gain
-    theta, std, _, _, it = _fit_once(points, prior, fit_k2, fit_gain)
+    theta, std, it = _fit_once(points, prior, fit_k2, fit_gain)
     k2_rel = std[3] / abs(theta[3]) if theta[3] != 0.0 else math.inf
     if icfg.fit_k2 == "auto" and not k2_rel <= _K2_AUTO_REL_STD:
         notes.append(
@@ -270,7 +271,7 @@ def fit_model(points: list[MeasuredPoint], model: ModalModel, icfg: IdentifyConf
             f"+-{min(k2_rel, 99.0) * 100:.0f} % (its effect is the A^4 term of the stiffness)"
         )
         fit_k2 = False
-        theta, std, _, _, it = _fit_once(points, prior, False, fit_gain)
+        theta, std, it = _fit_once(points, prior, False, fit_gain)
     rel = {
         n: (std[i] / abs(theta[i]) if theta[i] != 0.0 else math.inf)
         for i, n in enumerate(_NAMES)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from rtctl.config import RtctlConfig
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.harmonic import TipParams
-from rtctl.ident.sweep import _periods_needed, check_grid, predicted_sweep
+from rtctl.ident.sweep import check_grid, least_periods, predicted_sweep
 from rtctl.model import modal_model
 
 __all__ = ["PlannedPoint", "format_plan", "plan_sweep"]
@@ -47,7 +47,7 @@ def plan_sweep(cfg: RtctlConfig, icfg: IdentifyConfig) -> tuple[list[PlannedPoin
             over = over or not amp <= icfg.max_response_um
             out.append(PlannedPoint(w, v, amp, math.degrees(q.lag_rad) if q else math.nan, over))
             if not over:
-                periods = _periods_needed(icfg) + icfg.measure_periods
+                periods = least_periods(icfg) + icfg.measure_periods
                 least_s += icfg.blend_s + periods * 2.0 * math.pi / w
     return out, least_s
 

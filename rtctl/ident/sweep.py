@@ -24,14 +24,21 @@ from rtctl.config import RtctlConfig
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
-from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
+from rtctl.ident.fundamental import SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, response
 from rtctl.ident.target import EngineTarget, SweepTarget
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
 from rtctl.model import modal_model
 from rtctl.reference import VoltageWave
 
-__all__ = ["MeasuredPoint", "SweepResult", "check_grid", "predicted_sweep", "sweep"]
+__all__ = [
+    "MeasuredPoint",
+    "SweepResult",
+    "check_grid",
+    "least_periods",
+    "predicted_sweep",
+    "sweep",
+]
 
 _POLL_S = 0.005  # how often the sweep drains the ring (the ring holds seconds of rows)
 
@@ -86,14 +93,14 @@ def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
                 f"(8 samples a period at {cfg.loop.rate_hz:g} Hz)",
             )
     for i, w in enumerate(icfg.freqs_rad_s):
-        needed_s = _periods_needed(icfg) * 2.0 * math.pi / w
+        needed_s = least_periods(icfg) * 2.0 * math.pi / w
         if needed_s > icfg.settle_timeout_s:
             raise ConfigError(
                 "identify.freqs_rad_s",
                 f"element [{i}] = {w:g} rad/s: three blocks of identify.settle_windows x "
                 f"identify.window_periods periods take {needed_s:.3g} s, over "
                 f"identify.settle_timeout_s = {icfg.settle_timeout_s:g} s: allowed from "
-                f"{_periods_needed(icfg) * 2.0 * math.pi / icfg.settle_timeout_s:.4g} rad/s",
+                f"{least_periods(icfg) * 2.0 * math.pi / icfg.settle_timeout_s:.4g} rad/s",
             )
     peak_rate = max(icfg.freqs_rad_s) * max(icfg.amplitudes_v)
     if peak_rate > lim.slew_v_per_s:
@@ -111,8 +118,9 @@ def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
         )
 
 
-def _periods_needed(icfg: IdentifyConfig) -> int:
-    """Drive periods a point needs at the least before it can count as settled."""
+def least_periods(icfg: IdentifyConfig) -> int:
+    """Drive periods a point needs at the least before it can count as settled (the
+    measurement's periods come on top)."""
     return SettleDetector.blocks * icfg.settle_windows * icfg.window_periods
 
 
@@ -143,13 +151,9 @@ class _Rows:
 
 
 class _Sweep:
-    def __init__(
-        self, target: SweepTarget, cfg: RtctlConfig, icfg: IdentifyConfig, progress: Progress
-    ) -> None:
+    def __init__(self, target: SweepTarget, cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
         self.target = target
-        self.cfg = cfg
         self.icfg = icfg
-        self.progress = progress
         self.dt = cfg.loop.dt_s
         # The written voltage acts over [t_k + d dt, t_k + (d + 1) dt]: its fundamental
         # lags the samples by (d + 1/2) dt; the sensor's latency delays the tip's.
@@ -258,11 +262,11 @@ class _Sweep:
         lag = fy.lag_behind(fu) - w * self.delay_s
         hold_gain = _sinc(0.5 * w * self.dt)  # the zero-order hold's gain at w
         parts = [
-            (fundamental(t[i : i + n_win], y[i : i + n_win], w), i)
+            fundamental(t[i : i + n_win], y[i : i + n_win], w)
             for i in range(0, rows.shape[0] - n_win + 1, n_win)
         ]
-        amps = np.array([f.amplitude for f, _ in parts])
-        lags = np.unwrap(np.array([_lag(f, fu) for f, _ in parts]))
+        amps = np.array([f.amplitude for f in parts])
+        lags = np.unwrap(np.array([f.lag_behind(fu) for f in parts]))
         return MeasuredPoint(
             freq_rad_s=w,
             voltage_v=volts,
@@ -311,10 +315,6 @@ def _leave_safe(target: SweepTarget, sw: _Sweep) -> None:
         target.set_armed(False)
 
 
-def _lag(f: Fundamental, ref: Fundamental) -> float:
-    return f.lag_behind(ref)
-
-
 def _standard_error(x: np.ndarray) -> float:
     return float(np.std(x, ddof=1) / math.sqrt(len(x))) if len(x) > 1 else 0.0
 
@@ -338,7 +338,7 @@ def sweep(
     check_grid(cfg, icfg)
     say = progress or (lambda _: None)
     target = EngineTarget(loop) if isinstance(loop, Engine) else loop
-    sw = _Sweep(target, cfg, icfg, say)
+    sw = _Sweep(target, cfg, icfg)
     result = into if into is not None else SweepResult(points=[])
     t0 = time.monotonic()
     sw.safe_off()  # from whatever it played: a held 0 V first, then open loop, armed
