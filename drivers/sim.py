@@ -14,11 +14,22 @@ reads since the loop started):
 * ``stuck``: the sample freezes at the value it had when the fault began;
 * ``write_fail``: the output write fails (DS_WRITE_FAILED; the output keeps its value);
 * ``stall``: the read busy-waits ``value_us`` microseconds (a slow device, a bus hiccup).
+
+A fault is written on the command line as ``KIND:AT_TICK:LENGTH[:VALUE]``
+(:func:`parse_fault`; ``rtctl run --driver sim --fault ...``).
+
+The driver also records what the samples cannot show: the true peak |x| of the beam over
+every RK4 substep (``true_peak_m``; between samples it can be well above the sampled
+peak) and the peak |commanded voltage| that acted on the simulated amplifier over an
+integrated period (``true_peak_v``), since ``open``/``reset_true_peak``. ``mark_peak``
+splits the position peak at a tick (before / from a fault on). One compare per substep.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,7 +61,7 @@ from rtctl.kernels.simplant import plant_volts, sensor_sample
 from rtctl.model import modal_model
 from rtctl.simenv import SimDriverConfig, check_substeps, environment_array
 
-__all__ = ["FAULT_KINDS", "SimDriver", "SimDriverConfig"]
+__all__ = ["FAULT_KINDS", "FaultSpec", "SimDriver", "SimDriverConfig", "parse_fault"]
 
 FAULT_KINDS = ("dropout", "error_value", "nan", "stuck", "write_fail", "stall")
 _DROPOUT, _ERROR, _NAN, _STUCK, _WRITE_FAIL, _STALL = range(len(FAULT_KINDS))
@@ -64,7 +75,12 @@ F_V_NEXT = 3  # commanded voltage for the next period (one-sample delay)
 F_LAST_Y = 4  # last reported sample, m
 F_STUCK_Y = 5  # the frozen sample of a stuck fault
 F_DT = 6  # sample period, s
-F_ENV = 8
+F_PEAK_X = 7  # true peak |x| over every substep since open / reset_true_peak, m
+F_PEAK_V = 8  # peak |commanded voltage| acting over an integrated period since then, V
+F_MARK_TICK = 9  # mark_peak's tick (-1: none)
+F_PEAK_X_BEFORE = 10  # true peak |x| before the mark tick's read, m
+F_PEAK_X_AFTER = 11  # true peak |x| from the mark tick's read on (its integration too), m
+F_ENV = 12
 F_MODEL = F_ENV + S_SIZE
 F_FAULTS = F_MODEL + M_SIZE
 F_SIZE = F_FAULTS + 3 * len(FAULT_KINDS)
@@ -76,6 +92,78 @@ I_SEED = 3
 I_SIZE = 4
 
 _NEVER = -1.0
+_MAX_TICK = 10**9  # 50000 s at 20 kHz: beyond any run
+_MAX_STALL_US = 1e6  # a read late by more than a second is not a stall but a hang
+_SPEC = "KIND:AT_TICK:LENGTH[:VALUE]"
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One scheduled fault: ``kind`` for ``length`` reads from read ``at_tick`` (reads
+    count from the loop's start); ``value_us`` is the stall per read (``stall`` only)."""
+
+    kind: str
+    at_tick: int
+    length: int = 1
+    value_us: float = 0.0
+
+    def __post_init__(self) -> None:
+        allowed = ", ".join(FAULT_KINDS)
+        if self.kind not in FAULT_KINDS:
+            raise ConfigError("fault.kind", f"{self.kind!r}; allowed: {allowed}")
+        for name, value, low in (("at_tick", self.at_tick, 0), ("length", self.length, 1)):
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value:
+                raise ConfigError(f"fault.{name}", f"{value!r}: expected an integer >= {low}")
+            if value > _MAX_TICK:
+                raise ConfigError(f"fault.{name}", f"{value}: allowed up to {_MAX_TICK}")
+        us = self.value_us
+        if self.kind == "stall":
+            if not (isinstance(us, int | float) and 0.0 < us <= _MAX_STALL_US):
+                raise ConfigError(
+                    "fault.value_us",
+                    f"{us!r}: a stall needs VALUE, the microseconds each read is late, "
+                    f"in (0, {_MAX_STALL_US:g}]",
+                )
+        elif us != 0.0:
+            raise ConfigError(
+                "fault.value_us", f"{us!r}: VALUE applies to stall only, not to {self.kind}"
+            )
+
+    def __str__(self) -> str:
+        tail = f":{self.value_us:g}" if self.kind == "stall" else ""
+        return f"{self.kind}:{self.at_tick}:{self.length}{tail}"
+
+
+def parse_fault(text: str) -> FaultSpec:
+    """``KIND:AT_TICK:LENGTH[:VALUE]`` (``nan:4000:1``, ``stall:4000:20:1000``) as a
+    FaultSpec; ConfigError naming the bad part and what is allowed."""
+    parts = text.strip().split(":")
+    if len(parts) not in (3, 4):
+        raise ConfigError(
+            "fault", f"{text!r}: expected {_SPEC}, KIND one of {', '.join(FAULT_KINDS)}"
+        )
+    kind = parts[0].strip()
+    if kind not in FAULT_KINDS:
+        raise ConfigError("fault.kind", f"{kind!r} in {text!r}; allowed: {', '.join(FAULT_KINDS)}")
+    ints: list[int] = []
+    for name, part in (("at_tick", parts[1]), ("length", parts[2])):
+        try:
+            ints.append(int(part.strip()))
+        except ValueError:
+            raise ConfigError(
+                f"fault.{name}", f"{part!r} in {text!r}: expected an integer ({_SPEC})"
+            ) from None
+    value = 0.0
+    if len(parts) == 4:
+        try:
+            value = float(parts[3].strip())
+        except ValueError:
+            raise ConfigError(
+                "fault.value_us", f"{parts[3]!r} in {text!r}: expected a number of microseconds"
+            ) from None
+        if not math.isfinite(value):
+            raise ConfigError("fault.value_us", f"{parts[3]!r} in {text!r}: must be finite")
+    return FaultSpec(kind, ints[0], ints[1], value)
 
 
 @kernel
@@ -87,7 +175,8 @@ def _fault_active(fs: np.ndarray, kind: int, tick: int) -> bool:
 
 @kernel
 def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
-    """Integrate the beam from its last slot to ``slot`` with the held voltage."""
+    """Integrate the beam from its last slot to ``slot`` with the held voltage, keeping
+    the true peaks (|x| at every substep, |commanded volts| per period)."""
     dt = fs[F_DT]
     substeps = int(fs[F_ENV + S_SUBSTEPS])
     h = dt / substeps
@@ -101,9 +190,14 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
     )
     x = fs[F_X]
     v = fs[F_V]
+    peak_x = 0.0
+    peak_v = fs[F_PEAK_V]
     for s in range(is_[I_SLOT], slot):
+        commanded = fs[F_V_NOW]
+        if abs(commanded) > peak_v:
+            peak_v = abs(commanded)
         volts = plant_volts(
-            fs[F_V_NOW],
+            commanded,
             fs[F_ENV + S_GAIN_RATIO],
             fs[F_ENV + S_OUT_LIMIT],
             fs[F_ENV + S_DIST_AMP],
@@ -113,10 +207,22 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
         )
         for _ in range(substeps):
             x, v = rk4_step(x, v, volts, h, m)
+            if abs(x) > peak_x:  # NaN never compares greater: a NaN beam shows in F_X
+                peak_x = abs(x)
         if fs[F_ENV + S_DELAY] != 0.0:
             fs[F_V_NOW] = fs[F_V_NEXT]
     fs[F_X] = x
     fs[F_V] = v
+    fs[F_PEAK_V] = peak_v
+    if peak_x > fs[F_PEAK_X]:
+        fs[F_PEAK_X] = peak_x
+    mark = fs[F_MARK_TICK]
+    if mark >= 0.0:
+        tick = is_[I_TICK]
+        if tick < mark:
+            fs[F_PEAK_X_BEFORE] = fs[F_PEAK_X]
+        elif peak_x > fs[F_PEAK_X_AFTER]:
+            fs[F_PEAK_X_AFTER] = peak_x
     if slot > is_[I_SLOT]:
         is_[I_SLOT] = slot
 
@@ -199,6 +305,8 @@ class SimDriver(Driver):
         fs[F_X] = self._options.start_um * 1e-6
         fs[F_LAST_Y] = fs[F_X]
         fs[F_DT] = self._cfg.loop.dt_s
+        fs[F_PEAK_X] = abs(fs[F_X])
+        fs[F_MARK_TICK] = _NEVER
         fs[F_ENV : F_ENV + S_SIZE] = environment_array(self._cfg, self._options)
         fs[F_MODEL : F_MODEL + M_SIZE] = plant.kernel_array()
         fs[F_FAULTS::3][: len(FAULT_KINDS)] = _NEVER
@@ -231,7 +339,8 @@ class SimDriver(Driver):
         self._armed = False
 
     def inject(self, kind: str, at_tick: int, length: int = 1, value_us: float = 0.0) -> None:
-        """Schedule a fault (see the module docstring); takes effect from ``at_tick``."""
+        """Schedule a fault (see the module docstring); takes effect from ``at_tick``. One
+        fault per kind: a second of the same kind replaces the first."""
         self._require_open()
         if kind not in FAULT_KINDS:
             raise ConfigError("fault.kind", f"{kind!r}; allowed: {', '.join(FAULT_KINDS)}")
@@ -241,6 +350,61 @@ class SimDriver(Driver):
         self.fstate[j + 1] = length
         self.fstate[j + 2] = value_us
         self.fstate[j] = at_tick  # last: the loop sees a complete fault or none
+
+    def inject_all(self, faults: Iterable[FaultSpec]) -> None:
+        """Schedule every fault of ``faults``; two of one kind are refused (the driver
+        holds one per kind), before any is scheduled."""
+        faults = list(faults)
+        kinds = [f.kind for f in faults]
+        for kind in FAULT_KINDS:
+            if kinds.count(kind) > 1:
+                raise ConfigError(
+                    "fault.kind", f"{kind!r} given {kinds.count(kind)} times: one fault per kind"
+                )
+        for f in faults:
+            self.inject(f.kind, f.at_tick, f.length, f.value_us)
+
+    @property
+    def true_peak_m(self) -> float:
+        """The true peak |x| of the beam (every RK4 substep, not only the samples) since
+        ``open`` or ``reset_true_peak``, m."""
+        return float(self.fstate[F_PEAK_X])
+
+    @property
+    def true_peak_v(self) -> float:
+        """The peak |commanded voltage| the simulated amplifier held over an integrated
+        period since ``open`` or ``reset_true_peak``, V (before its gain and saturation)."""
+        return float(self.fstate[F_PEAK_V])
+
+    def reset_true_peak(self) -> None:
+        """Start both peaks afresh: |x| from the beam's position now, the voltage from 0.
+        Meant for a stopped loop; while it runs, a reset may be lost to a read in flight."""
+        self._require_open()
+        self.fstate[F_PEAK_X] = abs(self.fstate[F_X])
+        self.fstate[F_PEAK_V] = 0.0
+        self.fstate[F_PEAK_X_BEFORE] = self.fstate[F_PEAK_X]
+        self.fstate[F_PEAK_X_AFTER] = 0.0
+
+    def mark_peak(self, at_tick: int) -> None:
+        """Split the position peak at ``at_tick`` (a fault's first tick): ``peak_before_m``
+        covers the integration before that tick's read, ``peak_after_m`` from it on
+        (including the period just before it). Set before the loop starts."""
+        self._require_open()
+        if at_tick < 0:
+            raise ConfigError("fault.at_tick", f"{at_tick}: allowed >= 0")
+        self.fstate[F_PEAK_X_BEFORE] = self.fstate[F_PEAK_X]
+        self.fstate[F_PEAK_X_AFTER] = 0.0
+        self.fstate[F_MARK_TICK] = at_tick
+
+    @property
+    def peak_before_m(self) -> float:
+        """True peak |x| before the marked tick (``mark_peak``), m."""
+        return float(self.fstate[F_PEAK_X_BEFORE])
+
+    @property
+    def peak_after_m(self) -> float:
+        """True peak |x| from the marked tick on (``mark_peak``), m; 0 before it."""
+        return float(self.fstate[F_PEAK_X_AFTER])
 
     @property
     def position_m(self) -> float:

@@ -75,6 +75,13 @@ def _parser() -> argparse.ArgumentParser:
         r.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
     r.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
     r.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
+    r.add_argument(
+        "--fault",
+        action="append",
+        metavar="KIND:AT_TICK:LENGTH[:VALUE]",
+        help="sim driver: inject a fault for LENGTH reads from read AT_TICK (repeatable); "
+        "KIND: dropout, error_value, nan, stuck, write_fail, stall (VALUE: us per read)",
+    )
     r.add_argument("--json", action="store_true", help="machine-readable output")
 
     sub.add_parser("config-schema", help="list every configuration field and its range")
@@ -97,8 +104,12 @@ def _set(tree: dict[str, Any], dotted: str, value: Any) -> None:
 
 
 _OPTION_OF_FIELD = {
-    path.removeprefix("config."): "--" + opt.replace("_", "-")
-    for opt, (path, _) in _SIM_OPTIONS.items()
+    **{
+        path.removeprefix("config."): "--" + opt.replace("_", "-")
+        for opt, (path, _) in _SIM_OPTIONS.items()
+    },
+    **{f: "--fault" for f in ("fault", "fault.kind", "fault.at_tick", "fault.length")},
+    "fault.value_us": "--fault",
 }
 
 
@@ -168,6 +179,33 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_faults(args: argparse.Namespace, ticks: int) -> list[Any]:
+    """The ``--fault`` specs, checked against the driver and the run's length."""
+    if not args.fault:
+        return []
+    if args.driver != "sim":
+        raise ConfigError(
+            "fault", f"only the sim driver injects faults; the driver is {args.driver!r}"
+        )
+    from drivers.sim import parse_fault
+
+    faults = [parse_fault(text) for text in args.fault]
+    for f in faults:
+        if f.at_tick >= ticks:
+            raise ConfigError(
+                "fault.at_tick",
+                f"{f.at_tick} in {str(f)!r}: the run has {ticks} ticks (0..{ticks - 1}); "
+                "lengthen --seconds or inject earlier",
+            )
+    kinds = [f.kind for f in faults]
+    for kind in dict.fromkeys(kinds):
+        if kinds.count(kind) > 1:
+            raise ConfigError(
+                "fault.kind", f"{kind!r} given {kinds.count(kind)} times: one fault per kind"
+            )
+    return faults
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from drivers.registry import create_driver
     from rtctl.runner import run_paced
@@ -175,6 +213,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg, traj, sim, plant = _sim_inputs(args)
     rt = realtime_option(cfg, args)
     args.driver = args.driver or cfg.driver.backend
+    faults = _run_faults(args, max(1, round(sim.seconds * cfg.loop.rate_hz)))
     if args.driver == "sim":
         from drivers.sim import SimDriverConfig
 
@@ -182,8 +221,18 @@ def _cmd_run(args: argparse.Namespace) -> int:
         driver = create_driver("sim", cfg, build(SimDriverConfig, env, "sim"), plant)
     else:
         driver = create_driver(args.driver, cfg)
+
+    def inject(drv: Any) -> None:  # after open, before the loop's first read
+        drv.inject_all(faults)
+
     with driver:
-        report, _ = run_paced(cfg, driver, traj, sim.seconds, rt)
+        report, _ = run_paced(
+            cfg, driver, traj, sim.seconds, rt, on_open=inject if faults else None
+        )
+    report.extra["faults"] = [
+        {"kind": f.kind, "at_tick": f.at_tick, "length": f.length, "value_us": f.value_us}
+        for f in faults
+    ]
     if args.json:
         print(json.dumps(json_safe(report.as_dict()), indent=2, allow_nan=False))
     else:

@@ -1,4 +1,4 @@
-"""Human-readable reports of the model and of a simulation run (the CLI's text output)."""
+"""Human-readable reports of the model, a simulation and a paced run (the CLI's text output)."""
 
 from __future__ import annotations
 
@@ -91,6 +91,10 @@ def format_sim(
     return "\n".join(rows)
 
 
+def _opt(value: float | None, unit: str) -> str:
+    return "-" if value is None else f"{value:.2f} {unit}"
+
+
 def format_run(
     cfg: RtctlConfig, traj: Trajectory, seconds: float, driver: str, r: RunReport
 ) -> str:
@@ -114,6 +118,25 @@ def format_run(
         f"state       {r.status.state}; trip: {r.status.trip_reason}"
         + (f" at tick {r.status.trip_tick}" if r.status.trip_reason != "none" else ""),
     ]
+    faults = r.extra.get("faults") or []
+    if faults:
+        rows.append(
+            "faults      "
+            + ", ".join(
+                f"{f['kind']} at tick {f['at_tick']} for {f['length']}"
+                + (f" ({f['value_us']:g} us each)" if f["kind"] == "stall" else "")
+                for f in faults
+            )
+        )
+    if r.peaks is not None:
+        p = r.peaks
+        true_x = f"{p.true_peak_um:.2f} um" if p.true_peak_um is not None else "unknown"
+        true_v = f", true {p.true_peak_v:.2f} V" if p.true_peak_v is not None else ""
+        rows.append(
+            f"peaks       true |x| {true_x} (limit {cfg.limits.position_limit_um:g} um), "
+            f"sampled |y| {_opt(p.sampled_peak_um, 'um')}; "
+            f"output |u| {_opt(p.peak_output_v, 'V')}{true_v}"
+        )
     if r.tracking is not None:
         t = r.tracking
         rows.append(

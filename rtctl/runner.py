@@ -1,7 +1,11 @@
 """A foreground paced run: the engine for N seconds, telemetry drained as it runs, a report.
 
-Shared by ``rtctl run`` and ``bench/jitter.py``: the same loop, the same consumer and the
-same figures, so what the benchmark measures is what the command does.
+Shared by ``rtctl run``, ``bench/jitter.py`` and ``bench/faults.py``: the same loop, the
+same consumer and the same figures, so what the benchmark measures is what the command does.
+
+The report's peaks: ``sampled_peak_um`` and ``peak_output_v`` from the telemetry rows (max
+|y|, max |u|); ``true_peak_um`` and ``true_peak_v`` from a driver that knows the true beam
+(the simulated one: ``true_peak_m``, ``true_peak_v``), None for any other.
 """
 
 from __future__ import annotations
@@ -17,13 +21,13 @@ import numpy as np
 from drivers.base import Driver
 from rtctl.config import RtctlConfig
 from rtctl.engine import Engine, EngineStatus
-from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_XD, TEL_Y
+from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_XD, TEL_Y
 from rtctl.loopstats import LoopStats
 from rtctl.metrics import ErrorFigures, error_figures
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 
-__all__ = ["RunReport", "TelemetryConsumer", "run_paced"]
+__all__ = ["RunPeaks", "RunReport", "TelemetryConsumer", "run_paced", "run_peaks"]
 
 _DRAIN_PERIOD_S = 0.02  # the consumer wakes 50 times a second: ring of 65536 rows = 3.3 s
 
@@ -83,11 +87,48 @@ class RunReport:
     tracking: ErrorFigures | None
     first_skip_tick: int  # -1: no slot was skipped
     extra: dict[str, Any] = field(default_factory=dict)
+    peaks: RunPeaks | None = None
 
     def as_dict(self) -> dict[str, Any]:
+        """Everything as plain data; the peaks go into ``stats`` beside the timing."""
         d = asdict(self)
-        d["stats"] = self.stats.as_dict()
+        d["stats"] = {**self.stats.as_dict(), **asdict(self.peaks or RunPeaks())}
+        del d["peaks"]
         return d
+
+
+@dataclass(frozen=True)
+class RunPeaks:
+    """What the beam and the output reached over a run. The true figures come from a
+    driver that integrates the beam (None otherwise): between samples the tip can go
+    well beyond the largest sample."""
+
+    true_peak_um: float | None = None  # max |x| over every substep of the true beam
+    sampled_peak_um: float | None = None  # max |y| of the telemetry rows (finite ones)
+    peak_output_v: float | None = None  # max |u| of the telemetry rows
+    true_peak_v: float | None = None  # max |commanded volts| the driver's amplifier held
+
+
+def _finite_peak(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(np.max(np.abs(finite))) if finite.size else None
+
+
+def run_peaks(driver: Driver, rows: np.ndarray) -> RunPeaks:
+    """The peaks of a run from its telemetry and, if the driver knows them, the truth."""
+    true_m = getattr(driver, "true_peak_m", None)
+    true_v = getattr(driver, "true_peak_v", None)
+    has_rows = rows.ndim == 2 and rows.shape[0] > 0
+    return RunPeaks(
+        true_peak_um=float(true_m) * 1e6 if true_m is not None else None,
+        sampled_peak_um=_scaled(_finite_peak(rows[:, TEL_Y]), 1e6) if has_rows else None,
+        peak_output_v=_finite_peak(rows[:, TEL_U]) if has_rows else None,
+        true_peak_v=float(true_v) if true_v is not None else None,
+    )
+
+
+def _scaled(value: float | None, factor: float) -> float | None:
+    return None if value is None else value * factor
 
 
 def _tracking(
@@ -113,10 +154,24 @@ def run_paced(
     realtime: RealtimeConfig | None = None,
     keep_telemetry: bool = True,
     on_progress: Callable[[Engine], None] | None = None,
+    on_open: Callable[[Driver], None] | None = None,
 ) -> tuple[RunReport, np.ndarray]:
-    """Run the loop for ``seconds`` (as a tick count) and return the report and telemetry."""
+    """Run the loop for ``seconds`` (as a tick count) and return the report and telemetry.
+
+    The driver is opened here if it is not open yet; ``on_open(driver)`` then runs before
+    the engine compiles and starts the loop (e.g. to schedule the simulated driver's
+    faults: they count reads from the loop's first tick, and the compile tick runs on
+    copies of the driver's state, so it does not count). A driver with
+    ``reset_true_peak`` has its true peak reset here, so it covers this run."""
     engine = Engine(cfg, driver, traj, realtime)
     max_ticks = max(1, round(seconds * cfg.loop.rate_hz))
+    if not driver.is_open:
+        driver.open()
+    reset_peak = getattr(driver, "reset_true_peak", None)
+    if reset_peak is not None:
+        reset_peak()
+    if on_open is not None:
+        on_open(driver)
     consumer = TelemetryConsumer(engine, keep_telemetry)
     consumer.start()
     try:
@@ -151,6 +206,7 @@ def run_paced(
         if rows.size
         else None,
         first_skip_tick=int(jumps[0] + 1) if jumps.size else -1,
+        peaks=run_peaks(driver, rows),
     )
     if not math.isfinite(report.stats.elapsed_s):
         report.extra["note"] = "the loop never started"
