@@ -8,14 +8,24 @@ publisher, systemd notification, and the shutdown that leaves the actuator safe.
   limit), wait until it is there, stop the loop, make the driver safe, close it, exit 0.
 * A trip leaves the output safe and the process serving status, so an operator can see
   why and clear it.
+* One daemon per runtime directory. Before anything is bound, the directory of the IPC
+  endpoints (or the runtime directory, for TCP only) is checked (its owner and mode) and
+  locked (``rtctl.lock``, flock, held for the process's life, the PID written in it). A
+  second daemon finds the lock taken and exits 1 naming the first's PID, having touched
+  nothing. Then the driver is opened, and only then are the sockets bound: a daemon that
+  cannot drive the hardware never takes the endpoints. Socket files a killed daemon left
+  behind are removed under the lock, and only if they are sockets.
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import signal
 import threading
 import time
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -23,15 +33,65 @@ import zmq
 
 from drivers.base import Driver
 from rtctl.config import RtctlConfig
+from rtctl.endpoints import check_runtime_dir, ipc_path, remove_stale_sockets, runtime_dir
 from rtctl.engine import Engine
+from rtctl.errors import DriverError, EngineError, RtctlError
 from rtctl.kernels.layout import LP_SAFE_V
 from rtctl.sdnotify import Heartbeat, Notifier
 from rtctl.server import CommandServer, TelemetryPublisher, resolve_endpoints, start_authenticator
 
-__all__ = ["Daemon"]
+__all__ = ["AlreadyRunningError", "Daemon", "InstanceLock"]
 
 _log = logging.getLogger("rtctl.daemon")
 _STATUS_PERIOD_S = 1.0
+LOCK_NAME = "rtctl.lock"
+
+
+class AlreadyRunningError(RtctlError):
+    """Another daemon holds the runtime directory's lock."""
+
+
+class InstanceLock:
+    """``<dir>/rtctl.lock``: an exclusive flock held while the process lives (the kernel
+    releases it when the process ends, however it ends), with the holder's PID inside."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = directory / LOCK_NAME
+        self._fd: int | None = None
+
+    def acquire(self) -> None:
+        """Take the lock without waiting; AlreadyRunningError naming the holder if taken."""
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise AlreadyRunningError(
+                f"another rtctl daemon (pid {holder}) holds {self.path}: stop it first "
+                "(systemctl stop rtctl, or rtctl safe-off then kill it), or give this one "
+                "another runtime directory (RTCTL_RUNTIME_DIR) and endpoints"
+            ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+
+    def release(self) -> None:
+        """Unlock (the file stays: removing it would let two daemons lock two files)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def _socket_dirs(endpoints: tuple[str, ...]) -> tuple[list[Path], list[Path]]:
+    """(directories to check and lock, IPC socket files): the directories of the IPC
+    endpoints, or the runtime directory when every endpoint is TCP."""
+    sockets = [p for p in (ipc_path(ep) for ep in endpoints) if p is not None]
+    dirs = list(dict.fromkeys(p.parent for p in sockets)) or [runtime_dir()]
+    return dirs, sockets
 
 
 class Daemon:
@@ -47,6 +107,7 @@ class Daemon:
         )
         self.notifier = Notifier.from_env()
         self._stop = threading.Event()
+        self._locks: list[InstanceLock] = []
         self.exit_code = 0
 
     def request_stop(self, *_: Any) -> None:
@@ -76,13 +137,42 @@ class Daemon:
         )
 
     def run(self) -> int:
-        """Serve until stopped; the process exit code."""
+        """Serve until stopped; the process exit code. A start refused for a reason a
+        restart may cure (another daemon, a driver that cannot open, a loop that does not
+        start) is logged and gives 1; a configuration error (ConfigError) propagates."""
         self._install_signals()
-        ctx: zmq.Context[Any] = zmq.Context()
-        auth = start_authenticator(ctx, self.cfg.service)
-        server = CommandServer(ctx, self.engine, self.cmd_endpoint, self.cfg.service)
-        publisher = TelemetryPublisher(ctx, self.engine, self.tel_endpoint, self.cfg.service)
         try:
+            self._claim_runtime_dirs()
+            if not self.driver.is_open:
+                self.driver.open()  # before any socket: a daemon that cannot drive, binds nothing
+            return self._serve()
+        except (AlreadyRunningError, DriverError, EngineError) as exc:
+            _log.error("%s", exc)
+            return 1
+        finally:
+            for lock in self._locks:
+                lock.release()
+
+    def _claim_runtime_dirs(self) -> None:
+        """Check and lock every directory the daemon's sockets live in, then remove the
+        socket files a killed daemon left there (safe: no live daemon holds the lock)."""
+        dirs, sockets = _socket_dirs((self.cmd_endpoint, self.tel_endpoint))
+        for d in dirs:
+            check_runtime_dir(d)
+            lock = InstanceLock(d)
+            lock.acquire()
+            self._locks.append(lock)
+        remove_stale_sockets(sockets)
+
+    def _serve(self) -> int:
+        ctx: zmq.Context[Any] = zmq.Context()
+        server: CommandServer | None = None
+        publisher: TelemetryPublisher | None = None
+        auth = None
+        try:
+            auth = start_authenticator(ctx, self.cfg.service)
+            server = CommandServer(ctx, self.engine, self.cmd_endpoint, self.cfg.service)
+            publisher = TelemetryPublisher(ctx, self.engine, self.tel_endpoint, self.cfg.service)
             self.engine.start()
             server.start()
             publisher.start()
@@ -112,7 +202,7 @@ class Daemon:
                 next_status = now + _STATUS_PERIOD_S
                 self.notifier.status(self.summary())
 
-    def _shutdown(self, server: CommandServer, publisher: TelemetryPublisher) -> None:
+    def _shutdown(self, server: CommandServer | None, publisher: TelemetryPublisher | None) -> None:
         self.notifier.stopping("ramping the output to its safe value")
         engine = self.engine
         if engine.running:
@@ -123,8 +213,9 @@ class Daemon:
                 if engine.status().output_v == engine.limits[LP_SAFE_V]:
                     break
                 engine.wait_for("tick", engine.status().tick + 20, 0.1)
-        server.stop()
-        publisher.stop()
+        for worker in (server, publisher):
+            if worker is not None:
+                worker.stop()
         try:
             engine.stop(timeout_s=2.0)
         finally:

@@ -8,8 +8,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zmq
@@ -26,7 +25,13 @@ from rtctl.kernels.shm import RING_OVERFLOW
 from rtctl.realtime import name_thread
 from rtctl.telemetry import encode_batch
 
-__all__ = ["CommandServer", "TelemetryPublisher", "bind_endpoint", "resolve_endpoints"]
+__all__ = [
+    "CommandServer",
+    "TelemetryPublisher",
+    "bind_endpoint",
+    "resolve_endpoints",
+    "uses_curve",
+]
 
 _log = logging.getLogger("rtctl.server")
 _POLL_MS = 50
@@ -34,26 +39,49 @@ _PUBLISH_PERIOD_S = 0.04  # 25 batches/s of ~800 rows: the per-message cost stay
 
 
 def resolve_endpoints(svc: ServiceConfig) -> tuple[str, str]:
-    """(command, telemetry) endpoints, defaults filled in; refuses a non-loopback TCP
-    endpoint without CURVE keys (the daemon must not start open to the network)."""
+    """(command, telemetry) endpoints, defaults filled in. CURVE keys are all or nothing:
+    half a pair is refused, and so are keys with no TCP endpoint to guard (ipc:// is
+    guarded by the runtime directory's permissions, check_runtime_dir). A non-loopback
+    TCP endpoint without keys is refused (the daemon must not start open to the
+    network). With keys, every TCP endpoint requires them, loopback included."""
     cmd = svc.command_endpoint or default_endpoint("cmd")
     tel = svc.telemetry_endpoint or default_endpoint("telemetry")
-    for field, ep in (("service.command_endpoint", cmd), ("service.telemetry_endpoint", tel)):
-        if needs_curve(ep, field) and not (svc.curve_secret_key_file and svc.curve_clients_dir):
+    keys = {
+        "service.curve_secret_key_file": svc.curve_secret_key_file,
+        "service.curve_clients_dir": svc.curve_clients_dir,
+    }
+    missing = [name for name, value in keys.items() if not value]
+    if len(missing) == 1:
+        (given,) = set(keys) - set(missing)
+        raise ConfigError(missing[0], f"not set, but {given} is: CURVE needs both (or neither)")
+    endpoints = (("service.command_endpoint", cmd), ("service.telemetry_endpoint", tel))
+    for field, ep in endpoints:
+        if needs_curve(ep, field) and missing:
             raise ConfigError(
                 field,
                 f"{ep} is reachable from the network: set service.curve_secret_key_file and "
                 "service.curve_clients_dir (CURVE), or bind ipc:// or loopback TCP",
             )
+    if not missing and not any(ep.startswith("tcp://") for _, ep in endpoints):
+        raise ConfigError(
+            "service.curve_secret_key_file",
+            "CURVE keys are set but no endpoint is tcp://: keys guard TCP endpoints, and "
+            "ipc:// ones are guarded by the runtime directory's permissions; remove the keys "
+            "or bind tcp://",
+        )
     return cmd, tel
 
 
+def uses_curve(endpoint: str, svc: ServiceConfig) -> bool:
+    """True when the endpoint is bound with CURVE: a TCP endpoint, keys configured."""
+    return endpoint.startswith("tcp://") and bool(svc.curve_secret_key_file)
+
+
 def bind_endpoint(sock: zmq.Socket[Any], endpoint: str, svc: ServiceConfig) -> None:
-    """Bind, with CURVE server settings when the endpoint needs them; an IPC endpoint's
-    directory is created (mode 0750: group members may connect)."""
-    if endpoint.startswith("ipc://"):
-        Path(endpoint[len("ipc://") :]).parent.mkdir(mode=0o750, parents=True, exist_ok=True)
-    if needs_curve(endpoint, "service"):
+    """Bind, as a CURVE server when ``uses_curve``. An IPC endpoint's directory must have
+    been checked (check_runtime_dir) and its stale socket removed under the instance lock
+    (rtctl.daemon): ZeroMQ unlinks whatever is at the path before it binds."""
+    if uses_curve(endpoint, svc):
         public, secret = zmq.auth.load_certificate(svc.curve_secret_key_file)
         if secret is None:
             raise ConfigError("service.curve_secret_key_file", "holds no secret key")
@@ -73,8 +101,10 @@ class _Worker:
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread; safe also when it never started (a failed start-up)."""
         self._stop.set()
-        self._thread.join(timeout_s)
+        if self._thread.ident is not None:
+            self._thread.join(timeout_s)
 
     def _run_safe(self) -> None:
         name_thread(self._thread.name)
@@ -98,7 +128,10 @@ class CommandServer(_Worker):
         self.handler = CommandHandler(engine, svc.max_message_bytes)
         self.sock = ctx.socket(zmq.ROUTER)
         self.sock.linger = 0
-        self.sock.maxmsgsize = 16 * svc.max_message_bytes  # beyond: dropped by ZMQ itself
+        # No ZMQ limit: it would drop a larger message (and disconnect its sender) without
+        # a reply. Any size is received and refused by the handler with too_large.
+        self.sock.maxmsgsize = -1
+        self.max_message_bytes = svc.max_message_bytes
         bind_endpoint(self.sock, endpoint, svc)
         self.requests = 0
 
@@ -109,11 +142,19 @@ class CommandServer(_Worker):
             while not self._stop.is_set():
                 if not poller.poll(_POLL_MS):
                     continue
-                frames = self.sock.recv_multipart(copy=True)
+                frames = self.sock.recv_multipart(copy=False)
                 self.requests += 1
                 # REQ: [identity, b"", body]; DEALER: [identity, body].
                 envelope, body = frames[:-1], frames[-1]
-                self.sock.send_multipart([*envelope, self.handler.handle(body)])
+                reply = self.handler.handle(self._body(body))
+                self.sock.send_multipart([*envelope, reply])
+
+    def _body(self, frame: zmq.Frame) -> bytes:
+        """The request's bytes. An oversized one stays a view of ZMQ's buffer, not copied:
+        the handler reads only its length before refusing it (too_large)."""
+        if len(frame) <= self.max_message_bytes:
+            return frame.bytes
+        return cast(bytes, frame.buffer)
 
 
 class TelemetryPublisher(_Worker):

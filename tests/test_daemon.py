@@ -252,6 +252,7 @@ def test_decimated_stream_and_stats(service: Service) -> None:
             "voltage.amplitude_v",
         ),
         (b"\x00" * (2 << 20), "too_large", None),
+        (b"\x00" * (20 << 20), "too_large", None),  # once beyond ZMQ's limit: no reply at all
     ],
 )
 def test_bad_input_gets_a_structured_error_and_the_loop_keeps_ticking(

@@ -1,0 +1,174 @@
+"""One daemon per runtime directory (issue 11, item 3), with real processes.
+
+A first ``rtctl serve`` runs; a second one on the same runtime directory must exit 1
+naming the first's PID and touch nothing of it; a daemon whose driver cannot open must
+exit 1 without a traceback and without binding anything; and after a SIGKILL the socket
+files left behind are removed at the next start, but only if they are sockets.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from rtctl.client import Client
+
+REPO = Path(__file__).resolve().parents[1]
+SIM = """
+[loop]
+trip_consecutive_misses = 0
+max_miss_fraction = 1.0
+
+[service]
+start_mode = "closed_loop"
+start_armed = true
+
+[trajectory]
+kind = "hold"
+offset_um = 5.0
+"""
+SOCKETS = ("cmd.sock", "telemetry.sock")
+
+
+@dataclass
+class Proc:
+    proc: subprocess.Popen[str]
+    notify: socket.socket
+    run_dir: Path
+
+    @property
+    def cmd(self) -> str:
+        return f"ipc://{self.run_dir}/cmd.sock"
+
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        """Until READY=1 (compiling the loop takes a few seconds), or fail with stderr."""
+        self.notify.settimeout(timeout_s)
+        try:
+            while b"READY=1" not in self.notify.recv(4096):
+                pass
+        except TimeoutError:
+            self.proc.kill()
+            pytest.fail(f"no READY=1: {self.proc.communicate(timeout=10)}")
+
+    def finish(self, timeout_s: float = 30.0) -> tuple[int, str]:
+        """(exit status, stderr) once it exits by itself; killed (and failed) if it does
+        not within the timeout."""
+        try:
+            _, err = self.proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate(timeout=10)
+            pytest.fail(f"still running after {timeout_s:g} s: {err}")
+        finally:
+            self.notify.close()
+        return self.proc.returncode, err
+
+
+def _start(tmp: Path, config: str, run_dir: Path) -> Proc:
+    tmp.mkdir(parents=True, exist_ok=True)
+    (tmp / "rtctl.toml").write_text(config)
+    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    notify.bind(str(tmp / "notify.sock"))
+    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(run_dir), NOTIFY_SOCKET=str(tmp / "notify.sock"))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    return Proc(proc, notify, run_dir)
+
+
+def _identity(run_dir: Path) -> dict[str, tuple[int, int]]:
+    """Each socket file's inode and change time: a re-created file differs in both."""
+    return {n: (st.st_ino, st.st_ctime_ns) for n in SOCKETS for st in [os.lstat(run_dir / n)]}
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Proc]:
+    tmp = tmp_path_factory.mktemp("first")
+    daemon = _start(tmp, SIM, tmp / "run")
+    daemon.wait_ready()
+    yield daemon
+    if daemon.proc.poll() is None:
+        daemon.proc.kill()
+        daemon.proc.communicate(timeout=10)
+    daemon.notify.close()
+
+
+def test_a_second_daemon_exits_naming_the_first_and_leaves_it_untouched(
+    first: Proc, tmp_path: Path
+) -> None:
+    before = _identity(first.run_dir)
+    with Client(first.cmd) as c:
+        assert c.status()["armed"] is True
+    second = _start(tmp_path, SIM, first.run_dir)
+    code, err = second.finish()
+    assert code == 1, err
+    assert f"another rtctl daemon (pid {first.proc.pid}) holds {first.run_dir}/rtctl.lock" in err
+    assert "stop it first" in err
+    assert "Traceback" not in err
+    assert _identity(first.run_dir) == before  # neither removed nor re-created
+    with Client(first.cmd, 5.0) as c:  # the first still answers, and can be made safe
+        assert c.status()["state"] == "running"
+        c.safe_off()
+        st = c.status()
+    assert st["mode"] == "off" and st["armed"] is False
+    assert (first.run_dir / "rtctl.lock").read_text().strip() == str(first.proc.pid)
+
+
+def test_a_driver_that_cannot_open_exits_1_cleanly_and_binds_nothing(tmp_path: Path) -> None:
+    config = (REPO / "examples" / "rig-pci1710.toml").read_text()
+    config = config.replace('"/dev/comedi0"', f'"{tmp_path}/no-such-comedi0"')
+    assert "no-such-comedi0" in config
+    daemon = _start(tmp_path, config, tmp_path / "run")
+    code, err = daemon.finish()
+    assert code == 1, err
+    assert "Traceback" not in err and "cannot join thread" not in err
+    assert "ERROR rtctl.daemon: comedi:" in err  # the DriverError's message, and only that
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["rtctl.lock"]
+
+
+def test_stale_sockets_after_sigkill_are_removed_and_nothing_else_is(
+    first: Proc, tmp_path: Path
+) -> None:
+    run = first.run_dir
+    first.proc.send_signal(signal.SIGKILL)
+    first.proc.communicate(timeout=10)
+    assert all((run / n).is_socket() for n in SOCKETS)  # left behind
+    precious = tmp_path / "precious"
+    precious.write_text("not yours")
+    stale_cmd = os.lstat(run / "cmd.sock").st_ino
+    (run / "telemetry.sock").unlink()
+    for i, make in enumerate((lambda p: p.symlink_to(precious), lambda p: p.write_text("a file"))):
+        make(run / "telemetry.sock")
+        daemon = _start(tmp_path / f"refused{i}", SIM, run)
+        code, err = daemon.finish()
+        assert code == 2, err  # a configuration problem: systemd does not restart it
+        assert f"{run}/telemetry.sock is" in err and "move it away" in err
+        assert os.lstat(run / "cmd.sock").st_ino == stale_cmd  # nothing removed
+        assert precious.read_text() == "not yours"
+        (run / "telemetry.sock").unlink()
+    daemon = _start(tmp_path / "again", SIM, run)
+    try:
+        daemon.wait_ready()
+        assert os.lstat(run / "cmd.sock").st_ino != stale_cmd  # the stale one replaced
+        with Client(daemon.cmd, 5.0) as c:
+            assert c.status()["state"] == "running"
+        daemon.proc.send_signal(signal.SIGTERM)
+        code, err = daemon.finish()
+        assert code == 0, err
+    finally:
+        if daemon.proc.poll() is None:
+            daemon.proc.kill()
+            daemon.proc.communicate(timeout=10)
