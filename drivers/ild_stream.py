@@ -15,6 +15,14 @@ configuration rather than constants: that the header counter is the first frame'
 that the counter field has 24 valid bits (``FrameLayout.counter_bits``); which raw values
 above the documented codes also mean an error (``parse_state(error_min_raw=...)``).
 
+A frame whose counter does not advance is a repeat, not a measurement: its counter equals
+the last one, or (a re-sent packet of n frames) lies less than n behind it. It is counted
+(PS_REPEATED, ``frames_repeated``), logged, and otherwise ignored: the newest value, its
+arrival time and the timing estimate stay those of the last advancing frame, and
+PS_REPEAT_RUN counts the repeats since then (0 once the counter advances again), which
+the rig's tick reports as no new data (DS_NO_DATA), so the loop's sensor-fault trip fires
+on a sensor that keeps sending its last frame. A jump further back is a counter reset.
+
 TCP is a byte stream, so a block may arrive split across reads or joined with others;
 :func:`stream_feed` keeps the unparsed tail at the front of its buffer and resynchronises
 on the preamble after garbage or a corrupt header. :func:`stream_poll` drains a
@@ -88,6 +96,8 @@ __all__ = [
     "PS_POLL_MAX_BYTES",
     "PS_POLL_MAX_CALLS",
     "PS_RECV_CALLS",
+    "PS_REPEATED",
+    "PS_REPEAT_RUN",
     "PS_RESYNCS",
     "PS_SEARCHING",
     "PS_SEEN_BPF",
@@ -159,7 +169,7 @@ PS_DISCARD = 12  # bytes of an oversized packet still to drop
 # counters (totals since parse_state)
 PS_BYTES = 13  # bytes fed
 PS_PACKETS = 14  # packets decoded
-PS_FRAMES = 15  # frames decoded
+PS_FRAMES = 15  # frames decoded (repeats included: PS_REPEATED)
 PS_LOST = 16  # frames missing by counter gaps (u32/24-bit wrap handled)
 PS_RESYNCS = 17  # times sync was lost (bad preamble, absurd frames/bpf)
 PS_SKIPPED_BYTES = 18  # bytes skipped while looking for sync
@@ -178,7 +188,7 @@ PS_LAST_COUNTER = 28  # its counter (masked), -1 before the first frame
 PS_VALUE_NM = 29  # its distance in nm, or the raw error value
 PS_VALUE_ERROR = 30  # 1 if PS_VALUE_NM is an error value
 PS_VALUE_NS = 31  # host time it arrived minus (frames after it in its packet) x period
-PS_NEW = 32  # frames decoded since the consumer last set it to 0
+PS_NEW = 32  # new (advancing) frames decoded since the consumer last set it to 0
 # connection (stream_poll)
 PS_CONN = 33  # CONN_OK, CONN_EOF (peer closed) or CONN_ERROR
 PS_ERRNO = 34  # errno of the failed recv (CONN_ERROR)
@@ -195,7 +205,10 @@ PS_SEQ = 38  # unwrapped sequence number of the newest frame (counter gaps inclu
 PS_CLOCK_NS = 39  # estimated host time at which frame seq 0 would have arrived on time
 PS_VALUE_LATE_NS = 40  # how much later than on time the newest frame arrived (>= 0)
 PS_DRIFT_PPM = 41  # how fast the on-time estimate may rise (config; clock tolerance)
-PS_SIZE = 42
+# frames whose counter did not advance (the sensor repeating itself)
+PS_REPEATED = 42  # total: counter equal to the last, or a re-sent packet's (see above)
+PS_REPEAT_RUN = 43  # repeats since the last advancing frame (0: the newest frame is new)
+PS_SIZE = 44
 
 CONN_OK, CONN_EOF, CONN_ERROR = 0, 1, 2
 LOG_COUNTER, LOG_VALUE_NM, LOG_ERROR, LOG_ARRIVAL_NS = 0, 1, 2, 3
@@ -214,6 +227,8 @@ STAT_INDICES: dict[str, int] = {
     "overflows": PS_OVERFLOWS,
     "dropped_bytes": PS_DROPPED_BYTES,
     "counter_resets": PS_COUNTER_RESETS,
+    "frames_repeated": PS_REPEATED,
+    "repeat_run": PS_REPEAT_RUN,
     "order": PS_ORDER,
     "serial": PS_SERIAL,
     "packet_frames": PS_PACKET_FRAMES,
@@ -456,13 +471,31 @@ def _decode_packet(
     seq = ps[PS_SEQ]
     clock = ps[PS_CLOCK_NS]
     drift = ps[PS_DRIFT_PPM]
-    raw = 0
-    err = 0
-    late = 0
+    run = ps[PS_REPEAT_RUN]
+    raw = ps[PS_VALUE_NM]
+    err = ps[PS_VALUE_ERROR]
+    late = ps[PS_VALUE_LATE_NS]
+    value_ns = ps[PS_VALUE_NS]
+    new = 0
     for i in range(frames):
         base = pos + HEADER_BYTES + i * bpf
-        raw = _i32(buf, base + dist_off)
+        frame_raw = _i32(buf, base + dist_off)
         c = _u32(buf, base + cnt_off) & mask if cnt_off >= 0 else (hdr_counter + i) & mask
+        t = now_ns - (frames - 1 - i) * frame_ns
+        frame_err = 1 if frame_raw >= err_min else 0
+        ps[PS_ERROR_FRAMES] += frame_err
+        if rows > 0:
+            r = (ps[PS_LOG_COUNT] % rows) * LOG_COLS
+            log[r + LOG_COUNTER] = c
+            log[r + LOG_VALUE_NM] = frame_raw
+            log[r + LOG_ERROR] = frame_err
+            log[r + LOG_ARRIVAL_NS] = t
+            ps[PS_LOG_COUNT] += 1
+        back = (last - c) & mask  # how far behind the last counter (0: the same)
+        if last >= 0 and back < frames and back <= (mask >> 1):  # it did not advance
+            ps[PS_REPEATED] += 1
+            run += 1
+            continue
         step = 1
         anchor = seq < 0
         if last >= 0:
@@ -474,34 +507,30 @@ def _decode_packet(
                 ps[PS_COUNTER_RESETS] += 1
                 anchor = True  # a new counter run: its timing starts afresh
         last = c
+        run = 0
+        new += 1
         seq = 0 if seq < 0 else seq + step
-        t = now_ns - (frames - 1 - i) * frame_ns
         zero_ns = t - seq * frame_ns  # when frame 0 arrived, judged by this frame
         rise = step * frame_ns * drift // 1_000_000
         clock = zero_ns if anchor else min(clock + rise, zero_ns)
         late = zero_ns - clock
-        err = 1 if raw >= err_min else 0
-        ps[PS_ERROR_FRAMES] += err
-        if rows > 0:
-            r = (ps[PS_LOG_COUNT] % rows) * LOG_COLS
-            log[r + LOG_COUNTER] = c
-            log[r + LOG_VALUE_NM] = raw
-            log[r + LOG_ERROR] = err
-            log[r + LOG_ARRIVAL_NS] = t
-            ps[PS_LOG_COUNT] += 1
+        raw = frame_raw
+        err = frame_err
+        value_ns = t
     ps[PS_ORDER] = _u32(buf, pos + 4)
     ps[PS_SERIAL] = _u32(buf, pos + 8)
     ps[PS_PACKET_FRAMES] = frames
     ps[PS_PACKETS] += 1
     ps[PS_FRAMES] += frames
-    ps[PS_NEW] += frames
+    ps[PS_NEW] += new
+    ps[PS_REPEAT_RUN] = run
     ps[PS_LAST_COUNTER] = last
     ps[PS_SEQ] = seq
     ps[PS_CLOCK_NS] = clock
     ps[PS_VALUE_LATE_NS] = late
     ps[PS_VALUE_NM] = raw
     ps[PS_VALUE_ERROR] = err
-    ps[PS_VALUE_NS] = now_ns  # the newest frame is its packet's last: nothing after it
+    ps[PS_VALUE_NS] = value_ns  # the newest new frame's (a packet's last: its arrival)
 
 
 @inline_kernel

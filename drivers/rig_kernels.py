@@ -7,7 +7,11 @@ the position (AI conversions), both in one system call; the write only computes 
 stores the next code. With ``io = "split"`` the read and the write each call their own
 list. With the laser on Ethernet the read also drains the sensor's socket
 (:func:`drivers.ild_stream.stream_poll`), on RS422 its serial port
-(:func:`drivers.ild_rs422.rs422_poll`), and takes the newest value if it is fresh.
+(:func:`drivers.ild_rs422.rs422_poll`), and takes the newest value if it is fresh. On
+Ethernet, a newest frame whose counter did not advance (the sensor repeating its last
+frame; see drivers.ild_stream) is no new data (DS_NO_DATA, counted in I_REPEATED) until
+an advancing frame arrives: the loop's sensor-fault trip fires after
+``loop.sensor_fault_ticks`` such ticks, whatever ``max_age_us`` allows.
 
 The voltage is clamped to the configured limits once more here, after the controller's
 own clamp, and the code to the DAC's 0..maxdata: whatever the loop asks, the output stays
@@ -33,6 +37,7 @@ from drivers.ild_rs422 import (
 from drivers.ild_stream import (
     PS_CONN,
     PS_LAST_COUNTER,
+    PS_REPEAT_RUN,
     PS_VALUE_ERROR,
     PS_VALUE_LATE_NS,
     PS_VALUE_NM,
@@ -98,6 +103,7 @@ I_LOG_LEN = 29
 I_AGE_SUM_NS = 30
 I_AGE_COUNT = 31
 I_RS422 = 32  # 1: position from the sensor's RS422 output (parse state at I_PS_OFF)
+I_REPEATED = 33  # reads whose newest Ethernet frame repeated an earlier one (no new data)
 I_HEADER = 40
 
 
@@ -159,6 +165,9 @@ def _ethernet_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     if ps[PS_CONN] != 0:  # the sensor closed the stream or the socket failed
         return math.nan, DS_SENSOR_ERROR
     if ps[PS_LAST_COUNTER] < 0:
+        return fs[F_LAST_Y], DS_NO_DATA
+    if ps[PS_REPEAT_RUN] > 0:  # frames arrive but their counter stands still
+        is_[I_REPEATED] += 1
         return fs[F_LAST_Y], DS_NO_DATA
     # since it arrived, plus how late it arrived (a frame that waited in a backlog)
     if not _fresh(is_, ps[PS_VALUE_NS] - ps[PS_VALUE_LATE_NS]):

@@ -18,8 +18,9 @@ import pytest
 from drivers.comedi import ComediLibrary, load_library
 from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
 from drivers.emulators.ild2300 import Ild2300Emulator
+from drivers.ild_stream import stream_stats
 from drivers.rig import RigDriver
-from drivers.rig_kernels import I_DEV
+from drivers.rig_kernels import I_DEV, I_REPEATED
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.cli import main
 from rtctl.config import RtctlConfig, load_config
@@ -35,7 +36,7 @@ from rtctl.runner import run_paced
 from rtctl.schema import to_dict
 
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}
+LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 
@@ -320,12 +321,14 @@ def test_ethernet_stream_delivers_every_value_with_its_age(
     print(f"frames {ps[PS_FRAMES]} in 4000 ticks, age mean {stats['value_age_mean_us']:.1f} us")
 
 
-@pytest.mark.parametrize("fault", ["error", "stall", "disconnect"])
+@pytest.mark.parametrize("fault", ["error", "stall", "disconnect", "repeat"])
 def test_ethernet_faults_trip_the_loop(
     emu: ComediLibrary, tmp_path: Path, laser: Ild2300Emulator, fault: str
 ) -> None:
     # Only the stall test relies on the age limit; the others get one no burst of the
     # (Python) emulator on a loaded VM can reach, so that only their own fault trips.
+    # "repeat": frames keep coming on time with their counter frozen; a repeat does not
+    # refresh the value's time, but the age limit would see it only after 0.2 s.
     max_age_us = 5000.0 if fault == "stall" else 200000.0
     cfg = ethernet_config(emu, device_file(tmp_path, "pci1716"), laser, max_age_us)
     drv = RigDriver(cfg)
@@ -337,16 +340,24 @@ def test_ethernet_faults_trip_the_loop(
             laser.inject_error(0x7FFFFFFB, 50)  # no peak
         elif fault == "stall":
             laser.stall(0.2)
+        elif fault == "repeat":
+            laser.repeat_packets(10**6)  # the sensor re-sends its last frame from now on
         else:
             laser.disconnect()
         assert wait_until(lambda: engine.status().trip_reason != "none")
         assert engine.status().trip_reason == "sensor fault"
+        stale_at_trip = drv.io_stats()["stale_reads"]
         engine.stop()
         stats = drv.io_stats()
+        stream = stream_stats(drv.stream_state())
+        repeated_reads = int(drv.istate[I_REPEATED])
     if fault == "error":
         assert stats["error_values"] >= 1
     elif fault == "stall":
         assert stats["stale_reads"] >= 1
+    elif fault == "repeat":
+        assert stream["frames_repeated"] >= 1 and repeated_reads >= 1
+        assert stale_at_trip == 0  # the repeat tripped the loop, not the value's age
 
 
 def test_rig_config_round_trips(emu: ComediLibrary, tmp_path: Path) -> None:

@@ -18,7 +18,7 @@ The error codes and texts (``E32 Wrong command``, ``E33 Wrong parameter``, ``W01
 
 Fault injection (thread-safe, effective from the next packet): :meth:`inject_error`,
 :meth:`split_packets`, :meth:`join_packets`, :meth:`stall`, :meth:`disconnect`,
-:meth:`send_garbage`.
+:meth:`send_garbage`, :meth:`repeat_packets` (a frozen sensor re-sending its last frame).
 """
 
 from __future__ import annotations
@@ -101,6 +101,8 @@ class Ild2300Emulator:
         self._join = 1
         self._stall_until_ns = 0
         self._garbage = bytearray()
+        self._repeat_left = 0
+        self._last_packet = b""
         self._drop_client = False
         self._dropped = threading.Event()
         self._rng = random.Random(2300)
@@ -109,6 +111,7 @@ class Ild2300Emulator:
         self._packets_sent = 0
         self._sends = 0
         self._frames_skipped = 0
+        self._packets_repeated = 0
         self._started = False
 
     @staticmethod
@@ -193,6 +196,12 @@ class Ild2300Emulator:
             return self._frames_skipped
 
     @property
+    def packets_repeated(self) -> int:
+        """Packets sent as a copy of the one before (:meth:`repeat_packets`)."""
+        with self._lock:
+            return self._packets_repeated
+
+    @property
     def commands_received(self) -> list[str]:
         with self._lock:
             return list(self._commands)
@@ -240,6 +249,15 @@ class Ild2300Emulator:
         """Send nothing for ``seconds``; the frames due meanwhile are lost (counter jumps)."""
         with self._lock:
             self._stall_until_ns = time.monotonic_ns() + int(seconds * 1e9)
+
+    def repeat_packets(self, n_packets: int) -> None:
+        """The next ``n_packets`` packets, sent on time, are copies of the last one sent
+        (its counter and values: a sensor whose measurement froze). The sensor's counter
+        runs on meanwhile: the first packet after them jumps ahead (the frames are lost)."""
+        if n_packets < 0:
+            raise ValueError("n_packets must be >= 0")
+        with self._lock:
+            self._repeat_left = n_packets
 
     def disconnect(self, timeout_s: float = 2.0) -> bool:
         """Close the data connection (the client sees EOF); True once it is closed."""
@@ -360,7 +378,11 @@ class Ild2300Emulator:
         return -(-len(data) // split)
 
     def _packet(self, k: int) -> bytes:
-        """Frames k .. k+fpp-1 as one block (under the lock)."""
+        """Frames k .. k+fpp-1 as one block (under the lock), or a repeat of the last."""
+        if self._repeat_left > 0 and self._last_packet:
+            self._repeat_left -= 1
+            self._packets_repeated += 1
+            return self._last_packet
         distances = []
         for i in range(k, k + self._fpp):
             if self._error_left > 0:
@@ -369,13 +391,14 @@ class Ild2300Emulator:
             else:
                 t_s = (self._due_ns(i) - self._start_ns) / 1e9
                 distances.append(int(self._position_nm(t_s)))
-        return encode_packet(
+        self._last_packet = encode_packet(
             self._layout,
             self._counter_start + k,
             distances,
             order=self._article,
             serial=self._serial,
         )
+        return self._last_packet
 
     # -- the commands ------------------------------------------------------------------
     def _serve_commands(self) -> None:
