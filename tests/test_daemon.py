@@ -215,14 +215,24 @@ def test_decimated_stream_and_stats(service: Service) -> None:
         (msgpack.packb({"v": 1, "id": 1, "cmd": 7}), "bad_message", "cmd"),
         (
             msgpack.packb(
-                {"v": 1, "id": 1, "cmd": "set_trajectory", "args": {"amplitude_um": "big"}}
+                {
+                    "v": 1,
+                    "id": 1,
+                    "cmd": "set_trajectory",
+                    "args": {"kind": "sine", "amplitude_um": "big"},
+                }
             ),
             "bad_field",
             "trajectory.amplitude_um",
         ),
         (
             msgpack.packb(
-                {"v": 1, "id": 1, "cmd": "set_trajectory", "args": {"amplitude_um": 400.0}}
+                {
+                    "v": 1,
+                    "id": 1,
+                    "cmd": "set_trajectory",
+                    "args": {"kind": "sine", "amplitude_um": 400.0},
+                }
             ),
             "bad_field",
             "trajectory.amplitude_um",
