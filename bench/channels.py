@@ -42,6 +42,7 @@ CONFIG = """
 [loop]
 trip_consecutive_misses = 0
 max_miss_fraction = 1.0
+max_late_fraction = 1.0
 [service]
 start_mode = "closed_loop"
 start_armed = true

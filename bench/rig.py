@@ -61,7 +61,7 @@ from rtctl.runner import run_paced
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}
+LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 PCI1716 = {"board": "pci1716", "ao_range_v": [-10.0, 10.0], "ao_bias_v": 0.0}
 

@@ -176,9 +176,58 @@ class LoopConfig:
     sensor_fault_ticks: int = num(
         1, integer=True, ge=1, le=10**6, doc="trip after this many consecutive sensor faults"
     )
+    # The guards of docs/safety.md: what the samples alone cannot show.
+    frozen_min_ticks: int = num(
+        3,
+        integer=True,
+        ge=0,
+        le=10**6,
+        doc="a still sample trips after at least this many ticks (0: never)",
+    )
+    frozen_band_um: float = num(
+        0.01, unit="um", ge=0, le=100, doc="a sample within this of its run's first counts as still"
+    )
+    frozen_motion_um: float = num(
+        2.0,
+        unit="um",
+        gt=0,
+        le=1000,
+        doc="a still sample trips once the model says the beam moved this far",
+    )
+    innovation_limit_um: float = num(
+        5.0,
+        unit="um",
+        ge=0,
+        le=5000,
+        doc="trip when a sample leaves the one-step prediction by more (0: never)",
+    )
+    late_recover_s: float = num(
+        0.001, unit="s", ge=0, le=1, doc="after a late tick, the feedback comes back over this long"
+    )
+    late_window_s: float = num(
+        0.02, unit="s", gt=0, le=60, doc="time constant of the missed-slot density"
+    )
+    max_late_fraction: float = num(
+        0.6, ge=0, le=1, doc="trip when the missed-slot density exceeds this (1: never)"
+    )
+    burst_event_slots: int = num(
+        20,
+        integer=True,
+        ge=0,
+        le=10**9,
+        doc="a run of this many missed slots is an overrun_burst event (0: none)",
+    )
     telemetry_ring_rows: int = num(
         65536, integer=True, ge=16, le=2**24, doc="telemetry ring capacity (a power of two)"
     )
+
+    def __post_init__(self) -> None:
+        if self.frozen_motion_um <= 2.0 * self.frozen_band_um:
+            raise ConfigError(
+                "frozen_motion_um",
+                f"{self.frozen_motion_um:g} um: must exceed twice frozen_band_um "
+                f"({2.0 * self.frozen_band_um:g} um), or a healthy sample could look frozen",
+            )
 
     @property
     def dt_s(self) -> float:

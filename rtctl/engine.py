@@ -12,7 +12,8 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -31,13 +32,34 @@ from rtctl.kernels.layout import (
     CTL_TICK,
     CTL_TRIP_REASON,
     CTL_TRIP_TICK,
+    EV_A,
+    EV_B,
+    EV_C,
+    EV_D,
+    EV_KIND,
+    EV_SIZE,
+    EV_TICK,
+    EVENT_ARMED,
+    EVENT_MODE,
+    EVENT_OVERRUN_BURST,
+    EVENT_TRIP,
+    EVENT_TRIP_CLEARED,
     LOOP_IDLE,
     LOOP_STOPPED,
     LOOP_TRIPPED,
+    LP_FROZEN_BAND_M,
+    LP_FROZEN_MOTION_M,
+    LP_INNOVATION_M,
+    LP_LATE_DECAY,
+    LP_MAX_LATE_FRACTION,
     LP_POSITION_LIMIT_M,
     LP_SAFE_V,
     LP_SIZE,
+    LP_TRUST_STEP,
     LV_SIZE,
+    LV_TRIP_LIMIT,
+    LV_TRIP_UNIT,
+    LV_TRIP_VALUE,
     LV_U,
     LV_XD,
     LV_Y,
@@ -45,7 +67,9 @@ from rtctl.kernels.layout import (
     P_SIZE,
     ST_SIZE,
     TEL_SIZE,
+    TM_BURST_SLOTS,
     TM_COMPUTE_BIN_NS,
+    TM_FROZEN_TICKS,
     TM_LATE_BIN_NS,
     TM_MAX_TICKS,
     TM_PERIOD_NS,
@@ -56,6 +80,11 @@ from rtctl.kernels.layout import (
     TM_WINDOW_MAX,
     TM_WINDOW_TICKS,
     TRIP_NAMES,
+    TU_FRACTION,
+    TU_M,
+    TU_SLOTS,
+    TU_TICKS,
+    TU_V,
 )
 from rtctl.kernels.paced import control_load, control_store, paced_loop
 from rtctl.loopstats import LoopStats, loop_stats
@@ -72,7 +101,7 @@ from rtctl.reference import (
 from rtctl.schema import replace, to_dict
 from rtctl.shm import ParamSlot, TelemetryRing
 
-__all__ = ["COMPUTE_BIN_NS", "LATE_BIN_NS", "Engine", "EngineStatus"]
+__all__ = ["COMPUTE_BIN_NS", "LATE_BIN_NS", "MIN_BLEND_S", "Engine", "EngineStatus", "LoopEvent"]
 
 LATE_BIN_NS = 100  # lateness histogram: 100 ns bins up to 2 ms
 LATE_BINS = 20000
@@ -81,6 +110,59 @@ COMPUTE_BINS = 5000
 _START_TIMEOUT_S = 30.0  # includes compiling the loop for this driver on first use
 _STATE_NAMES = ("idle", "running", "tripped", "stopped")
 _MODE_NAMES = ("off", "open_loop", "closed_loop")
+EVENT_RING_ROWS = 1024  # the publisher drains every 40 ms; bursts are >= 1 ms apart
+# The shortest blend into a new reference: over 2 ms a 20 um change needs accelerations of
+# the order of the Table 3 sines' own, where 0 s would be a 13 V jump in one slot.
+MIN_BLEND_S = 0.002
+# Trip value units as the operator reads them: (name, factor from the loop's SI value).
+_UNITS = {
+    TU_M: ("um", 1e6),
+    TU_TICKS: ("ticks", 1.0),
+    TU_SLOTS: ("slots", 1.0),
+    TU_FRACTION: ("fraction", 1.0),
+    TU_V: ("V", 1.0),
+}
+
+
+@dataclass(frozen=True)
+class LoopEvent:
+    """Something the loop did, stamped with the exact tick it happened at (the loop writes
+    it to its event ring in that tick; docs/protocol.md lists kinds and details)."""
+
+    kind: str
+    tick: int
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+def _trip_value(unit: int, value: float) -> tuple[str, float]:
+    name, factor = _UNITS.get(unit, ("", 1.0))
+    return name, value * factor
+
+
+def decode_event(row: np.ndarray) -> LoopEvent:
+    """One EV_* row of the event ring as a LoopEvent."""
+    kind, tick = int(row[EV_KIND]), int(row[EV_TICK])
+    if kind == EVENT_TRIP:
+        unit, value = _trip_value(int(row[EV_D]), float(row[EV_B]))
+        _, limit = _trip_value(int(row[EV_D]), float(row[EV_C]))
+        reason = int(row[EV_A])
+        name = TRIP_NAMES[reason] if 0 <= reason < len(TRIP_NAMES) else f"trip {reason}"
+        detail: dict[str, Any] = {"reason": name, "value": value, "limit": limit, "unit": unit}
+        return LoopEvent("trip", tick, detail)
+    if kind == EVENT_TRIP_CLEARED:
+        return LoopEvent("trip_cleared", tick, {})
+    if kind == EVENT_MODE:
+        return LoopEvent("mode", tick, {"mode": _MODE_NAMES[int(row[EV_A])]})
+    if kind == EVENT_ARMED:
+        return LoopEvent("armed", tick, {"armed": bool(row[EV_A])})
+    if kind == EVENT_OVERRUN_BURST:
+        detail = {
+            "first_tick": int(row[EV_A]),
+            "slots": int(row[EV_B]),
+            "max_late_us": float(row[EV_C]) / 1e3,
+        }
+        return LoopEvent("overrun_burst", tick, detail)
+    return LoopEvent(f"unknown_{kind}", tick, {"values": [float(v) for v in row[EV_A:]]})
 
 
 @dataclass(frozen=True)
@@ -98,6 +180,9 @@ class EngineStatus:
     output_v: float  # the voltage written last
     position_um: float  # the last sample
     reference_um: float
+    trip_value: float = math.nan  # what tripped the loop, in trip_unit ...
+    trip_limit: float = math.nan  # ... and the limit it crossed
+    trip_unit: str = ""
 
 
 class Engine:
@@ -133,10 +218,10 @@ class Engine:
         )
         self.slot = self.params.slot
         self.ring = TelemetryRing(cfg.loop.telemetry_ring_rows, TEL_SIZE)
+        self.events = TelemetryRing(EVENT_RING_ROWS, EV_SIZE)
+        self.events_dropped = 0  # announced so far (events_dropped events)
         self.timing = self._timing_array(0)
-        self.limits = np.zeros(LP_SIZE)
-        self.limits[LP_POSITION_LIMIT_M] = cfg.limits.position_limit_um * 1e-6
-        self.limits[LP_SAFE_V] = 0.0
+        self.limits = self._limits_array()
         self.setup: RealtimeSetup | None = None
         self.error: BaseException | None = None
         self.ticks_run = 0
@@ -172,7 +257,23 @@ class Engine:
         tm[TM_SENSOR_TICKS] = loop.sensor_fault_ticks
         tm[TM_LATE_BIN_NS] = LATE_BIN_NS
         tm[TM_COMPUTE_BIN_NS] = COMPUTE_BIN_NS
+        tm[TM_FROZEN_TICKS] = loop.frozen_min_ticks
+        tm[TM_BURST_SLOTS] = loop.burst_event_slots
         return tm
+
+    def _limits_array(self) -> np.ndarray:
+        loop = self.cfg.loop
+        lim = np.zeros(LP_SIZE)
+        lim[LP_POSITION_LIMIT_M] = self.cfg.limits.position_limit_um * 1e-6
+        lim[LP_SAFE_V] = 0.0
+        lim[LP_FROZEN_BAND_M] = loop.frozen_band_um * 1e-6
+        lim[LP_FROZEN_MOTION_M] = loop.frozen_motion_um * 1e-6
+        lim[LP_INNOVATION_M] = loop.innovation_limit_um * 1e-6
+        lim[LP_LATE_DECAY] = math.exp(-1.0 / (loop.late_window_s * loop.rate_hz))
+        lim[LP_MAX_LATE_FRACTION] = loop.max_late_fraction if loop.max_late_fraction < 1 else 2.0
+        recover_ticks = loop.late_recover_s * loop.rate_hz
+        lim[LP_TRUST_STEP] = 1.0 / recover_ticks if recover_ticks >= 1.0 else 1.0
+        return lim
 
     # -- lifecycle ----------------------------------------------------------------------
     def compile(self) -> float:
@@ -186,6 +287,7 @@ class Engine:
         control_store(ctl, CTL_STOP, 0)  # compile Python's control-word helpers now, so a
         control_load(ctl, CTL_STATE)  # stop request never waits for the compiler
         scratch_ring = TelemetryRing(16, TEL_SIZE)
+        scratch_events = TelemetryRing(16, EV_SIZE)
         scratch_slot = ParamSlot(P_SIZE)
         read, write = self.driver.kernels()
         fstate, istate = self.driver.compile_state()
@@ -210,10 +312,13 @@ class Engine:
             scratch_ring.rows,
             scratch_ring.ctrl,
             np.zeros_like(self.live),
+            scratch_events.rows,
+            scratch_events.ctrl,
         )
         # Compile the Python side's helpers too (drain, counters, publish), so no call from
         # the service ever waits for the compiler, also after privileges were dropped.
         scratch_ring.drain()
+        scratch_events.drain()
         _ = scratch_ring.overflow, scratch_ring.pending
         scratch_slot.publish(self.params.state.payload())
         return time.perf_counter() - t0
@@ -268,6 +373,8 @@ class Engine:
                 self.ring.rows,
                 self.ring.ctrl,
                 self.live,
+                self.events.rows,
+                self.events.ctrl,
             )
         except BaseException as exc:  # the loop thread must never die silently
             self.error = exc
@@ -319,7 +426,8 @@ class Engine:
         output does not jump. Returns the sequence number the loop acknowledges."""
         self._check_trajectory(trajectory)
         ref = reference_array(trajectory, self.cfg.loop.rate_hz, "trajectory")
-        seq = self.params.set_reference(ref, trajectory.ramp_s if blend_s is None else blend_s)
+        blend = max(MIN_BLEND_S, trajectory.ramp_s if blend_s is None else blend_s)
+        seq = self.params.set_reference(ref, blend)
         self.trajectory = trajectory
         return seq
 
@@ -333,7 +441,8 @@ class Engine:
                 f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
             )
         vref = voltage_reference_array(wave)
-        return self.params.set_voltage_reference(vref, wave.ramp_s if blend_s is None else blend_s)
+        blend = max(MIN_BLEND_S, wave.ramp_s if blend_s is None else blend_s)
+        return self.params.set_voltage_reference(vref, blend)
 
     def publish_gains(self, controller: ControllerConfig) -> int:
         """New controller gains (validated with the rest of the configuration)."""
@@ -360,8 +469,26 @@ class Engine:
             return None
         return int(self.ctl[CTL_PARAM_TICK])
 
+    def drain_events(self) -> list[LoopEvent]:
+        """The events the loop emitted since the last call, oldest first; one consumer
+        (the telemetry publisher). Events the full ring dropped are announced once as an
+        ``events_dropped`` event with the count since the last announcement."""
+        events = [decode_event(row) for row in self.events.drain()]
+        dropped = self.events.overflow
+        if dropped != self.events_dropped:
+            events.append(
+                LoopEvent(
+                    "events_dropped", self.status().tick, {"count": dropped - self.events_dropped}
+                )
+            )
+            self.events_dropped = dropped
+        return events
+
     def status(self) -> EngineStatus:
         state = int(control_load(self.ctl, CTL_STATE))
+        reason = int(self.ctl[CTL_TRIP_REASON])
+        unit, value = _trip_value(int(self.live[LV_TRIP_UNIT]), float(self.live[LV_TRIP_VALUE]))
+        _, limit = _trip_value(int(self.live[LV_TRIP_UNIT]), float(self.live[LV_TRIP_LIMIT]))
         return EngineStatus(
             state=_STATE_NAMES[state] if 0 <= state < len(_STATE_NAMES) else str(state),
             tick=int(self.ctl[CTL_TICK]),
@@ -374,6 +501,9 @@ class Engine:
             output_v=float(self.live[LV_U]),
             position_um=float(self.live[LV_Y]) * 1e6,
             reference_um=float(self.live[LV_XD]) * 1e6,
+            trip_value=value if reason else math.nan,
+            trip_limit=limit if reason else math.nan,
+            trip_unit=unit if reason else "",
         )
 
     @property

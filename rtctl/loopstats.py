@@ -8,10 +8,16 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from rtctl.kernels.layout import (
+    ST_BURSTS,
+    ST_DEGRADED_TICKS,
+    ST_LATE_TICKS,
     ST_LIMITED,
     ST_MAX_COMPUTE_NS,
     ST_MAX_CONSECUTIVE,
+    ST_MAX_FROZEN_TICKS,
+    ST_MAX_INNOVATION_NM,
     ST_MAX_LATE_NS,
+    ST_MAX_LATE_PPM,
     ST_MISSED,
     ST_SENSOR_FAULTS,
     ST_SKIPPED,
@@ -45,6 +51,12 @@ class LoopStats:
     write_failures: int
     limited_ticks: int  # the clamp or slew limit acted
     telemetry_dropped: int
+    late_ticks: int = 0  # woke a period or more late: the feedback was withdrawn
+    degraded_ticks: int = 0  # ran with the feedback weight below 1 (docs/safety.md)
+    overrun_bursts: int = 0  # runs of at least loop.burst_event_slots missed slots
+    max_late_fraction: float = 0.0  # largest missed-slot density (loop.max_late_fraction)
+    max_innovation_um: float = 0.0  # largest |sample - one-step prediction|, full feedback
+    max_still_ticks: int = 0  # longest run of samples that stood still (frozen check)
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -101,4 +113,10 @@ def loop_stats(
         write_failures=int(s[ST_WRITE_FAILS]),
         limited_ticks=int(s[ST_LIMITED]),
         telemetry_dropped=telemetry_dropped,
+        late_ticks=int(s[ST_LATE_TICKS]),
+        degraded_ticks=int(s[ST_DEGRADED_TICKS]),
+        overrun_bursts=int(s[ST_BURSTS]),
+        max_late_fraction=float(s[ST_MAX_LATE_PPM]) / 1e6,
+        max_innovation_um=float(s[ST_MAX_INNOVATION_NM]) / 1e3,
+        max_still_ticks=int(s[ST_MAX_FROZEN_TICKS]),
     )

@@ -20,8 +20,9 @@ from rtctl.config import RtctlConfig
 from rtctl.controller import gain_array
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError
+from rtctl.kernels.guard import late_trust
 from rtctl.kernels.layout import O_SIZE, TEL_FLAGS, TEL_SEQ, TEL_SLOT, TEL_U, TEL_XD, TEL_Y
-from rtctl.kernels.tick import control_tick
+from rtctl.kernels.tick import degraded_tick
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory, reference_array, reference_pair
@@ -33,7 +34,9 @@ TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
 HOLD = Trajectory(kind="hold", offset_um=20.0)  # holding 20 um takes ~15 V
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 # Tests never trip on this VM's timing unless they mean to.
-LENIENT = {"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}}
+LENIENT = {
+    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+}
 
 
 def _cfg(**sections: dict[str, object]) -> RtctlConfig:
@@ -113,7 +116,9 @@ def test_a_stuck_sensor_never_drives_the_output_beyond_its_limits() -> None:
 def test_an_injected_stall_is_detected_and_trips_on_overrun() -> None:
     # A 20 ms stall (400 slots) against a 200-slot threshold: far beyond this VM's own
     # hiccups (a few ms at worst), so the trip is the injected stall's.
-    cfg = _cfg(loop={"trip_consecutive_misses": 200, "max_miss_fraction": 1.0})
+    cfg = _cfg(
+        loop={"trip_consecutive_misses": 200, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+    )
     report, rows, _ = _run(cfg, HOLD, 1500, (("stall", 1000, 1, 20000.0),))
     stats, status = report.stats, report.status
     assert stats.skipped_slots >= 390
@@ -146,12 +151,14 @@ def _replay(cfg: RtctlConfig, traj: Trajectory, slots: np.ndarray) -> np.ndarray
     obs = np.zeros(O_SIZE)
     dt = cfg.loop.dt_s
     out = np.zeros((len(slots), 3))
-    u_prev, last = 0.0, -1
+    u_prev, last, trust = 0.0, -1, 1.0
+    step = 1.0 / (cfg.loop.late_recover_s * cfg.loop.rate_hz)
     for k, slot in enumerate(slots):
         y, status = sim_read_position(drv.fstate, drv.istate, int(slot))
         assert status == 0
         elapsed = (slot - last) * dt if last >= 0 else dt
-        u, _, xd, _, _ = control_tick(slot * dt, elapsed, y, u_prev, u_prev, obs, ref, c, m)
+        trust = late_trust(trust, slot - last > 1, step)
+        u, _, xd, _, _ = degraded_tick(slot * dt, elapsed, y, u_prev, u_prev, obs, ref, c, m, trust)
         last = slot
         sim_write_voltage(drv.fstate, drv.istate, int(slot), u)
         u_prev = u

@@ -34,7 +34,7 @@ from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 from rtctl.schema import build
 
-LENIENT = "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
+LENIENT = "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 
 

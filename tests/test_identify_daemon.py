@@ -25,7 +25,7 @@ def test_identify_through_the_daemon_recovers_its_plant_and_leaves_it_safe(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = (
-        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
+        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
         f'[driver.sim]\nplant_file = "{EXAMPLES / "plant-identify.toml"}"\n'
         "[driver.sim.sensor]\nnoise_nm_rms = 20.0\n"
     )

@@ -39,6 +39,7 @@ from rtctl.config import RtctlConfig
 from rtctl.controller import gain_array
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError
+from rtctl.kernels.guard import late_trust
 from rtctl.kernels.layout import (
     C_H,
     F_CLAMPED,
@@ -65,7 +66,7 @@ from rtctl.kernels.layout import (
     TRIP_SENSOR,
 )
 from rtctl.kernels.reference import reference_at, reference_eval
-from rtctl.kernels.tick import control_tick
+from rtctl.kernels.tick import degraded_tick
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory, VoltageWave, reference_pair, voltage_reference_array
@@ -74,7 +75,9 @@ from rtctl.schema import build, replace
 T = TypeVar("T")
 
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}}
+LENIENT = {
+    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+}
 DT = 1.0 / 20000.0
 SLEW_V = 20.0  # default limits.slew_v_per_s = 4e5 V/s, at 20 kHz
 HOLD50 = Trajectory(kind="hold", offset_um=50.0)  # holding 50 um takes well over 20 V
@@ -509,7 +512,8 @@ def _replay(
     pair = reference_pair(refs[1]) if gains is None else refs
     obs = np.zeros(O_SIZE)
     out = np.zeros((len(slots), 3))
-    u_prev, last = 0.0, -1
+    u_prev, last, trust = 0.0, -1, 1.0
+    step = 1.0 / (cfg.loop.late_recover_s * cfg.loop.rate_hz)
     for i, slot in enumerate(int(x) for x in slots):
         if i == k and gains is None:
             pair = refs
@@ -519,8 +523,11 @@ def _replay(
                 obs[O_W] = obs[O_V] - c[C_H] * obs[O_Y]
         y, _ = sim_read_position(drv.fstate, drv.istate, slot)
         elapsed = (slot - last) * DT if last >= 0 else DT
+        trust = late_trust(trust, slot - last > 1, step)
         last = slot
-        u, _, _, v_hat, _ = control_tick(slot * DT, elapsed, y, u_prev, u_prev, obs, pair, c, m)
+        u, _, _, v_hat, _ = degraded_tick(
+            slot * DT, elapsed, y, u_prev, u_prev, obs, pair, c, m, trust
+        )
         sim_write_voltage(drv.fstate, drv.istate, slot, u)
         u_prev = u
         out[i] = (y, u, v_hat)

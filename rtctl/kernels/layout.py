@@ -41,7 +41,8 @@ O_Y = 1  # position at the previous sample, m
 O_V = 2  # velocity estimate x2_hat, m/s
 O_READY = 3  # 0 until the first sample initialised it
 O_Y2 = 4  # position two samples back, m
-O_SIZE = 5
+O_PEAK = 5  # largest |position| along the last coast through skipped slots, m
+O_SIZE = 6
 
 # Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform
 # table (samples and the periodic cubic spline's second derivatives). References come in
@@ -88,6 +89,9 @@ TRIP_NAN = 3  # a non-finite position sample
 TRIP_STATE = 4  # the observer or the law produced a non-finite value
 TRIP_OVERRUN = 5  # too many consecutive missed deadlines, or too many in a window
 TRIP_WRITE = 6  # the output write failed
+TRIP_FROZEN = 7  # the sample stood still while the model says the beam moved
+TRIP_INNOVATION = 8  # the sample left the observer's one-step prediction by too much
+TRIP_PREDICTED = 9  # the predicted excursion (next sample, or across a gap) beyond the limit
 TRIP_NAMES = (
     "none",
     "position limit",
@@ -96,7 +100,17 @@ TRIP_NAMES = (
     "non-finite state",
     "overrun",
     "output write failed",
+    "sensor frozen",
+    "innovation",
+    "predicted position",
 )
+# The unit of a trip's value and limit (event detail, status).
+TU_NONE = 0
+TU_M = 1  # metres (reported in um)
+TU_TICKS = 2
+TU_SLOTS = 3
+TU_FRACTION = 4
+TU_V = 5
 
 # Offline-simulation environment (what sits between controller and plant in closed_loop).
 S_RESOLUTION = 0  # sensor quantum, m (0: none)
@@ -120,12 +134,20 @@ TM_WINDOW_MAX = 5  # trip when more misses than this fall in one window (< 0: ne
 TM_SENSOR_TICKS = 6  # trip after this many consecutive sensor faults
 TM_LATE_BIN_NS = 7  # lateness histogram bin width
 TM_COMPUTE_BIN_NS = 8  # compute-time histogram bin width
-TM_SIZE = 9
+TM_FROZEN_TICKS = 9  # a frozen sample trips after at least this many ticks (0: never)
+TM_BURST_SLOTS = 10  # a run of at least this many missed slots is an overrun_burst event
+TM_SIZE = 11
 
 # Paced loop: float settings.
 LP_POSITION_LIMIT_M = 0  # trip beyond |position|
 LP_SAFE_V = 1  # the output's safe value
-LP_SIZE = 2
+LP_FROZEN_BAND_M = 2  # a sample within this of the run's first one counts as not moving
+LP_FROZEN_MOTION_M = 3  # ... and trips once the model says the beam moved this far
+LP_INNOVATION_M = 4  # trip when |sample - one-step prediction| exceeds this (0: never)
+LP_LATE_DECAY = 5  # per-slot decay of the missed-slot density (exp(-1/window slots))
+LP_MAX_LATE_FRACTION = 6  # trip when the missed-slot density exceeds this (>= 1: never)
+LP_TRUST_STEP = 7  # feedback weight regained per on-time tick after a late one
+LP_SIZE = 8
 
 # Paced loop: control words shared with Python (int64; atomics where noted in paced.py).
 CTL_STOP = 0  # Python sets 1: the loop finishes its tick, outputs the safe value, exits
@@ -157,7 +179,13 @@ ST_SENSOR_FAULTS = 9
 ST_WRITE_FAILS = 10
 ST_LIMITED = 11  # ticks where the clamp or the slew limit acted
 ST_SUM_LATE_NS = 12
-ST_SIZE = 13
+ST_LATE_TICKS = 13  # ticks that woke a period or more late (feedback withdrawn)
+ST_DEGRADED_TICKS = 14  # ticks that ran with the feedback weight below 1
+ST_MAX_INNOVATION_NM = 15  # largest |sample - one-step prediction| with full feedback
+ST_MAX_LATE_PPM = 16  # largest missed-slot density, parts per million
+ST_MAX_FROZEN_TICKS = 17  # longest run of samples that stood still
+ST_BURSTS = 18  # overrun bursts (runs of >= TM_BURST_SLOTS missed slots)
+ST_SIZE = 19
 
 # Telemetry row (one per tick, in the ring).
 TEL_SEQ = 0  # tick number
@@ -195,4 +223,21 @@ LV_U = 0  # output voltage written last, V
 LV_Y = 1  # last position sample, m
 LV_XD = 2  # reference, m
 LV_T = 3  # slot time, s
-LV_SIZE = 4
+LV_TRIP_VALUE = 4  # what tripped the loop (unit LV_TRIP_UNIT) ...
+LV_TRIP_LIMIT = 5  # ... and the limit it crossed
+LV_TRIP_UNIT = 6  # TU_*
+LV_SIZE = 7
+
+# Events the loop itself emits, through a small ring of its own (float64 rows).
+EV_TICK = 0  # the exact tick it happened at
+EV_KIND = 1  # EVENT_*
+EV_A = 2  # kind-specific values (rtctl.engine.LoopEvent decodes them)
+EV_B = 3
+EV_C = 4
+EV_D = 5
+EV_SIZE = 6
+EVENT_TRIP = 1  # a = TRIP_*, b = value, c = limit, d = TU_*
+EVENT_TRIP_CLEARED = 2
+EVENT_MODE = 3  # a = MODE_*
+EVENT_ARMED = 4  # a = 1 armed, 0 disarmed
+EVENT_OVERRUN_BURST = 5  # a = first tick, b = missed slots, c = largest lateness ns

@@ -38,6 +38,16 @@ import numpy as np
 from rtctl.kernels.atomics import load_acquire, store_release
 from rtctl.kernels.clock import now_ns, wait_until_ns
 from rtctl.kernels.frozen import freeze_gains, freeze_model
+from rtctl.kernels.guard import (
+    G_SIZE,
+    frozen_check,
+    frozen_reset,
+    guard_reset,
+    innovation,
+    miss_density,
+    next_excursion,
+    trust_after,
+)
 from rtctl.kernels.jit import driver_kernel, kernel
 from rtctl.kernels.layout import (
     C_DELAY,
@@ -53,21 +63,42 @@ from rtctl.kernels.layout import (
     CTL_TRIP_REASON,
     CTL_TRIP_TICK,
     DS_OK,
+    EV_A,
+    EV_B,
+    EV_C,
+    EV_D,
+    EV_KIND,
+    EV_TICK,
+    EVENT_ARMED,
+    EVENT_MODE,
+    EVENT_OVERRUN_BURST,
+    EVENT_TRIP,
+    EVENT_TRIP_CLEARED,
     F_BAD_STATE,
     F_CLAMPED,
     F_SLEWED,
     LOOP_RUNNING,
     LOOP_STOPPED,
     LOOP_TRIPPED,
+    LP_FROZEN_BAND_M,
+    LP_FROZEN_MOTION_M,
+    LP_INNOVATION_M,
+    LP_LATE_DECAY,
+    LP_MAX_LATE_FRACTION,
     LP_POSITION_LIMIT_M,
     LP_SAFE_V,
+    LP_TRUST_STEP,
     LV_T,
+    LV_TRIP_LIMIT,
+    LV_TRIP_UNIT,
+    LV_TRIP_VALUE,
     LV_U,
     LV_XD,
     LV_Y,
     MODE_CLOSED_LOOP,
     MODE_OFF,
     MODE_OPEN_LOOP,
+    O_PEAK,
     O_READY,
     O_V,
     O_W,
@@ -86,11 +117,17 @@ from rtctl.kernels.layout import (
     R_BLEND_T0,
     R_SIZE,
     R_T0,
+    ST_BURSTS,
     ST_CONSECUTIVE,
+    ST_DEGRADED_TICKS,
+    ST_LATE_TICKS,
     ST_LIMITED,
     ST_MAX_COMPUTE_NS,
     ST_MAX_CONSECUTIVE,
+    ST_MAX_FROZEN_TICKS,
+    ST_MAX_INNOVATION_NM,
     ST_MAX_LATE_NS,
+    ST_MAX_LATE_PPM,
     ST_MISSED,
     ST_SENSOR_FAULTS,
     ST_SKIPPED,
@@ -109,7 +146,9 @@ from rtctl.kernels.layout import (
     TEL_V_HAT,
     TEL_XD,
     TEL_Y,
+    TM_BURST_SLOTS,
     TM_COMPUTE_BIN_NS,
+    TM_FROZEN_TICKS,
     TM_LATE_BIN_NS,
     TM_MAX_TICKS,
     TM_PERIOD_NS,
@@ -118,19 +157,29 @@ from rtctl.kernels.layout import (
     TM_TRIP_CONSECUTIVE,
     TM_WINDOW_MAX,
     TM_WINDOW_TICKS,
+    TRIP_FROZEN,
+    TRIP_INNOVATION,
     TRIP_NAN,
     TRIP_NONE,
     TRIP_OVERRUN,
     TRIP_POSITION,
+    TRIP_PREDICTED,
     TRIP_SENSOR,
     TRIP_STATE,
     TRIP_WRITE,
+    TU_FRACTION,
+    TU_M,
+    TU_NONE,
+    TU_SLOTS,
+    TU_TICKS,
+    TU_V,
+    Params,
 )
 from rtctl.kernels.observer import observer_reset
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
 from rtctl.kernels.smc import limit_voltage
-from rtctl.kernels.tick import control_tick, observe
+from rtctl.kernels.tick import degraded_tick, observe
 
 __all__ = ["control_load", "control_store", "paced_loop"]
 
@@ -155,9 +204,48 @@ def _bin(hist: np.ndarray, value_ns: int, width_ns: int) -> None:
 
 
 @kernel
-def _trip(ctl: np.ndarray, reason: int, tick: int) -> None:
+def _event(
+    ev_rows: np.ndarray,
+    ev_ctrl: np.ndarray,
+    tick: int,
+    kind: int,
+    a: float,
+    b: float,
+    c: float,
+    d: float,
+) -> None:
+    """Push one event row; never waits (a full ring counts it as dropped)."""
+    idx = ring_reserve(ev_ctrl, ev_rows.shape[0])
+    if idx >= 0:
+        ev_rows[idx, EV_TICK] = tick
+        ev_rows[idx, EV_KIND] = kind
+        ev_rows[idx, EV_A] = a
+        ev_rows[idx, EV_B] = b
+        ev_rows[idx, EV_C] = c
+        ev_rows[idx, EV_D] = d
+        ring_commit(ev_ctrl)
+
+
+@kernel
+def _trip(
+    ctl: np.ndarray,
+    live: np.ndarray,
+    ev_rows: np.ndarray,
+    ev_ctrl: np.ndarray,
+    reason: int,
+    tick: int,
+    value: float,
+    limit: float,
+    unit: int,
+) -> None:
+    """Record why the loop trips (reason, tick, the value and the limit it crossed), and
+    announce it; the state word last, so whoever sees TRIPPED sees the rest too."""
+    live[LV_TRIP_VALUE] = value
+    live[LV_TRIP_LIMIT] = limit
+    live[LV_TRIP_UNIT] = unit
     ctl[CTL_TRIP_REASON] = reason
     ctl[CTL_TRIP_TICK] = tick
+    _event(ev_rows, ev_ctrl, tick, EVENT_TRIP, reason, value, limit, unit)
     store_release(ctl, CTL_STATE, LOOP_TRIPPED)
 
 
@@ -207,6 +295,103 @@ def _reset_stats(st: np.ndarray, hist_late: np.ndarray, hist_compute: np.ndarray
     hist_compute[:] = 0
 
 
+@kernel
+def _guards(
+    g: np.ndarray,
+    st: np.ndarray,
+    obs_ready: bool,
+    y: float,
+    y_prev: float,
+    v_prev: float,
+    v_hat: float,
+    applied: float,
+    u: float,
+    slots: int,
+    coast_peak: float,
+    trust: float,
+    dt: float,
+    lim: np.ndarray,
+    frozen_ticks: int,
+    m: Params,
+) -> tuple[int, float, float, int]:
+    """The model-based checks of a good sample (rtctl.kernels.guard): (TRIP_* or
+    TRIP_NONE, value, limit, TU_*). ``obs_ready``: the observer had a previous sample;
+    ``coast_peak``: the largest |x| of its coast when ``slots`` > 1 were skipped over."""
+    pos_limit = lim[LP_POSITION_LIMIT_M]
+    if not obs_ready:
+        frozen_reset(g)
+        return TRIP_NONE, 0.0, 0.0, TU_NONE
+    if slots > 1 and coast_peak > pos_limit:  # the excursion no sample saw
+        return TRIP_PREDICTED, coast_peak, pos_limit, TU_M
+    innov_limit = lim[LP_INNOVATION_M]
+    if slots == 1 and trust >= 1.0 and innov_limit > 0.0:
+        r = innovation(y, y_prev, v_prev, applied, dt, m)
+        r_nm = int(r * 1e9)
+        if r_nm > st[ST_MAX_INNOVATION_NM]:
+            st[ST_MAX_INNOVATION_NM] = r_nm
+        if r > innov_limit:
+            return TRIP_INNOVATION, r, innov_limit, TU_M
+    if frozen_ticks > 0:
+        run, motion = frozen_check(g, y, v_hat, applied, slots, dt, lim[LP_FROZEN_BAND_M], m)
+        if run > st[ST_MAX_FROZEN_TICKS]:
+            st[ST_MAX_FROZEN_TICKS] = int(run)
+        if run >= frozen_ticks and motion > lim[LP_FROZEN_MOTION_M]:
+            return TRIP_FROZEN, motion, lim[LP_FROZEN_MOTION_M], TU_M
+    excursion = next_excursion(y, v_hat, u, dt, m)
+    if excursion > pos_limit:
+        return TRIP_PREDICTED, excursion, pos_limit, TU_M
+    return TRIP_NONE, 0.0, 0.0, TU_NONE
+
+
+@kernel
+def _account_misses(
+    g: np.ndarray,
+    st: np.ndarray,
+    tm: np.ndarray,
+    lim: np.ndarray,
+    burst: np.ndarray,
+    ev_rows: np.ndarray,
+    ev_ctrl: np.ndarray,
+    tick: int,
+    skip: int,
+    missed_slots: int,
+    wake_late: int,
+) -> tuple[int, float, float, int]:
+    """Count this tick's missed slots (the skipped ones, plus its own if its output came
+    after the slot's end), announce a burst that ended, and decide the overrun trip:
+    TRIP_OVERRUN with its value, limit and unit, or TRIP_NONE."""
+    density = miss_density(g, skip + 1, missed_slots, lim[LP_LATE_DECAY])
+    ppm = int(density * 1e6)
+    if ppm > st[ST_MAX_LATE_PPM]:
+        st[ST_MAX_LATE_PPM] = ppm
+    if missed_slots > 0:
+        st[ST_MISSED] += 1
+        st[ST_WINDOW_MISSES] += missed_slots
+        st[ST_CONSECUTIVE] += missed_slots
+        if st[ST_CONSECUTIVE] > st[ST_MAX_CONSECUTIVE]:
+            st[ST_MAX_CONSECUTIVE] = st[ST_CONSECUTIVE]
+        if burst[0] == 0:
+            burst[1] = tick
+            burst[2] = 0
+        burst[0] += missed_slots
+        if wake_late > burst[2]:
+            burst[2] = wake_late
+    else:
+        st[ST_CONSECUTIVE] = 0
+        if 0 < tm[TM_BURST_SLOTS] <= burst[0]:
+            st[ST_BURSTS] += 1
+            first, slots, max_late = float(burst[1]), float(burst[0]), float(burst[2])
+            _event(ev_rows, ev_ctrl, tick, EVENT_OVERRUN_BURST, first, slots, max_late, 0.0)
+        burst[0] = 0
+    if 0 < tm[TM_TRIP_CONSECUTIVE] <= st[ST_CONSECUTIVE]:
+        return TRIP_OVERRUN, float(st[ST_CONSECUTIVE]), float(tm[TM_TRIP_CONSECUTIVE]), TU_SLOTS
+    if 0 <= tm[TM_WINDOW_MAX] < st[ST_WINDOW_MISSES]:
+        return TRIP_OVERRUN, float(st[ST_WINDOW_MISSES]), float(tm[TM_WINDOW_MAX]), TU_SLOTS
+    if density > lim[LP_MAX_LATE_FRACTION]:
+        return TRIP_OVERRUN, density, lim[LP_MAX_LATE_FRACTION], TU_FRACTION
+    return TRIP_NONE, 0.0, 0.0, TU_NONE
+
+
 @driver_kernel
 def paced_loop(
     read_position: Any,
@@ -229,9 +414,12 @@ def paced_loop(
     ring_rows: np.ndarray,
     ring_ctrl: np.ndarray,
     live: np.ndarray,
+    ev_rows: np.ndarray,
+    ev_ctrl: np.ndarray,
 ) -> int:
     """Run until ``ctl[CTL_STOP]`` is set or ``tm[TM_MAX_TICKS]`` ticks ran; returns the
-    number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face.
+    number of ticks. ``read_position``/``write_voltage`` are the driver's compiled face;
+    ``ev_rows``/``ev_ctrl`` the event ring (EV_* rows: mode, armed, trips, bursts).
 
     The loop starts off and disarmed (safe output) until it takes its first parameter set
     from the slot (P_* layout: mode, armed, references, gains); the engine publishes one
@@ -244,10 +432,15 @@ def paced_loop(
     params = np.empty(slot_data.shape[1])
     seen = np.zeros(2)  # reference counters taken so far
     seen[:] = -1.0
+    g = np.zeros(G_SIZE)
+    guard_reset(g)
+    burst = np.zeros(3, dtype=np.int64)  # missed slots in the current run, first tick, max late
     cc = freeze_gains(c)
     mm = freeze_model(m)
     safe_v = lim[LP_SAFE_V]
     pos_limit = lim[LP_POSITION_LIMIT_M]
+    frozen_ticks = tm[TM_FROZEN_TICKS]
+    trust_step = lim[LP_TRUST_STEP]
     last_seq = 0
     mode = MODE_OFF
     armed = False
@@ -274,6 +467,7 @@ def paced_loop(
             skip = late // period
             slot += skip
             st[ST_SKIPPED] += skip
+            st[ST_LATE_TICKS] += 1
             late -= skip * period
         t = slot * dt
         seq = slot_try_read(slot_seq, slot_data, params, last_seq)
@@ -281,15 +475,24 @@ def paced_loop(
             last_seq = seq
             _apply_params(params, seen, refs, vrefs, c, obs, t)
             cc = freeze_gains(c)
-            mode = int(params[P_MODE])
-            armed = params[P_ARMED] != 0.0
+            new_mode = int(params[P_MODE])
+            new_armed = params[P_ARMED] != 0.0
+            if new_mode != mode:
+                _event(ev_rows, ev_ctrl, tick, EVENT_MODE, new_mode, 0.0, 0.0, 0.0)
+            if new_armed != armed:
+                flag = 1.0 if new_armed else 0.0
+                _event(ev_rows, ev_ctrl, tick, EVENT_ARMED, flag, 0.0, 0.0, 0.0)
+            mode = new_mode
+            armed = new_armed
             if clear_seq >= 0.0 and params[P_CLEAR_SEQ] != clear_seq and tripped:
                 tripped = False
                 sensor_run = 0
                 st[ST_CONSECUTIVE] = 0
                 st[ST_WINDOW_MISSES] = 0
                 observer_reset(obs)
+                guard_reset(g)
                 ctl[CTL_TRIP_REASON] = TRIP_NONE
+                _event(ev_rows, ev_ctrl, tick, EVENT_TRIP_CLEARED, 0.0, 0.0, 0.0, 0.0)
                 store_release(ctl, CTL_STATE, LOOP_RUNNING)
             clear_seq = params[P_CLEAR_SEQ]
             if reset_seq >= 0.0 and params[P_RESET_SEQ] != reset_seq:
@@ -307,23 +510,36 @@ def paced_loop(
         v_hat = math.nan
         flags = 0
         reason = TRIP_NONE
+        value = 0.0
+        limit = 0.0
+        unit = TU_NONE
         if status != DS_OK:
             sensor_run += 1
             st[ST_SENSOR_FAULTS] += 1
             if sensor_run >= tm[TM_SENSOR_TICKS]:
-                reason = TRIP_SENSOR
+                reason, unit = TRIP_SENSOR, TU_TICKS
+                value, limit = float(sensor_run), float(tm[TM_SENSOR_TICKS])
         else:
             sensor_run = 0
             if not math.isfinite(y):
-                reason = TRIP_NAN
+                reason, value, limit, unit = TRIP_NAN, y, 0.0, TU_NONE
             elif abs(y) > pos_limit:
-                reason = TRIP_POSITION
+                reason, value, limit, unit = TRIP_POSITION, abs(y), pos_limit, TU_M
         if not tripped and reason == TRIP_NONE and status == DS_OK:
-            elapsed = (slot - last_sample_slot) * dt if last_sample_slot >= 0 else dt
+            slots = slot - last_sample_slot if last_sample_slot >= 0 else 1
+            elapsed = slots * dt
             last_sample_slot = slot
+            ready = obs[O_READY] != 0.0
+            y_prev = obs[O_Y]
+            v_prev = obs[O_V]
+            trust = trust_after(g, skip > 0, trust_step)
+            if trust < 1.0:
+                st[ST_DEGRADED_TICKS] += 1
             if mode == MODE_CLOSED_LOOP and armed:
-                u, s, xd, v_hat, flags = control_tick(
-                    t, elapsed, y, applied, u_prev, obs, refs, cc, mm
+                # After a late tick the feedback is withdrawn to the model's feed-forward
+                # and brought back as the observer re-converges (docs/safety.md).
+                u, s, xd, v_hat, flags = degraded_tick(
+                    t, elapsed, y, applied, u_prev, obs, refs, cc, mm, trust
                 )
             else:
                 v_hat = observe(obs, y, applied, elapsed, cc, mm)
@@ -335,19 +551,38 @@ def paced_loop(
                 if not math.isfinite(v_hat):
                     flags |= F_BAD_STATE
             if flags & F_BAD_STATE:
-                reason = TRIP_STATE
-            elif flags & (F_CLAMPED | F_SLEWED):
-                st[ST_LIMITED] += 1
+                reason, value, limit, unit = TRIP_STATE, v_hat, 0.0, TU_NONE
+            else:
+                reason, value, limit, unit = _guards(
+                    g,
+                    st,
+                    ready,
+                    y,
+                    y_prev,
+                    v_prev,
+                    v_hat,
+                    applied,
+                    u,
+                    slots,
+                    obs[O_PEAK],
+                    trust,
+                    dt,
+                    lim,
+                    frozen_ticks,
+                    mm,
+                )
+                if flags & (F_CLAMPED | F_SLEWED):
+                    st[ST_LIMITED] += 1
         if not tripped and reason != TRIP_NONE:
             tripped = True
-            _trip(ctl, reason, tick)
+            _trip(ctl, live, ev_rows, ev_ctrl, reason, tick, value, limit, unit)
         if tripped:
             u = safe_v
         if write_voltage(fstate, istate, slot, u) != DS_OK:
             st[ST_WRITE_FAILS] += 1
             if not tripped:
                 tripped = True
-                _trip(ctl, TRIP_WRITE, tick)
+                _trip(ctl, live, ev_rows, ev_ctrl, TRIP_WRITE, tick, u, 0.0, TU_V)
                 write_voltage(fstate, istate, slot, safe_v)
             u = safe_v
         if cc[C_DELAY] == 0.0:  # the observer's input is what acts over the next period
@@ -361,23 +596,14 @@ def paced_loop(
         live[LV_XD] = xd
         live[LV_T] = t
         compute = now_ns() - wake
-        # Timing accounting and the overrun trip. Missed slots: the ones skipped, plus this
-        # one if its output came after the slot's end.
+        # Timing accounting and the overrun trip.
         missed_slots = skip + (1 if late + compute > period else 0)
-        if missed_slots > 0:
-            st[ST_MISSED] += 1
-            st[ST_WINDOW_MISSES] += missed_slots
-            st[ST_CONSECUTIVE] += missed_slots
-            if st[ST_CONSECUTIVE] > st[ST_MAX_CONSECUTIVE]:
-                st[ST_MAX_CONSECUTIVE] = st[ST_CONSECUTIVE]
-        else:
-            st[ST_CONSECUTIVE] = 0
-        overrun = (0 < tm[TM_TRIP_CONSECUTIVE] <= st[ST_CONSECUTIVE]) or (
-            0 <= tm[TM_WINDOW_MAX] < st[ST_WINDOW_MISSES]
+        reason, value, limit, unit = _account_misses(
+            g, st, tm, lim, burst, ev_rows, ev_ctrl, tick, skip, missed_slots, wake_late
         )
-        if overrun and not tripped:
+        if reason != TRIP_NONE and not tripped:
             tripped = True
-            _trip(ctl, TRIP_OVERRUN, tick)
+            _trip(ctl, live, ev_rows, ev_ctrl, reason, tick, value, limit, unit)
             write_voltage(fstate, istate, slot, safe_v)
             u = safe_v
             u_prev = safe_v

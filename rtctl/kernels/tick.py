@@ -22,13 +22,22 @@ import math
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
-from rtctl.kernels.layout import C_DELAY, C_DT, C_H, F_BAD_SAMPLE, F_BAD_STATE, Params
+from rtctl.kernels.layout import (
+    C_DELAY,
+    C_DT,
+    C_H,
+    F_BAD_SAMPLE,
+    F_BAD_STATE,
+    F_CLAMPED,
+    F_SLEWED,
+    Params,
+)
 from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
 from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.smc import limit_voltage, smc_voltage
 
-__all__ = ["control_tick", "observe"]
+__all__ = ["control_tick", "degraded_tick", "feedforward_voltage", "observe"]
 
 
 @inline_kernel
@@ -40,6 +49,25 @@ def observe(
     if dt > 1.5 * c[C_DT]:
         return observer_coast(obs, y, applied_volts, dt, c[C_DT], c[C_H], m)
     return observer_step(obs, y, applied_volts, dt, c[C_H], m)
+
+
+@inline_kernel
+def feedforward_voltage(t: float, hold_s: float, refs: np.ndarray, c: Params, m: Params) -> float:
+    """The model's inverse on the reference (the law at zero error), as the one voltage
+    that best stands for it over a hold of ``hold_s`` from when the output starts acting
+    (``t``, or a sample later with a computation delay): its mean over the hold, taken at
+    the slots' midpoints. A held sine sample lags by half the hold; its mean does not, and
+    over a hold longer than the period it tends to the reference's own mean."""
+    dt = c[C_DT]
+    t0 = t + dt if c[C_DELAY] != 0.0 else t
+    n = max(1, min(64, int(hold_s / dt + 0.5)))
+    h = hold_s / n
+    total = 0.0
+    for i in range(n):
+        xd, vd, ad = reference_at(t0 + (i + 0.5) * h, refs)
+        u, _ = smc_voltage(xd, vd, xd, vd, ad, c, m)
+        total += u
+    return total / n
 
 
 @inline_kernel
@@ -80,3 +108,28 @@ def control_tick(
         return 0.0, s, xd, v_hat, F_BAD_STATE
     volts, flags = limit_voltage(u, u_prev, c)
     return volts, s, xd, v_hat, flags
+
+
+@inline_kernel
+def degraded_tick(
+    t: float,
+    dt: float,
+    y: float,
+    applied_volts: float,
+    u_prev: float,
+    obs: np.ndarray,
+    refs: np.ndarray,
+    c: Params,
+    m: Params,
+    trust: float,
+) -> tuple[float, float, float, float, int]:
+    """:func:`control_tick` with the feedback weighted by ``trust`` (0..1) against the
+    model's feed-forward held over ``dt`` (the paced loop after a late tick: it cannot
+    know how long its output will be held, so the last gap stands for it). ``trust`` = 1
+    is control_tick itself."""
+    u, s, xd, v_hat, flags = control_tick(t, dt, y, applied_volts, u_prev, obs, refs, c, m)
+    if trust >= 1.0 or flags & (F_BAD_SAMPLE | F_BAD_STATE):
+        return u, s, xd, v_hat, flags
+    u_ff = feedforward_voltage(t, dt, refs, c, m)
+    volts, lim_flags = limit_voltage(u_ff + trust * (u - u_ff), u_prev, c)
+    return volts, s, xd, v_hat, (flags & ~(F_CLAMPED | F_SLEWED)) | lim_flags

@@ -1,0 +1,164 @@
+"""Plausibility and timing guards of the paced loop: what the samples alone cannot show.
+
+The loop's own checks (position limit, NaN, driver status) look at one sample. These look
+at the beam through the model, so that a sensor which freezes, a sample that jumps, an
+excursion between samples or a run of late ticks is caught before it moves the beam far
+(docs/safety.md derives each bound):
+
+* **frozen sample** (:func:`frozen_check`): the sample stays within ``band`` of the first
+  of its run while a linear increment model, started from the observer's velocity at the
+  run's first sample and driven by the change of the applied voltage since, says the beam
+  moved more than ``motion``. A still beam under a constant voltage keeps that model at
+  rest whatever the model's static error, so holding still never trips; a moving beam
+  leaves the band within a tick or two.
+* **innovation** (:func:`innovation`): the sample against the model's one-step prediction
+  from the previous sample and velocity estimate, the voltage applied in between.
+* **predicted excursion** (:func:`next_excursion`): where the beam will be at the next
+  sample under the voltage about to be written; across skipped slots the observer's coast
+  keeps the largest excursion no sample saw (``O_PEAK``).
+* **late ticks** (:func:`trust_after`, :func:`miss_density`): after a tick that woke a
+  period or more late, the feedback's weight drops to 0 and comes back over the following
+  on-time ticks, so the law never acts on a stale estimate with a high gain and a hold of
+  unknown length; the missed-slot density (an exponentially weighted fraction of slots
+  without a timely output) trips the loop when it stays high.
+
+Each is a few flops per tick; the guard's state is a small float64 array owned by the loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rtctl.kernels.jit import inline_kernel
+from rtctl.kernels.layout import M_B, M_MU, M_WN2, Params
+from rtctl.kernels.plant import rk4_step
+
+__all__ = [
+    "G_SIZE",
+    "G_TRUST",
+    "frozen_check",
+    "frozen_reset",
+    "guard_reset",
+    "innovation",
+    "late_trust",
+    "miss_density",
+    "next_excursion",
+    "trust_after",
+]
+
+# Guard state (float64), the loop's own.
+G_ANCHOR_Y = 0  # the first sample of the current still run, m
+G_ANCHOR_U = 1  # the voltage applied when it was taken, V
+G_DX = 2  # the increment model's displacement since, m
+G_DV = 3  # ... and velocity, m/s
+G_RUN = 4  # samples in the run (0: no run)
+G_TRUST = 5  # weight of the feedback in the output, 0..1
+G_DENSITY = 6  # missed-slot density, 0..1
+G_SIZE = 7
+
+
+@inline_kernel
+def guard_reset(g: np.ndarray) -> None:
+    """A fresh guard: no still run, full feedback, no misses."""
+    g[:] = 0.0
+    g[G_TRUST] = 1.0
+
+
+@inline_kernel
+def frozen_reset(g: np.ndarray) -> None:
+    """Forget the still run (the observer restarted, a trip was cleared)."""
+    g[G_RUN] = 0.0
+
+
+@inline_kernel
+def _increment_step(x: float, v: float, du: float, dt: float, m: Params) -> tuple[float, float]:
+    """RK4 of dx'' = -mu dx' - wn^2 dx + b du (the model's linear part, about the anchor)."""
+    mu = m[M_MU]
+    wn2 = m[M_WN2]
+    f = m[M_B] * du
+    a1 = f - mu * v - wn2 * x
+    v2 = v + 0.5 * dt * a1
+    a2 = f - mu * v2 - wn2 * (x + 0.5 * dt * v)
+    v3 = v + 0.5 * dt * a2
+    a3 = f - mu * v3 - wn2 * (x + 0.5 * dt * v2)
+    v4 = v + dt * a3
+    a4 = f - mu * v4 - wn2 * (x + dt * v3)
+    x_new = x + dt / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4)
+    v_new = v + dt / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return x_new, v_new
+
+
+@inline_kernel
+def frozen_check(
+    g: np.ndarray,
+    y: float,
+    v_hat: float,
+    applied_v: float,
+    slots: int,
+    dt: float,
+    band_m: float,
+    m: Params,
+) -> tuple[float, float]:
+    """Take sample ``y`` (``slots`` periods after the previous one, ``applied_v`` held in
+    between; ``v_hat`` the observer's velocity after it). Returns (samples the run has
+    lasted, |displacement| the increment model gives since its first sample)."""
+    if g[G_RUN] > 0.0 and abs(y - g[G_ANCHOR_Y]) <= band_m:
+        x = g[G_DX]
+        v = g[G_DV]
+        du = applied_v - g[G_ANCHOR_U]
+        for _ in range(slots):
+            x, v = _increment_step(x, v, du, dt, m)
+        g[G_DX] = x
+        g[G_DV] = v
+        g[G_RUN] += 1.0
+        return g[G_RUN], abs(x)
+    g[G_ANCHOR_Y] = y
+    g[G_ANCHOR_U] = applied_v
+    g[G_DX] = 0.0
+    g[G_DV] = v_hat
+    g[G_RUN] = 1.0
+    return 1.0, 0.0
+
+
+@inline_kernel
+def innovation(
+    y: float, y_prev: float, v_prev: float, applied_v: float, dt: float, m: Params
+) -> float:
+    """|y - the model's one-step prediction from the previous sample and estimate|, m."""
+    x_pred, _ = rk4_step(y_prev, v_prev, applied_v, dt, m)
+    return abs(y - x_pred)
+
+
+@inline_kernel
+def next_excursion(y: float, v_hat: float, volts: float, dt: float, m: Params) -> float:
+    """|position| the model predicts at the next sample with ``volts`` held, m."""
+    x_next, _ = rk4_step(y, v_hat, volts, dt, m)
+    return max(abs(y), abs(x_next))
+
+
+@inline_kernel
+def late_trust(trust: float, late_tick: bool, step: float) -> float:
+    """The feedback weight after ``trust``: 0 for a late tick, else ``step`` more, up to 1."""
+    if late_tick:
+        return 0.0
+    return min(1.0, trust + step)
+
+
+@inline_kernel
+def trust_after(g: np.ndarray, late_tick: bool, step: float) -> float:
+    """The feedback weight for this tick (:func:`late_trust`), kept in the guard state."""
+    g[G_TRUST] = late_trust(g[G_TRUST], late_tick, step)
+    return g[G_TRUST]
+
+
+@inline_kernel
+def miss_density(g: np.ndarray, slots: int, missed: int, decay: float) -> float:
+    """Account ``missed`` of the ``slots`` slots this tick covered; the density now (an
+    exponentially weighted fraction of missed slots, time constant 1/(1 - decay) slots)."""
+    keep = decay  # the common case: one slot, no exp
+    if slots != 1:
+        keep = math.exp(slots * math.log(decay)) if decay > 0.0 else 0.0
+    g[G_DENSITY] = g[G_DENSITY] * keep + (1.0 - keep) * (missed / slots)
+    return g[G_DENSITY]
