@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,8 +14,9 @@ from typing import Any
 from rtctl.client import Client
 from rtctl.config import RtctlConfig, load_config
 from rtctl.errors import ConfigError
+from rtctl.kernels.layout import R_WAVE_MAX
 
-__all__ = ["HANDLERS", "add_parsers"]
+__all__ = ["HANDLERS", "add_parsers", "read_samples_file"]
 
 _TRAJ_FIELDS: dict[str, type] = {
     "kind": str,
@@ -54,7 +56,13 @@ _SIMPLE = {
 
 def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--endpoint", help="command endpoint (default: this machine's daemon)")
-    p.add_argument("--timeout-s", type=float, default=3.0)
+    p.add_argument("--timeout-s", type=float, default=3.0, help="wait per attempt (default 3)")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="re-send status after a timeout this often (changes are sent once; default 1)",
+    )
     p.add_argument("--json", action="store_true", help="machine-readable output")
 
 
@@ -103,13 +111,17 @@ def add_parsers(sub: Any) -> None:
 def _print(args: argparse.Namespace, result: dict[str, Any], tick: int | None) -> None:
     if args.json:
         print(json.dumps({"tick": tick, "result": result}, indent=2, default=str))
+    elif result.get("unchanged"):
+        print(f"ok: unchanged, already in use (tick {tick})")
     else:
         applied = f" (applied at tick {tick})" if tick is not None else ""
         print(f"ok{applied}")
+    if result.get("warning"):  # the change was stored but cannot move the output now
+        print(f"rtctl: warning: {result['warning']}", file=sys.stderr)
 
 
 def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
-    with Client(args.endpoint, args.timeout_s) as client:
+    with Client(args.endpoint, args.timeout_s, retries=max(0, args.retries)) as client:
         result = client.call(cmd, **fields)
         if cmd == "status" and not args.json:
             print(_format_status(result))
@@ -129,15 +141,59 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
 
 
+def read_samples_file(path: Path) -> list[float]:
+    """One waveform period from a text file: numbers separated by newlines, commas or
+    spaces, ``#`` comments. ConfigError naming the bad line, or the count when there are
+    more than R_WAVE_MAX samples (counted without parsing: a huge file fails at once)."""
+    try:
+        size = path.stat().st_size
+        if size > _MAX_SAMPLES_FILE_BYTES:
+            raise ConfigError(
+                "--samples-file",
+                f"{path}: {size} bytes: a waveform of at most {R_WAVE_MAX} samples is far smaller",
+            )
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("--samples-file", f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("--samples-file", f"{path}: not a text file") from None
+    samples: list[float] = []
+    count = 0
+    for number, line in enumerate(text.splitlines(), 1):
+        tokens = line.split("#", 1)[0].replace(",", " ").split()
+        count += len(tokens)
+        if count > R_WAVE_MAX:
+            continue  # only counted from here on
+        for token in tokens:
+            samples.append(_sample(path, number, token))
+    if count > R_WAVE_MAX:
+        raise ConfigError(
+            "--samples-file", f"{path}: {count} samples: allowed at most {R_WAVE_MAX}"
+        )
+    return samples
+
+
+_MAX_SAMPLES_FILE_BYTES = 16 << 20
+
+
+def _sample(path: Path, line: int, token: str) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise ConfigError(
+            "--samples-file", f"{path} line {line}: {token!r} is not a number"
+        ) from None
+    if not math.isfinite(value):
+        raise ConfigError("--samples-file", f"{path} line {line}: {token!r} is not a finite number")
+    return value
+
+
 def _trajectory_args(args: argparse.Namespace) -> dict[str, Any]:
     """The set command's fields; an uploaded waveform from --samples-um or --samples-file."""
     fields = _given(args, _TRAJ_FIELDS)
     samples = args.samples_um
     if args.samples_file is not None:
-        try:
-            samples = _floats(args.samples_file.read_text())
-        except (OSError, argparse.ArgumentTypeError) as exc:
-            raise ConfigError("--samples-file", f"{args.samples_file}: {exc}") from None
+        samples = read_samples_file(args.samples_file)
     if samples is not None:
         fields["samples_um"] = samples
         fields.setdefault("kind", "waveform")

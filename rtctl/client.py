@@ -7,11 +7,27 @@
 
 Every call returns the reply's ``result`` (and the tick it took effect at, as
 ``last_tick``); an error reply raises :class:`rtctl.errors.CommandError` with its code and field.
+
+Every call is bounded:
+
+- the documented limits (components, waveform samples, message size) are checked before
+  anything is sent, raising :class:`rtctl.errors.ConfigError` naming the field;
+- a reply whose ``id`` is nil answers the request in flight (the daemon could not read the
+  request's id: ``too_large``, ``bad_message``); replies with another id are stale answers
+  to abandoned requests and are dropped, at most ``MAX_STALE_REPLIES`` per call;
+- a call waits ``timeout_s`` for its answer. Only the read-only commands (``ping``,
+  ``status``, ``config``) are re-sent after a timeout, ``retries`` times: a lost reply
+  does not mean a change was not made, and re-sending one is not harmless (a second
+  ``clear_trip`` clears a trip that fired after the first; a second ``arm`` re-arms after
+  another operator's ``safe_off``). A change is sent exactly once;
+- after a timeout the socket is replaced, so a late answer to the abandoned request can
+  never be taken for the next one's.
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 from types import TracebackType
 from typing import Any
 
@@ -19,9 +35,34 @@ import msgpack
 import zmq
 
 from rtctl.endpoints import default_endpoint
-from rtctl.errors import CommandError, ServiceUnavailableError
+from rtctl.errors import CommandError, ConfigError, ServiceUnavailableError
+from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
 
-__all__ = ["Client"]
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "MAX_STALE_REPLIES",
+    "READ_ONLY_COMMANDS",
+    "Client",
+    "check_request",
+]
+
+DEFAULT_MAX_MESSAGE_BYTES = 1 << 20  # the daemon's default [service] max_message_bytes
+MAX_STALE_REPLIES = 100
+READ_ONLY_COMMANDS = frozenset({"ping", "status", "config"})
+
+
+def check_request(cmd: str, args: dict[str, Any]) -> None:
+    """The documented count limits of a request's fields (ConfigError naming the field),
+    checked before a large upload is packed and sent."""
+    if cmd != "set_trajectory":
+        return
+    for key, limit, noun in (
+        ("components", R_MAX_COMPONENTS, "components"),
+        ("samples_um", R_WAVE_MAX, "samples"),
+    ):
+        value = args.get(key)
+        if isinstance(value, list | tuple) and len(value) > limit:
+            raise ConfigError(f"trajectory.{key}", f"{len(value)} {noun}: allowed at most {limit}")
 
 
 class Client:
@@ -33,19 +74,36 @@ class Client:
         timeout_s: float = 3.0,
         curve_server_key: bytes | None = None,
         curve_client_keys: tuple[bytes, bytes] | None = None,
+        retries: int = 1,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
     ) -> None:
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
         self.endpoint = endpoint or default_endpoint("cmd")
         self.timeout_ms = int(timeout_s * 1000)
-        self._sock: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.DEALER)
-        self._sock.setsockopt(zmq.LINGER, 0)
-        if curve_server_key is not None and curve_client_keys is not None:
-            public, secret = curve_client_keys
-            self._sock.setsockopt(zmq.CURVE_SERVERKEY, curve_server_key)
-            self._sock.setsockopt(zmq.CURVE_PUBLICKEY, public)
-            self._sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
-        self._sock.connect(self.endpoint)
+        self.retries = retries
+        self.max_message_bytes = max_message_bytes
+        self._curve = (curve_server_key, curve_client_keys)
+        self._sock = self._connect()
         self._ids = itertools.count(1)
         self.last_tick: int | None = None
+
+    def _connect(self) -> zmq.Socket[bytes]:
+        sock: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        server_key, client_keys = self._curve
+        if server_key is not None and client_keys is not None:
+            public, secret = client_keys
+            sock.setsockopt(zmq.CURVE_SERVERKEY, server_key)
+            sock.setsockopt(zmq.CURVE_PUBLICKEY, public)
+            sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
+        sock.connect(self.endpoint)
+        return sock
+
+    def _reconnect(self) -> None:
+        """A fresh socket (a new identity): replies to abandoned requests go nowhere."""
+        self._sock.close(linger=0)
+        self._sock = self._connect()
 
     def close(self) -> None:
         self._sock.close(linger=0)
@@ -61,27 +119,68 @@ class Client:
     ) -> None:
         self.close()
 
+    def _no_reply(self, attempts: int = 1) -> ServiceUnavailableError:
+        tries = f" ({attempts} attempts)" if attempts > 1 else ""
+        return ServiceUnavailableError(
+            f"no reply from {self.endpoint} within {self.timeout_ms / 1000:g} s{tries}"
+        )
+
     def send_raw(self, body: bytes) -> dict[str, Any]:
-        """Send raw bytes as one request and return the decoded reply (for tests/tools)."""
+        """Send raw bytes as one request and return the first reply, whatever its id
+        (for tests and tools). ServiceUnavailableError after the timeout."""
         self._sock.send_multipart([b"", body])
         if not self._sock.poll(self.timeout_ms):
-            raise ServiceUnavailableError(
-                f"no reply from {self.endpoint} within {self.timeout_ms / 1000:g} s"
-            )
-        frames = self._sock.recv_multipart()
-        reply: dict[str, Any] = msgpack.unpackb(frames[-1], raw=False)
+            self._reconnect()
+            raise self._no_reply()
+        reply: dict[str, Any] = msgpack.unpackb(self._sock.recv_multipart()[-1], raw=False)
         return reply
 
+    def _await(self, req_id: int) -> dict[str, Any] | None:
+        """The answer to request ``req_id`` (or a nil-id reply), None on timeout;
+        stale replies dropped, ServiceUnavailableError after MAX_STALE_REPLIES of them."""
+        deadline = time.monotonic() + self.timeout_ms / 1000
+        stale = 0
+        while True:
+            remaining_ms = (deadline - time.monotonic()) * 1000
+            if remaining_ms <= 0 or not self._sock.poll(max(1, int(remaining_ms))):
+                return None
+            try:
+                reply = msgpack.unpackb(self._sock.recv_multipart()[-1], raw=False)
+            except Exception:  # not a reply of this protocol: counted as stale
+                reply = None
+            if isinstance(reply, dict) and reply.get("id") in (req_id, None):
+                return reply
+            stale += 1
+            if stale >= MAX_STALE_REPLIES:
+                self._reconnect()
+                raise ServiceUnavailableError(
+                    f"{self.endpoint}: {stale} stale replies and none to request {req_id}"
+                )
+
     def call(self, cmd: str, **args: Any) -> dict[str, Any]:
-        """One command; its result, or CommandError."""
+        """One command; its result, or CommandError. Limits are checked before sending
+        (ConfigError); a read-only command is re-sent up to ``retries`` times after a
+        timeout, any other is sent once."""
+        check_request(cmd, args)
         req_id = next(self._ids)
         body = msgpack.packb({"v": 1, "id": req_id, "cmd": cmd, "args": args}, use_bin_type=True)
-        while True:
-            reply = self.send_raw(body)
-            if reply.get("id") == req_id:  # an older, timed-out reply may arrive first
+        if len(body) > self.max_message_bytes:
+            raise ConfigError(
+                "request",
+                f"{cmd}: the request is {len(body)} bytes: the daemon accepts at most "
+                f"{self.max_message_bytes} ([service] max_message_bytes)",
+            )
+        attempts = 1 + (self.retries if cmd in READ_ONLY_COMMANDS else 0)
+        for _ in range(attempts):
+            self._sock.send_multipart([b"", body])
+            reply = self._await(req_id)
+            if reply is not None:
                 break
+            self._reconnect()
+        else:
+            raise self._no_reply(attempts)
         if not reply.get("ok"):
-            err = reply.get("error", {})
+            err = reply.get("error") or {}
             raise CommandError(str(err.get("code")), str(err.get("message")), err.get("field"))
         self.last_tick = reply.get("tick")
         result: dict[str, Any] = reply.get("result", {})

@@ -311,6 +311,54 @@ def test_cli_uploads_a_waveform(service: Service, tmp_path: Path) -> None:
     assert main(bad) == 2  # refused by the daemon, naming the field
 
 
+def test_changes_within_a_millisecond_are_each_an_event_at_its_exact_tick(
+    service: Service,
+) -> None:
+    """Four mode and arm changes sent back to back (applied a few ticks apart, well within
+    one 40 ms publisher cycle, and back where they started) are four events, each at the
+    tick its reply says it took effect."""
+    ctx = zmq.Context.instance()
+    changes = [
+        ("disarm", {}),
+        ("arm", {}),
+        ("set_mode", {"mode": "open_loop"}),
+        ("set_mode", {"mode": "closed_loop"}),
+    ]
+    expected = [("armed", {"armed": False}), ("armed", {"armed": True})]
+    expected += [("mode", {"mode": "open_loop"}), ("mode", {"mode": "closed_loop"})]
+    with ctx.socket(zmq.SUB) as sub, ctx.socket(zmq.DEALER) as dealer:
+        sub.linger = dealer.linger = 0
+        sub.setsockopt(zmq.SUBSCRIBE, b"event")
+        sub.setsockopt(zmq.SUBSCRIBE, b"stats")
+        sub.connect(service.telemetry)
+        assert sub.poll(5000)  # a stats message: the subscription is in place
+        sub.recv_multipart()
+        sub.setsockopt(zmq.UNSUBSCRIBE, b"stats")
+        dealer.connect(service.cmd)
+        for i, (cmd, args) in enumerate(changes):  # pipelined: no wait between them
+            body = {"v": 1, "id": i, "cmd": cmd, "args": args}
+            dealer.send_multipart([b"", msgpack.packb(body)])
+        applied = {}
+        while len(applied) < len(changes):
+            assert dealer.poll(5000), "no reply"
+            reply = msgpack.unpackb(dealer.recv_multipart()[-1], raw=False)
+            assert reply["ok"], reply
+            applied[reply["id"]] = reply["tick"]
+        events = []
+        while len(events) < len(changes):
+            assert sub.poll(5000), f"events so far: {events}"
+            topic, body = sub.recv_multipart()
+            ev = msgpack.unpackb(body, raw=False)
+            if topic == b"event" and ev["kind"] in ("mode", "armed"):
+                events.append(ev)
+    ticks = [applied[i] for i in range(len(changes))]
+    print(f"4 changes applied over {(ticks[-1] - ticks[0]) * 50} us: ticks {ticks}")
+    assert len(set(ticks)) == 4 and ticks == sorted(ticks)
+    assert [(e["kind"], e["detail"]) for e in events] == expected
+    assert [e["tick"] for e in events] == ticks  # the exact tick, not when it was noticed
+    assert all(e["v"] == 1 for e in events)
+
+
 def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
     with Client(service.cmd) as c:
         st = c.status()
@@ -378,6 +426,7 @@ start_um = 10.0
                     break
             assert st["trip"]["reason"] == "position limit"
             assert st["state"] == "tripped"
+            first = st["trip"]
             assert c.ping()["pong"] is True  # still serving
             tick = c.status()["tick"]
             again = c.status()
@@ -388,6 +437,7 @@ start_um = 10.0
                 if st["trip"]["reason"] != "none":
                     break
             assert st["trip"]["reason"] == "position limit"  # the fault persists
+            ticks = [first["tick"], st["trip"]["tick"]]
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
@@ -395,6 +445,13 @@ start_um = 10.0
         if proc.poll() is None:
             proc.kill()
         notify.close()
+    # Each trip is in the log once, at ERROR, with its cause, exact tick and values.
+    trips = [line for line in err.splitlines() if "TRIP" in line]
+    assert len(trips) == 2, err
+    for line, tick in zip(trips, ticks, strict=True):
+        head = f"ERROR rtctl.server: TRIP position limit at tick {tick}: value "
+        assert line.startswith(head) and line.endswith(", limit 30 um"), line
+        assert abs(float(line[len(head) :].split()[0])) > 30.0  # um, beyond the limit
 
 
 def test_a_network_endpoint_without_curve_keys_is_refused(tmp_path: Path) -> None:
@@ -457,3 +514,35 @@ curve_clients_dir = "{clients}"
                 proc.kill()
                 proc.communicate(timeout=10)
             notify.close()
+
+
+def test_event_log_trips_once_and_bursts_at_most_once_a_second(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    import logging
+
+    from rtctl.engine import LoopEvent
+    from rtctl.server import EventLog
+
+    log = EventLog(logging.getLogger("rtctl.server"))
+    trip = {"reason": "position limit", "value": 131.24, "limit": 130.0, "unit": "um"}
+    with caplog.at_level(logging.INFO, "rtctl.server"):
+        log.record(LoopEvent("trip", 12345, trip), now=0.0)
+        for i in range(5):  # five bursts within 0.4 s: one line, then held back
+            burst = {"first_tick": 100 * i, "slots": 3 + i, "max_late_us": 450.0}
+            log.record(LoopEvent("overrun_burst", 100 * i + 9, burst), now=0.1 * i)
+        log.flush(now=0.9)  # not yet a second
+        lines = [(r.levelname, r.getMessage()) for r in caplog.records]
+        log.flush(now=1.05)
+        log.flush(now=1.5)  # nothing more held back
+    assert lines == [
+        ("ERROR", "TRIP position limit at tick 12345: value 131.2 um, limit 130 um"),
+        ("WARNING", "overrun burst at tick 9: 3 slots skipped from tick 0, max 450 us late"),
+    ]
+    assert [(r.levelname, r.getMessage()) for r in caplog.records[2:]] == [
+        (
+            "WARNING",
+            "4 overrun bursts since the last line, the last at tick 409: 7 slots skipped "
+            "from tick 400, max 450 us late",
+        )
+    ]
