@@ -18,15 +18,16 @@ from zmq.auth.thread import ThreadAuthenticator
 from rtctl.commands import CommandHandler, pack, status_dict
 from rtctl.config import ServiceConfig
 from rtctl.endpoints import default_endpoint, needs_curve
-from rtctl.engine import Engine
+from rtctl.engine import Engine, LoopEvent
 from rtctl.errors import ConfigError
-from rtctl.kernels.layout import CTL_ARMED, CTL_MODE, CTL_STATE, CTL_TRIP_REASON, TEL_SEQ
+from rtctl.kernels.layout import TEL_SEQ
 from rtctl.kernels.shm import RING_OVERFLOW
 from rtctl.realtime import name_thread
 from rtctl.telemetry import encode_batch
 
 __all__ = [
     "CommandServer",
+    "EventLog",
     "TelemetryPublisher",
     "bind_endpoint",
     "resolve_endpoints",
@@ -36,6 +37,7 @@ __all__ = [
 _log = logging.getLogger("rtctl.server")
 _POLL_MS = 50
 _PUBLISH_PERIOD_S = 0.04  # 25 batches/s of ~800 rows: the per-message cost stays small
+_BURST_LOG_PERIOD_S = 1.0  # at most one overrun-burst line per second
 
 
 def resolve_endpoints(svc: ServiceConfig) -> tuple[str, str]:
@@ -157,10 +159,75 @@ class CommandServer(_Worker):
         return cast(bytes, frame.buffer)
 
 
+def _quantity(value: float, unit: str) -> str:
+    return f"{value:.4g} {unit}".rstrip()
+
+
+class EventLog:
+    """The loop's events in the daemon's log: every trip once at ERROR with its cause,
+    tick and values; overrun bursts at WARNING, at most one line per second (a line
+    stands for the bursts since the last one, counted); mode and arm changes at INFO."""
+
+    def __init__(self, log: logging.Logger = _log) -> None:
+        self.log = log
+        self._burst_logged_at = -float("inf")
+        self._bursts_pending = 0
+        self._last_burst: LoopEvent | None = None
+
+    def record(self, ev: LoopEvent, now: float) -> None:
+        """Log one event (``now``: time.monotonic(), for the rate limit)."""
+        d = ev.detail
+        if ev.kind == "trip":
+            self.log.error(
+                "TRIP %s at tick %d: value %s, limit %s",
+                d.get("reason"),
+                ev.tick,
+                _quantity(d.get("value", float("nan")), d.get("unit", "")),
+                _quantity(d.get("limit", float("nan")), d.get("unit", "")),
+            )
+        elif ev.kind == "overrun_burst":
+            self._bursts_pending += 1
+            self._last_burst = ev
+            self.flush(now)
+        elif ev.kind == "events_dropped":
+            self.log.warning("%d loop events lost: the event ring was full", d.get("count"))
+        elif ev.kind == "trip_cleared":
+            self.log.info("trip cleared at tick %d", ev.tick)
+        elif ev.kind in ("mode", "armed"):
+            self.log.info("%s %s at tick %d", ev.kind, d.get(ev.kind), ev.tick)
+        else:
+            self.log.warning("loop event %s at tick %d: %s", ev.kind, ev.tick, d)
+
+    def flush(self, now: float) -> None:
+        """The bursts held back, in one line, once a second has passed since the last."""
+        ev = self._last_burst
+        if ev is None or not self._bursts_pending:
+            return
+        if now - self._burst_logged_at < _BURST_LOG_PERIOD_S:
+            return
+        d = ev.detail
+        what = (
+            "overrun burst"
+            if self._bursts_pending == 1
+            else f"{self._bursts_pending} overrun bursts since the last line, the last"
+        )
+        self.log.warning(
+            "%s at tick %d: %d slots skipped from tick %d, max %.0f us late",
+            what,
+            ev.tick,
+            d.get("slots", 0),
+            d.get("first_tick", ev.tick),
+            d.get("max_late_us", float("nan")),
+        )
+        self._burst_logged_at = now
+        self._bursts_pending = 0
+
+
 class TelemetryPublisher(_Worker):
-    """Drains the ring every 10 ms and publishes full-rate and decimated batches, stats
-    a few times a second and events on state changes. Never blocks: a refused send is
-    counted."""
+    """Drains the telemetry ring every 40 ms and publishes full-rate and decimated
+    batches, stats a few times a second, and the loop's events as it wrote them (each
+    with its exact tick, none lost: the engine's event ring), logging them (EventLog).
+    Never blocks: a refused send is counted."""
 
     def __init__(
         self, ctx: zmq.Context[Any], engine: Engine, endpoint: str, svc: ServiceConfig
@@ -176,8 +243,8 @@ class TelemetryPublisher(_Worker):
         self.published_rows = 0
         self.dropped_messages = 0
         self.last_seq = -1
-        self._last_state: tuple[str, str, bool, str] | None = None
-        self._last_words: tuple[int, int, int, int] | None = None
+        self.events_published = 0
+        self.event_log = EventLog()
 
     def _send(self, topic: bytes, body: bytes) -> None:
         try:
@@ -185,9 +252,10 @@ class TelemetryPublisher(_Worker):
         except zmq.Again:
             self.dropped_messages += 1
 
-    def _event(self, kind: str, tick: int, **detail: Any) -> None:
+    def _event(self, kind: str, tick: int, detail: dict[str, Any]) -> None:
         body = {"v": 1, "kind": kind, "tick": tick, "detail": detail}
         self._send(b"event", pack(body))
+        self.events_published += 1
 
     def _publish_rows(self) -> None:
         rows = self.engine.ring.drain()
@@ -201,31 +269,14 @@ class TelemetryPublisher(_Worker):
         self.published_rows += rows.shape[0]
         self.last_seq = int(seq[-1])
 
-    def _publish_state(self) -> None:
-        ctl = self.engine.ctl
-        words = (
-            int(ctl[CTL_STATE]),
-            int(ctl[CTL_MODE]),
-            int(ctl[CTL_ARMED]),
-            int(ctl[CTL_TRIP_REASON]),
-        )
-        if words == self._last_words:  # the common case: four integer reads, no objects
-            return
-        self._last_words = words
-        st = self.engine.status()
-        state = (st.state, st.mode, st.armed, st.trip_reason)
-        if self._last_state is not None and state != self._last_state:
-            old = self._last_state
-            if st.trip_reason != old[3]:
-                kind = "trip" if st.trip_reason != "none" else "trip_cleared"
-                self._event(
-                    kind, st.trip_tick if kind == "trip" else st.tick, reason=st.trip_reason
-                )
-            if st.mode != old[1]:
-                self._event("mode", st.tick, mode=st.mode)
-            if st.armed != old[2]:
-                self._event("armed", st.tick, armed=st.armed)
-        self._last_state = state
+    def _publish_events(self) -> None:
+        """Every event the loop wrote since the last cycle, with its own tick, in order:
+        published, and logged (the publisher is the event ring's one consumer)."""
+        now = time.monotonic()
+        for ev in self.engine.drain_events():
+            self._event(ev.kind, ev.tick, ev.detail)
+            self.event_log.record(ev, now)
+        self.event_log.flush(now)
 
     def stats_body(self) -> bytes:
         body = {
@@ -246,18 +297,18 @@ class TelemetryPublisher(_Worker):
         with self.sock:
             while not self._stop.wait(_PUBLISH_PERIOD_S):
                 self._publish_rows()
-                self._publish_state()
+                self._publish_events()
                 overflow = int(ring.ctrl[RING_OVERFLOW])  # producer-owned count: a plain read
                 if overflow != ring_dropped:
                     ring_dropped = overflow
-                    self._event(
-                        "telemetry_dropped", self.engine.status().tick, ring_rows=ring_dropped
-                    )
+                    tick = self.engine.status().tick
+                    self._event("telemetry_dropped", tick, {"ring_rows": ring_dropped})
                 now = time.monotonic()
                 if now >= next_stats:
                     next_stats = now + self.stats_period_s
                     self._send(b"stats", self.stats_body())
             self._publish_rows()
+            self._publish_events()  # the last ones (the shutdown's mode off) are logged too
 
 
 def start_authenticator(ctx: zmq.Context[Any], svc: ServiceConfig) -> ThreadAuthenticator | None:
