@@ -293,3 +293,15 @@ def test_sysusers_creates_user_group_and_membership(tmp_path: Path) -> None:
     (iocard,) = [line.split(":") for line in groups if line.startswith("iocard:")]
     assert "rtctl" in iocard[3].split(",")
     assert any(line.startswith("rtctl:") for line in groups)
+
+
+def test_the_runtime_directory_passes_the_daemons_own_check(unit: Unit) -> None:
+    """rtctl.endpoints.check_runtime_dir refuses a directory the daemon's user does not own
+    or that its group or others may write; the one systemd creates must pass it."""
+    mode = int(unit.get("Service", "RuntimeDirectoryMode") or "0755", 8)
+    assert mode & 0o022 == 0, f"RuntimeDirectoryMode={mode:04o}: the daemon would refuse it"
+    assert mode & 0o750 == 0o750, "the daemon and its group (the operators) need it"
+    assert unit.get("Service", "User") == "rtctl"  # systemd chowns it to User=
+    assert not is_true(unit.get("Service", "DynamicUser") or "no")
+    umask = int(unit.get("Service", "UMask") or "0022", 8)
+    assert umask & 0o002, "the sockets and rtctl.lock must not be writable by others"
