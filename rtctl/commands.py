@@ -22,9 +22,8 @@ from typing import Any
 import msgpack
 
 from rtctl import __version__
-from rtctl import engine as _engine
 from rtctl.config import ControllerConfig
-from rtctl.engine import Engine, EngineStatus
+from rtctl.engine import MIN_BLEND_S, Engine, EngineStatus
 from rtctl.errors import CommandError, ConfigError
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
 from rtctl.reference import Trajectory, VoltageWave
@@ -41,9 +40,7 @@ __all__ = [
 ]
 
 PROTOCOL_VERSION = 1
-# TODO(issue 11): import MIN_BLEND_S from rtctl.engine once its owner has added it there.
-MIN_BLEND_S: float = getattr(_engine, "MIN_BLEND_S", 0.002)
-MAX_BLEND_S = 60.0
+MAX_BLEND_S = 60.0  # MIN_BLEND_S (rtctl.engine): the shortest blend that cannot jump the output
 MAX_COMPONENTS = R_MAX_COMPONENTS  # sine components of a multisine
 MAX_WAVE_SAMPLES = R_WAVE_MAX  # samples of an uploaded waveform period
 REQUEST_KEYS = ("v", "id", "cmd", "args")
@@ -169,8 +166,7 @@ class CommandHandler:
         if traj == self.engine.trajectory:  # the one in use: republishing would restart it
             result = {"trajectory": to_dict(traj), "unchanged": True}
             return self.engine.status().tick, {**result, **self._loop("closed_loop", _TRAJ)}
-        seq = self.engine.publish(traj, max(traj.ramp_s, MIN_BLEND_S) if blend is None else blend)
-        tick = self._apply(seq)
+        tick = self._apply(self.engine.publish(traj, blend))  # default max(ramp_s, MIN_BLEND_S)
         return tick, {"trajectory": to_dict(traj), **self._loop("closed_loop", _TRAJ)}
 
     def _set_gains(self, args: dict[str, Any]) -> Result:
@@ -182,7 +178,9 @@ class CommandHandler:
     def _set_voltage(self, args: dict[str, Any]) -> Result:
         _require_kind(VoltageWave, args, "voltage")
         wave = build(VoltageWave, args, "voltage")
-        tick = self._apply(self.engine.publish_voltage(wave, max(wave.ramp_s, MIN_BLEND_S)))
+        tick = self._apply(
+            self.engine.publish_voltage(wave)
+        )  # blended over max(ramp_s, MIN_BLEND_S)
         return tick, {"voltage": to_dict(wave), **self._loop("open_loop", "the voltage is stored")}
 
     def _set_mode(self, args: dict[str, Any]) -> Result:
