@@ -26,6 +26,7 @@ SIM = """
 [loop]
 trip_consecutive_misses = 0
 max_miss_fraction = 1.0
+max_late_fraction = 1.0
 
 [service]
 start_mode = "closed_loop"
@@ -89,9 +90,15 @@ def _start(tmp: Path, config: str, run_dir: Path) -> Proc:
     return Proc(proc, notify, run_dir)
 
 
+def _identity_of(path: Path) -> tuple[int, int]:
+    """Inode and change time: a re-created file differs at least in the second (the file
+    system may give it the inode just freed)."""
+    st = os.lstat(path)
+    return st.st_ino, st.st_ctime_ns
+
+
 def _identity(run_dir: Path) -> dict[str, tuple[int, int]]:
-    """Each socket file's inode and change time: a re-created file differs in both."""
-    return {n: (st.st_ino, st.st_ctime_ns) for n in SOCKETS for st in [os.lstat(run_dir / n)]}
+    return {name: _identity_of(run_dir / name) for name in SOCKETS}
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +117,7 @@ def test_a_second_daemon_exits_naming_the_first_and_leaves_it_untouched(
     first: Proc, tmp_path: Path
 ) -> None:
     before = _identity(first.run_dir)
-    with Client(first.cmd) as c:
+    with Client(first.cmd, 5.0) as c:
         assert c.status()["armed"] is True
     second = _start(tmp_path, SIM, first.run_dir)
     code, err = second.finish()
@@ -148,7 +155,7 @@ def test_stale_sockets_after_sigkill_are_removed_and_nothing_else_is(
     assert all((run / n).is_socket() for n in SOCKETS)  # left behind
     precious = tmp_path / "precious"
     precious.write_text("not yours")
-    stale_cmd = os.lstat(run / "cmd.sock").st_ino
+    stale = _identity(run)["cmd.sock"]
     (run / "telemetry.sock").unlink()
     for i, make in enumerate((lambda p: p.symlink_to(precious), lambda p: p.write_text("a file"))):
         make(run / "telemetry.sock")
@@ -156,13 +163,13 @@ def test_stale_sockets_after_sigkill_are_removed_and_nothing_else_is(
         code, err = daemon.finish()
         assert code == 2, err  # a configuration problem: systemd does not restart it
         assert f"{run}/telemetry.sock is" in err and "move it away" in err
-        assert os.lstat(run / "cmd.sock").st_ino == stale_cmd  # nothing removed
+        assert _identity_of(run / "cmd.sock") == stale  # nothing removed
         assert precious.read_text() == "not yours"
         (run / "telemetry.sock").unlink()
     daemon = _start(tmp_path / "again", SIM, run)
     try:
         daemon.wait_ready()
-        assert os.lstat(run / "cmd.sock").st_ino != stale_cmd  # the stale one replaced
+        assert _identity_of(run / "cmd.sock") != stale  # the stale one replaced
         with Client(daemon.cmd, 5.0) as c:
             assert c.status()["state"] == "running"
         daemon.proc.send_signal(signal.SIGTERM)
