@@ -2,7 +2,8 @@
 of the simulated beam: spec parsing and its errors, the peaks in the run's JSON and text.
 
 The paced runs share one process (the loop compiles once) and last 0.2-0.3 s each; the
-overrun trip is off in them (a VM stall must not end the run before its fault).
+overrun and late-density trips are off in them (a VM stall must not end a run before its
+fault).
 """
 
 from __future__ import annotations
@@ -135,7 +136,9 @@ def test_reset_and_mark_split_the_peak() -> None:
 @pytest.fixture(scope="module")
 def lenient(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("cfg") / "lenient.toml"
-    path.write_text("[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n")
+    path.write_text(
+        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
+    )
     return path
 
 
