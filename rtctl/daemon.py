@@ -35,7 +35,7 @@ from drivers.base import Driver
 from rtctl.config import RtctlConfig
 from rtctl.endpoints import check_runtime_dir, ipc_path, remove_stale_sockets, runtime_dir
 from rtctl.engine import Engine
-from rtctl.errors import DriverError, EngineError, RtctlError
+from rtctl.errors import ConfigError, DriverError, EngineError, RtctlError
 from rtctl.kernels.layout import LP_SAFE_V
 from rtctl.sdnotify import Heartbeat, Notifier
 from rtctl.server import CommandServer, TelemetryPublisher, resolve_endpoints, start_authenticator
@@ -61,7 +61,11 @@ class InstanceLock:
 
     def acquire(self) -> None:
         """Take the lock without waiting; AlreadyRunningError naming the holder if taken."""
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC
+        try:
+            fd = os.open(self.path, flags, 0o644)
+        except OSError as exc:  # a directory or a symlink by that name, a read-only mount
+            raise ConfigError("runtime directory", f"cannot open {self.path}: {exc}") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

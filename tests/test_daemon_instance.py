@@ -179,3 +179,21 @@ def test_stale_sockets_after_sigkill_are_removed_and_nothing_else_is(
         if daemon.proc.poll() is None:
             daemon.proc.kill()
             daemon.proc.communicate(timeout=10)
+
+
+def test_the_instance_lock_names_its_holder_and_is_free_once_released(tmp_path: Path) -> None:
+    from rtctl.daemon import AlreadyRunningError, InstanceLock
+    from rtctl.errors import ConfigError
+
+    held = InstanceLock(tmp_path)
+    held.acquire()
+    with pytest.raises(AlreadyRunningError, match=rf"\(pid {os.getpid()}\) holds {tmp_path}"):
+        InstanceLock(tmp_path).acquire()  # flock: per open file, so also within a process
+    held.release()
+    again = InstanceLock(tmp_path)
+    again.acquire()
+    again.release()
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "rtctl.lock").mkdir()
+    with pytest.raises(ConfigError, match="cannot open"):
+        InstanceLock(tmp_path / "d").acquire()
