@@ -42,7 +42,8 @@ O_V = 2  # velocity estimate x2_hat, m/s
 O_READY = 3  # 0 until the first sample initialised it
 O_Y2 = 4  # position two samples back, m
 O_PEAK = 5  # largest |position| along the last coast through skipped slots, m
-O_SIZE = 6
+O_COAST_MISS = 6  # |where that coast ended - the sample found there|, m
+O_SIZE = 7
 
 # Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform
 # table (samples and the periodic cubic spline's second derivatives). References come in

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel, kernel
-from rtctl.kernels.layout import M_B, O_PEAK, O_READY, O_V, O_W, O_Y, O_Y2, Params
+from rtctl.kernels.layout import M_B, O_COAST_MISS, O_PEAK, O_READY, O_V, O_W, O_Y, O_Y2, Params
 from rtctl.kernels.plant import drift, rk4_step
 
 __all__ = ["observer_coast", "observer_reset", "observer_step", "observer_step_euler"]
@@ -99,7 +99,8 @@ def observer_coast(
     model alone, with the voltage the output held, in steps of dt; the observer then
     restarts from the predicted velocity at the new sample. The largest |x| along the
     coasted path is kept in ``o[O_PEAK]``: the excursion no sample saw (the position limit
-    is checked on it).
+    is checked on it), and how far the path ended from the sample in ``o[O_COAST_MISS]``
+    (a path that missed the sample is no evidence of anything).
     """
     if o[O_READY] == 0.0:
         return _start(o, y, h)
@@ -110,6 +111,7 @@ def observer_coast(
         x, v = rk4_step(x, v, applied_volts, dt, m)
         peak = max(peak, abs(x))
     o[O_PEAK] = peak
+    o[O_COAST_MISS] = abs(x - y)
     o[O_W] = v - h * y
     o[O_Y] = y
     o[O_Y2] = y - v * dt  # where the beam was one period ago: no false standstill

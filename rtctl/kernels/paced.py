@@ -98,6 +98,7 @@ from rtctl.kernels.layout import (
     MODE_CLOSED_LOOP,
     MODE_OFF,
     MODE_OPEN_LOOP,
+    O_COAST_MISS,
     O_PEAK,
     O_READY,
     O_V,
@@ -308,6 +309,7 @@ def _guards(
     u: float,
     slots: int,
     coast_peak: float,
+    coast_miss: float,
     trust: float,
     dt: float,
     lim: np.ndarray,
@@ -316,14 +318,16 @@ def _guards(
 ) -> tuple[int, float, float, int]:
     """The model-based checks of a good sample (rtctl.kernels.guard): (TRIP_* or
     TRIP_NONE, value, limit, TU_*). ``obs_ready``: the observer had a previous sample;
-    ``coast_peak``: the largest |x| of its coast when ``slots`` > 1 were skipped over."""
+    ``coast_peak``/``coast_miss``: the largest |x| of its coast when ``slots`` > 1 were
+    skipped over, and how far from the sample the coast ended."""
     pos_limit = lim[LP_POSITION_LIMIT_M]
     if not obs_ready:
         frozen_reset(g)
         return TRIP_NONE, 0.0, 0.0, TU_NONE
-    if slots > 1 and coast_peak > pos_limit:  # the excursion no sample saw
-        return TRIP_PREDICTED, coast_peak, pos_limit, TU_M
     innov_limit = lim[LP_INNOVATION_M]
+    # The excursion no sample saw, on a coasted path that ended where the beam was found.
+    if slots > 1 and coast_peak > pos_limit and coast_miss <= max(innov_limit, 1e-6):
+        return TRIP_PREDICTED, coast_peak, pos_limit, TU_M
     if slots == 1 and trust >= 1.0 and innov_limit > 0.0:
         r = innovation(y, y_prev, v_prev, applied, dt, m)
         r_nm = int(r * 1e9)
@@ -565,6 +569,7 @@ def paced_loop(
                     u,
                     slots,
                     obs[O_PEAK],
+                    obs[O_COAST_MISS],
                     trust,
                     dt,
                     lim,
