@@ -193,8 +193,10 @@ class EventLog:
             self.log.warning("%d loop events lost: the event ring was full", d.get("count"))
         elif ev.kind == "trip_cleared":
             self.log.info("trip cleared at tick %d", ev.tick)
-        elif ev.kind in ("mode", "armed"):
-            self.log.info("%s %s at tick %d", ev.kind, d.get(ev.kind), ev.tick)
+        elif ev.kind == "mode":
+            self.log.info("mode %s at tick %d", d.get("mode"), ev.tick)
+        elif ev.kind == "armed":
+            self.log.info("%s at tick %d", "armed" if d.get("armed") else "disarmed", ev.tick)
         else:
             self.log.warning("loop event %s at tick %d: %s", ev.kind, ev.tick, d)
 
