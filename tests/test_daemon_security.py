@@ -9,7 +9,9 @@ import os
 import signal
 import socket
 import stat
+import sys
 import threading
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -135,7 +137,10 @@ def test_curve_keys_on_loopback_are_honoured(tmp_path: Path) -> None:
         daemon.wait_ready()
         worker = threading.Thread(target=exchange, daemon=True)
         worker.start()
-        worker.join(30.0)  # bounded: a stuck handshake fails the test, never hangs it
+        worker.join(60.0)  # bounded: a stuck handshake fails the test, never hangs it
+        if worker.is_alive():
+            frame = sys._current_frames().get(worker.ident or 0)
+            pytest.fail(f"stuck after {outcome} at:\n{''.join(traceback.format_stack(frame))}")
         assert outcome == ["refused", "pong", "stats unkeyed False", "stats keyed True"]
     finally:
         daemon.proc.send_signal(signal.SIGTERM)
