@@ -8,6 +8,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
@@ -79,18 +80,28 @@ def uses_curve(endpoint: str, svc: ServiceConfig) -> bool:
     return endpoint.startswith("tcp://") and bool(svc.curve_secret_key_file)
 
 
-def bind_endpoint(sock: zmq.Socket[Any], endpoint: str, svc: ServiceConfig) -> None:
-    """Bind, as a CURVE server when ``uses_curve``. An IPC endpoint's directory must have
-    been checked (check_runtime_dir) and its stale socket removed under the instance lock
-    (rtctl.daemon): ZeroMQ unlinks whatever is at the path before it binds."""
+def bind_endpoint(
+    sock: zmq.Socket[Any], endpoint: str, svc: ServiceConfig, field: str = "service"
+) -> None:
+    """Bind, as a CURVE server when ``uses_curve``; a key that cannot be loaded or an
+    endpoint that cannot be bound is a ConfigError naming it. An IPC endpoint's directory
+    must have been checked (check_runtime_dir) and its stale socket removed under the
+    instance lock (rtctl.daemon): ZeroMQ unlinks whatever is at the path before it binds."""
     if uses_curve(endpoint, svc):
-        public, secret = zmq.auth.load_certificate(svc.curve_secret_key_file)
+        key_field = "service.curve_secret_key_file"
+        try:
+            public, secret = zmq.auth.load_certificate(svc.curve_secret_key_file)
+        except (OSError, ValueError) as exc:
+            raise ConfigError(key_field, f"{svc.curve_secret_key_file}: {exc}") from None
         if secret is None:
-            raise ConfigError("service.curve_secret_key_file", "holds no secret key")
+            raise ConfigError(key_field, f"{svc.curve_secret_key_file} holds no secret key")
         sock.curve_secretkey = secret
         sock.curve_publickey = public
         sock.curve_server = True
-    sock.bind(endpoint)
+    try:
+        sock.bind(endpoint)
+    except zmq.ZMQError as exc:
+        raise ConfigError(field, f"cannot bind {endpoint}: {exc}") from None
 
 
 class _Worker:
@@ -134,7 +145,7 @@ class CommandServer(_Worker):
         # a reply. Any size is received and refused by the handler with too_large.
         self.sock.maxmsgsize = -1
         self.max_message_bytes = svc.max_message_bytes
-        bind_endpoint(self.sock, endpoint, svc)
+        bind_endpoint(self.sock, endpoint, svc, "service.command_endpoint")
         self.requests = 0
 
     def _run(self) -> None:
@@ -241,7 +252,7 @@ class TelemetryPublisher(_Worker):
         self.sock = ctx.socket(zmq.PUB)
         self.sock.linger = 0
         self.sock.sndhwm = 10000  # ~100 s of batches before a stalled subscriber drops
-        bind_endpoint(self.sock, endpoint, svc)
+        bind_endpoint(self.sock, endpoint, svc, "service.telemetry_endpoint")
         self.published_rows = 0
         self.dropped_messages = 0
         self.last_seq = -1
@@ -317,6 +328,10 @@ def start_authenticator(ctx: zmq.Context[Any], svc: ServiceConfig) -> ThreadAuth
     """CURVE client authentication from the allowed clients' public keys, when needed."""
     if not svc.curve_clients_dir:
         return None
+    if not Path(svc.curve_clients_dir).is_dir():
+        raise ConfigError(
+            "service.curve_clients_dir", f"{svc.curve_clients_dir}: no such directory"
+        )
     auth = ThreadAuthenticator(ctx)
     auth.start()
     auth.configure_curve(domain="*", location=svc.curve_clients_dir)

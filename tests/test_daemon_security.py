@@ -213,3 +213,34 @@ def test_serve_refuses_a_world_writable_runtime_directory_and_binds_nothing(
     assert f"rtctl: invalid runtime directory: {run} has mode 0777" in err
     assert f"chmod 0750 {run}" in err and "Traceback" not in err
     assert list(run.iterdir()) == []
+
+
+@pytest.mark.parametrize("problem", ["port in use", "no key file", "no clients dir"])
+def test_an_endpoint_or_key_that_cannot_be_used_is_a_clean_configuration_error(
+    tmp_path: Path, problem: str
+) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        keys = tmp_path / "keys"
+        keys.mkdir()
+        _, server_sec = zmq.auth.create_certificates(str(keys), "server")
+        key_file, clients = Path(server_sec), keys
+        expected = ("service.command_endpoint", f"cannot bind tcp://127.0.0.1:{port}")
+        if problem == "no key file":
+            key_file = tmp_path / "missing.key_secret"
+            expected = (KEYS[0], str(key_file))
+        elif problem == "no clients dir":
+            clients = tmp_path / "missing"
+            expected = (KEYS[1], f"{clients}: no such directory")
+        config = SIM.replace(
+            "[service]\n",
+            f'[service]\ncommand_endpoint = "tcp://127.0.0.1:{port}"\n'
+            f'curve_secret_key_file = "{key_file}"\ncurve_clients_dir = "{clients}"\n',
+        )
+        daemon = _start(tmp_path / "d", config, tmp_path / "run")
+        code, err = daemon.finish()
+    assert code == 2, err
+    assert f"rtctl: invalid {expected[0]}" in err and expected[1] in err
+    assert "Traceback" not in err
