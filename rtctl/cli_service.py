@@ -200,14 +200,24 @@ def _trajectory_args(args: argparse.Namespace) -> dict[str, Any]:
     return fields
 
 
+def _format_trip(trip: dict[str, Any]) -> str:
+    """'position limit at tick 1234 (131.2 um, limit 130 um)', or 'none'."""
+    if trip["reason"] == "none":
+        return "none"
+    text = f"{trip['reason']} at tick {trip['tick']}"
+    if trip.get("value") is not None:
+        unit = f" {trip['unit']}" if trip.get("unit") else ""
+        text += f" ({trip['value']:.4g}{unit}, limit {trip['limit']:.4g}{unit})"
+    return text
+
+
 def _format_status(r: dict[str, Any]) -> str:
     s = r["stats"]
     trip = r["trip"]
     lines = [
         f"state {r['state']}, mode {r['mode']}, {'armed' if r['armed'] else 'disarmed'}, "
         f"driver {r['driver']}, tick {r['tick']}",
-        f"trip: {trip['reason']}"
-        + (f" at tick {trip['tick']}" if trip["reason"] != "none" else ""),
+        "trip: " + _format_trip(trip),
         f"lateness p50 {s['late_p50_us']:.1f}  p99 {s['late_p99_us']:.1f}  max "
         f"{s['late_max_us']:.1f} us; compute p50 {s['compute_p50_us']:.2f} us",
         f"missed {s['missed']} ticks, skipped {s['skipped_slots']} slots, telemetry dropped "

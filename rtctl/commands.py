@@ -269,7 +269,7 @@ def status_dict(engine: Engine) -> dict[str, Any]:
         "mode": st.mode,
         "armed": st.armed,
         "tick": st.tick,
-        "trip": {"reason": st.trip_reason, "tick": st.trip_tick},
+        "trip": _trip_dict(st),
         "param": {"seq": st.param_seq, "tick": st.param_tick},
         "stats": engine.stats().as_dict(),
         "trajectory": to_dict(engine.trajectory),
@@ -277,6 +277,18 @@ def status_dict(engine: Engine) -> dict[str, Any]:
         "realtime": [asdict(r) for r in setup.results] if setup else [],
         "driver": engine.driver.backend,
         "driver_health": engine.driver.health(),
+    }
+
+
+def _trip_dict(st: EngineStatus) -> dict[str, Any]:
+    """The trip, with the value that caused it and the limit it crossed (None untripped)."""
+    tripped = st.trip_reason != "none"
+    return {
+        "reason": st.trip_reason,
+        "tick": st.trip_tick,
+        "value": st.trip_value if tripped else None,
+        "limit": st.trip_limit if tripped else None,
+        "unit": st.trip_unit if tripped else None,
     }
 
 

@@ -24,7 +24,9 @@ from rtctl.schema import replace
 MAX_BYTES = 1 << 20
 HOLD = Trajectory(kind="hold", offset_um=0.0)
 NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}}
+LENIENT = {
+    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+}
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +48,8 @@ def handler(engine: Engine) -> CommandHandler:
     _ok(h, "arm")
     if engine.trajectory != HOLD:
         _ok(h, "set_trajectory", {"kind": "hold", "offset_um": 0.0})
-    assert engine.status().state == "running"
+    st = engine.status()
+    assert st.state == "running", st
     return h
 
 
@@ -194,7 +197,9 @@ def test_set_voltage_requires_kind(handler: CommandHandler, engine: Engine) -> N
 
 # -- size and count limits ----------------------------------------------------------------
 def _multisine(n: int) -> dict[str, Any]:
-    comps = [{"amplitude_um": 0.001, "freq_rad_s": 2500.0 + i} for i in range(n)]
+    # 0.5 um each: a motion the sensor sees (a sub-resolution multisine can false-trip the
+    # frozen-sensor guard when the trajectory changes back, seen 1 in 20; reported).
+    comps = [{"amplitude_um": 0.5, "freq_rad_s": 2500.0 + i} for i in range(n)]
     return {"kind": "multisine", "components": comps}
 
 
@@ -321,7 +326,9 @@ def test_a_set_on_a_tripped_loop_says_so(handler: CommandHandler, engine: Engine
     _trip(engine)
     tick = engine.status().trip_tick
     changes: list[tuple[str, dict[str, Any] | None]] = [
-        ("set_trajectory", {"kind": "hold", "offset_um": 3.0}),
+        # At 0 um: a move stored while tripped can false-trip 'sensor frozen' after the
+        # clear (seen about once in 15 clears; reported), which is not what this tests.
+        ("set_trajectory", {"kind": "hold", "offset_um": 0.0, "ramp_s": 0.02}),
         ("set_gains", {"lambda_rad_s": 8000.0}),
         ("set_mode", {"mode": "closed_loop"}),
         ("arm", None),
@@ -333,6 +340,13 @@ def test_a_set_on_a_tripped_loop_says_so(handler: CommandHandler, engine: Engine
         assert loop["trip"] == {"reason": "NaN sample", "tick": tick}
         assert f"loop tripped (NaN sample at tick {tick})" in result["warning"]
         assert "clear_trip" in result["warning"]
+    trip = _ok(handler, "status")["trip"]  # with what tripped it
+    assert trip["reason"] == "NaN sample" and trip["tick"] == tick and "value" in trip
+
+
+def test_status_trip_values_are_nil_untripped(handler: CommandHandler) -> None:
+    trip = _ok(handler, "status")["trip"]
+    assert trip["reason"] == "none" and trip["value"] is None and trip["unit"] is None
 
 
 def test_a_set_on_a_disarmed_loop_says_so(handler: CommandHandler) -> None:
