@@ -315,17 +315,22 @@ def test_changes_within_a_millisecond_are_each_an_event_at_its_exact_tick(
     service: Service,
 ) -> None:
     """Four mode and arm changes sent back to back (applied a few ticks apart, well within
-    one 40 ms publisher cycle, and back where they started) are four events, each at the
-    tick its reply says it took effect."""
+    one 40 ms publisher cycle, and back where they started: polling would see nothing)
+    are four events, each at the tick its reply says it took effect."""
     ctx = zmq.Context.instance()
+    with Client(service.cmd) as c:
+        st = c.status()
+    armed, mode = st["armed"], st["mode"]
+    other = "open_loop" if mode != "open_loop" else "closed_loop"
+    arm = {True: "arm", False: "disarm"}
     changes = [
-        ("disarm", {}),
-        ("arm", {}),
-        ("set_mode", {"mode": "open_loop"}),
-        ("set_mode", {"mode": "closed_loop"}),
+        (arm[not armed], {}),
+        (arm[armed], {}),
+        ("set_mode", {"mode": other}),
+        ("set_mode", {"mode": mode}),
     ]
-    expected = [("armed", {"armed": False}), ("armed", {"armed": True})]
-    expected += [("mode", {"mode": "open_loop"}), ("mode", {"mode": "closed_loop"})]
+    expected = [("armed", {"armed": not armed}), ("armed", {"armed": armed})]
+    expected += [("mode", {"mode": other}), ("mode", {"mode": mode})]
     with ctx.socket(zmq.SUB) as sub, ctx.socket(zmq.DEALER) as dealer:
         sub.linger = dealer.linger = 0
         sub.setsockopt(zmq.SUBSCRIBE, b"event")
