@@ -106,7 +106,7 @@ class CommandHandler:
             "safe_off": self._safe_off,
         }
 
-    def handle(self, data: bytes) -> bytes:
+    def handle(self, data: bytes | memoryview) -> bytes:
         """Reply to one request; never raises."""
         req_id: Any = None
         try:
@@ -391,9 +391,11 @@ def _too_many(what: str) -> str:
     return f"more than {_MAX_LISTS} lists in one request (components and samples_um)"
 
 
-def decode_request(data: bytes) -> dict[str, Any]:
+def decode_request(data: bytes | memoryview) -> dict[str, Any]:
     """The request map, decoded within the protocol's bounds; CommandError naming the
-    field (when it can be located) for anything beyond them or malformed."""
+    field (when it can be located) for anything beyond them or malformed. ``data`` may be
+    any buffer (a view of the socket's frame); it is at most max_message_bytes here."""
+    data = bytes(data)
     budget = _Budget()
     try:
         req = msgpack.unpackb(

@@ -125,6 +125,14 @@ def test_duplicate_top_level_key_is_refused_and_nothing_runs(
     assert st.armed and st.mode == "closed_loop"
 
 
+def test_a_buffer_view_is_decoded_like_bytes(handler: CommandHandler) -> None:
+    """The server may hand the handler a view of ZMQ's frame rather than bytes."""
+    data = _map(("v", _pk(1)), ("id", _pk(3)), ("cmd", _pk("ping")), ("cmd", _pk("ping")))
+    reply = msgpack.unpackb(handler.handle(memoryview(data)), raw=False)
+    assert _error(reply)[:2] == ("bad_message", "cmd")
+    assert msgpack.unpackb(handler.handle(memoryview(_request("ping"))))["ok"] is True
+
+
 def test_duplicate_key_in_args_is_refused_naming_it(
     handler: CommandHandler, engine: Engine
 ) -> None:
