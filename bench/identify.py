@@ -164,7 +164,8 @@ def main() -> int:
     ap.add_argument("--realtime", action="store_true", help="SCHED_FIFO, mlock (root)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    cfg = load_config({"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}})
+    lenient = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+    cfg = load_config({"loop": lenient})
     icfg = cfg.identify
     rt = (
         cfg.realtime

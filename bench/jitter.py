@@ -197,7 +197,11 @@ class RtctlRun:
 
 def bench_config(spin_margin_us: float | None) -> RtctlConfig:
     """The defaults, with the overrun trip off: a VM hiccup must not end the measurement."""
-    loop: dict[str, Any] = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+    loop: dict[str, Any] = {
+        "trip_consecutive_misses": 0,
+        "max_miss_fraction": 1.0,
+        "max_late_fraction": 1.0,
+    }
     if spin_margin_us is not None:
         loop["spin_margin_us"] = spin_margin_us
     return replace(RtctlConfig(), {"loop": loop})

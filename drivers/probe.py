@@ -25,6 +25,7 @@ from rtctl.config import RtctlConfig
 from rtctl.errors import DriverError, RtctlError
 from rtctl.kernels.clock import now_ns, wait_until_ns
 from rtctl.kernels.jit import driver_kernel
+from rtctl.kernels.layout import DS_HELD, DS_OK
 
 __all__ = ["Finding", "ProbeReport", "format_probe", "probe"]
 
@@ -147,7 +148,7 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
         t0 = time.monotonic()
         _measure(read, write, driver.fstate, driver.istate, period_ns, io_ns, y_m, status, age_ns)
         elapsed_s = time.monotonic() - t0
-        good = status == 0
+        good = (status == DS_OK) | (status == DS_HELD)  # a held value is a usable read
         report.io = {
             "ticks": ticks,
             **{f"io_{k}_us": v for k, v in _percentiles(io_ns, 1e-3).items()},

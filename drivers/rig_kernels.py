@@ -7,7 +7,10 @@ the position (AI conversions), both in one system call; the write only computes 
 stores the next code. With ``io = "split"`` the read and the write each call their own
 list. With the laser on Ethernet the read also drains the sensor's socket
 (:func:`drivers.ild_stream.stream_poll`), on RS422 its serial port
-(:func:`drivers.ild_rs422.rs422_poll`), and takes the newest value if it is fresh. On
+(:func:`drivers.ild_rs422.rs422_poll`), and takes the newest value if it is fresh. A value
+an earlier read already returned (no frame or byte arrived since) that is still fresh is
+DS_HELD: the loop controls on it but does not judge the sensor by it (a repeat between
+frames is not a frozen sensor). On
 Ethernet, a newest frame whose counter did not advance (the sensor repeating its last
 frame; see drivers.ild_stream) is no new data (DS_NO_DATA, counted in I_REPEATED) until
 an advancing frame arrives: the loop's sensor-fault trip fires after
@@ -29,6 +32,7 @@ import numpy as np
 from drivers.ild_rs422 import (
     RS_CONN,
     RS_ERROR,
+    RS_NEW,
     RS_RAW,
     RS_VALUE_NS,
     RS_VALUES,
@@ -37,6 +41,7 @@ from drivers.ild_rs422 import (
 from drivers.ild_stream import (
     PS_CONN,
     PS_LAST_COUNTER,
+    PS_NEW,
     PS_REPEAT_RUN,
     PS_VALUE_ERROR,
     PS_VALUE_LATE_NS,
@@ -46,7 +51,7 @@ from drivers.ild_stream import (
 )
 from rtctl.kernels.clock import now_ns
 from rtctl.kernels.jit import io_kernel
-from rtctl.kernels.layout import DS_NO_DATA, DS_OK, DS_SENSOR_ERROR, DS_WRITE_FAILED
+from rtctl.kernels.layout import DS_HELD, DS_NO_DATA, DS_OK, DS_SENSOR_ERROR, DS_WRITE_FAILED
 from rtctl.kernels.rawmem import peek_u32, poke_u32
 
 __all__ = ["rig_kernels"]
@@ -175,7 +180,11 @@ def _ethernet_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     if ps[PS_VALUE_ERROR] != 0:
         is_[I_ERROR_VALUES] += 1
         return math.nan, DS_SENSOR_ERROR
-    return _from_distance(fs, is_, ps[PS_VALUE_NM] * 1e-9)
+    y, status = _from_distance(fs, is_, ps[PS_VALUE_NM] * 1e-9)
+    if status == DS_OK and ps[PS_NEW] == 0:  # the value an earlier read returned
+        status = DS_HELD
+    ps[PS_NEW] = 0
+    return y, status
 
 
 @io_kernel
@@ -193,7 +202,11 @@ def _rs422_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
         is_[I_ERROR_VALUES] += 1
         return math.nan, DS_SENSOR_ERROR
     x_mm = (rs[RS_RAW] * 1.02 / 65520.0 - 0.01) * fs[F_RANGE_MM]  # the manual's formula
-    return _from_distance(fs, is_, x_mm * 1e-3)
+    y, status = _from_distance(fs, is_, x_mm * 1e-3)
+    if status == DS_OK and rs[RS_NEW] == 0:  # the value an earlier read returned
+        status = DS_HELD
+    rs[RS_NEW] = 0
+    return y, status
 
 
 _KERNELS: dict[int, tuple[Any, Any]] = {}
@@ -237,7 +250,7 @@ def rig_kernels(do_insnlist: Any, last_errno: Any) -> tuple[Any, Any]:
             y, status = _rs422_position(fs, is_)
         else:
             y, status = _analog_position(fs, is_)
-        if status == DS_OK:
+        if status in (DS_OK, DS_HELD):
             fs[F_LAST_Y] = y
         return y, status
 

@@ -135,8 +135,9 @@ class LoopEvent:
 
 
 def _trip_value(unit: int, value: float) -> tuple[str, float]:
+    """(unit name, value in it), to 1e-9 of the unit: 21.5 um, not 21.499999999999996."""
     name, factor = _UNITS.get(unit, ("", 1.0))
-    return name, value * factor
+    return name, round(value * factor, 9) if math.isfinite(value) else value
 
 
 def decode_event(row: np.ndarray) -> LoopEvent:

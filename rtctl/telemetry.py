@@ -27,6 +27,7 @@ import zmq
 from rtctl.endpoints import default_endpoint, runtime_dir
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import (
+    DS_HELD,
     DS_NO_DATA,
     DS_OK,
     DS_SENSOR_ERROR,
@@ -126,6 +127,7 @@ _STATUS_NAMES = {
     DS_NO_DATA: "no data",
     DS_SENSOR_ERROR: "sensor error",
     DS_WRITE_FAILED: "write failed",
+    DS_HELD: "held",
 }
 
 

@@ -141,7 +141,9 @@ def test_console_script_is_installed() -> None:
 
 def _lenient(tmp_path: Path) -> str:
     cfg = tmp_path / "lenient.toml"
-    cfg.write_text("[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n")
+    cfg.write_text(
+        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
+    )
     return str(cfg)
 
 

@@ -31,6 +31,7 @@ CONFIG = """
 [loop]
 trip_consecutive_misses = 0
 max_miss_fraction = 1.0
+max_late_fraction = 1.0
 
 [service]
 decimation = 20
@@ -390,10 +391,12 @@ def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
     assert stopping
 
 
+POSITION_TRIPS = ("position limit", "predicted position")
 LENIENT = """
 [loop]
 trip_consecutive_misses = 0
 max_miss_fraction = 1.0
+max_late_fraction = 1.0
 """
 
 
@@ -429,7 +432,8 @@ start_um = 10.0
                 st = c.status()
                 if st["trip"]["reason"] != "none":
                     break
-            assert st["trip"]["reason"] == "position limit"
+            # On the sample, or a sample earlier on the predicted excursion.
+            assert st["trip"]["reason"] in POSITION_TRIPS
             assert st["state"] == "tripped"
             first = st["trip"]
             assert c.ping()["pong"] is True  # still serving
@@ -441,8 +445,11 @@ start_um = 10.0
                 st = c.status()
                 if st["trip"]["reason"] != "none":
                     break
-            assert st["trip"]["reason"] == "position limit"  # the fault persists
-            ticks = [first["tick"], st["trip"]["tick"]]
+            assert st["trip"]["reason"] in POSITION_TRIPS  # the fault persists
+            trips_seen = [
+                (first["reason"], first["tick"]),
+                (st["trip"]["reason"], st["trip"]["tick"]),
+            ]
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
         assert proc.returncode == 0, err
@@ -453,8 +460,8 @@ start_um = 10.0
     # Each trip is in the log once, at ERROR, with its cause, exact tick and values.
     trips = [line for line in err.splitlines() if "TRIP" in line]
     assert len(trips) == 2, err
-    for line, tick in zip(trips, ticks, strict=True):
-        head = f"ERROR rtctl.server: TRIP position limit at tick {tick}: value "
+    for line, (reason, tick) in zip(trips, trips_seen, strict=True):
+        head = f"ERROR rtctl.server: TRIP {reason} at tick {tick}: value "
         assert line.startswith(head) and line.endswith(", limit 30 um"), line
         assert abs(float(line[len(head) :].split()[0])) > 30.0  # um, beyond the limit
 

@@ -106,7 +106,10 @@ def test_sensor_dropouts_are_tolerated_up_to_the_configured_count() -> None:
 
 
 def test_a_stuck_sensor_never_drives_the_output_beyond_its_limits() -> None:
-    cfg = _cfg(limits={"voltage_min_v": -40.0, "voltage_max_v": 40.0})
+    """Even with the frozen-sample and innovation checks off (tests/test_safety.py has
+    them on), the law driving against a stuck sensor stays within range and slew."""
+    guards_off = {**LENIENT["loop"], "frozen_min_ticks": 0, "innovation_limit_um": 0.0}
+    cfg = _cfg(limits={"voltage_min_v": -40.0, "voltage_max_v": 40.0}, loop=guards_off)
     _, rows, _ = _run(cfg, TRAJ, 2000, (("stuck", 500, 1500, 0.0),))
     u = rows[:, TEL_U]
     assert np.max(u) <= 40.0 and np.min(u) >= -40.0

@@ -63,9 +63,14 @@ def rig_config(
     emu: ComediLibrary, device: Path, daq: dict[str, Any] | None = None, **laser: Any
 ) -> RtctlConfig:
     single = (daq or {}).get("io", "single") == "single"
+    # The laser emulators on Ethernet and RS422 report a position of their own, not the
+    # emulated card's beam: to the loop that is a sensor frozen while the law drives the
+    # beam, which the frozen-sample check (rightly) trips on. It is off for them.
+    decoupled = laser.get("source") in ("ethernet", "rs422")
+    frozen = {"frozen_min_ticks": 0} if decoupled else {}
     return load_config(
         {
-            "loop": {"computation_delay_samples": 1 if single else 0, **LENIENT},
+            "loop": {"computation_delay_samples": 1 if single else 0, **LENIENT, **frozen},
             "driver": {
                 "backend": "rig",
                 "rig": {

@@ -24,7 +24,8 @@ _CHILD = textwrap.dedent(
     from rtctl.engine import Engine
     from rtctl.reference import Trajectory
 
-    cfg = load_config({"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}})
+    lenient = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
+    cfg = load_config({"loop": lenient})
     drv = SimDriver(cfg)
     drv.open()
     engine = Engine(cfg, drv, Trajectory(kind="hold", offset_um=10.0))

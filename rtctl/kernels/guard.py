@@ -7,10 +7,10 @@ excursion between samples or a run of late ticks is caught before it moves the b
 
 * **frozen sample** (:func:`frozen_check`): the sample stays within ``band`` of the first
   of its run while a linear increment model, started from the observer's velocity at the
-  run's first sample and driven by the change of the applied voltage since, says the beam
-  moved more than ``motion``. A still beam under a constant voltage keeps that model at
-  rest whatever the model's static error, so holding still never trips; a moving beam
-  leaves the band within a tick or two.
+  run's first sample and driven by the applied voltage less its mean over the run, says
+  the beam moved more than ``motion``. A still beam under a constant
+  voltage keeps that model at rest whatever the model's static error, so holding still
+  never trips; a moving beam leaves the band within a tick or two.
 * **innovation** (:func:`innovation`): the sample against the model's one-step prediction
   from the previous sample and velocity estimate, the voltage applied in between.
 * **predicted excursion** (:func:`next_excursion`): where the beam will be at the next
@@ -45,18 +45,20 @@ __all__ = [
     "late_trust",
     "miss_density",
     "next_excursion",
+    "observer_age",
     "trust_after",
 ]
 
 # Guard state (float64), the loop's own.
 G_ANCHOR_Y = 0  # the first sample of the current still run, m
-G_ANCHOR_U = 1  # the voltage applied when it was taken, V
+G_ANCHOR_U = 1  # the sum of the voltages applied over the run, V
 G_DX = 2  # the increment model's displacement since, m
 G_DV = 3  # ... and velocity, m/s
 G_RUN = 4  # samples in the run (0: no run)
 G_TRUST = 5  # weight of the feedback in the output, 0..1
 G_DENSITY = 6  # missed-slot density, 0..1
-G_SIZE = 7
+G_OBS_TICKS = 7  # good samples since the observer (re)started
+G_SIZE = 8
 
 
 @inline_kernel
@@ -68,8 +70,19 @@ def guard_reset(g: np.ndarray) -> None:
 
 @inline_kernel
 def frozen_reset(g: np.ndarray) -> None:
-    """Forget the still run (the observer restarted, a trip was cleared)."""
+    """Forget the still run (a held sample, the observer restarted)."""
     g[G_RUN] = 0.0
+
+
+@inline_kernel
+def observer_age(g: np.ndarray, ready: bool) -> float:
+    """Good samples the observer has taken since it (re)started, this one included: its
+    velocity is an assumption (0) at the start, an estimate only after ~5/h."""
+    if not ready:
+        g[G_OBS_TICKS] = 0.0
+    else:
+        g[G_OBS_TICKS] += 1.0
+    return g[G_OBS_TICKS]
 
 
 @inline_kernel
@@ -103,16 +116,23 @@ def frozen_check(
 ) -> tuple[float, float]:
     """Take sample ``y`` (``slots`` periods after the previous one, ``applied_v`` held in
     between; ``v_hat`` the observer's velocity after it). Returns (samples the run has
-    lasted, |displacement| the increment model gives since its first sample)."""
+    lasted, |displacement| the increment model gives since its first sample).
+
+    The model's input is the voltage less its mean over the run: a still beam under a
+    voltage that chatters about a constant (a coarse ADC's code flicker makes the law do
+    that) drives it with zero mean, where a single voltage taken as the anchor would be
+    an offset of up to half the chatter. A law ramping against a frozen sample still
+    drives it, by half the ramp."""
     if g[G_RUN] > 0.0 and abs(y - g[G_ANCHOR_Y]) <= band_m:
+        g[G_RUN] += 1.0
+        g[G_ANCHOR_U] += applied_v
+        du = applied_v - g[G_ANCHOR_U] / g[G_RUN]
         x = g[G_DX]
         v = g[G_DV]
-        du = applied_v - g[G_ANCHOR_U]
         for _ in range(slots):
             x, v = _increment_step(x, v, du, dt, m)
         g[G_DX] = x
         g[G_DV] = v
-        g[G_RUN] += 1.0
         return g[G_RUN], abs(x)
     g[G_ANCHOR_Y] = y
     g[G_ANCHOR_U] = applied_v

@@ -81,6 +81,8 @@ DS_OK = 0
 DS_NO_DATA = 1  # no new sample this tick (dropout, stalled stream)
 DS_SENSOR_ERROR = 2  # the sensor reported an error value (no peak, out of range...)
 DS_WRITE_FAILED = 3  # the output could not be written
+DS_HELD = 4  # no new sample this tick, the last one still fresh enough to use (a stream
+# sensor between frames): the loop controls on it but does not judge the sensor by it
 
 # Trip reasons (why the loop put the output at its safe value).
 TRIP_NONE = 0

@@ -46,6 +46,7 @@ from rtctl.kernels.guard import (
     innovation,
     miss_density,
     next_excursion,
+    observer_age,
     trust_after,
 )
 from rtctl.kernels.jit import driver_kernel, kernel
@@ -62,6 +63,7 @@ from rtctl.kernels.layout import (
     CTL_TICK,
     CTL_TRIP_REASON,
     CTL_TRIP_TICK,
+    DS_HELD,
     DS_OK,
     EV_A,
     EV_B,
@@ -184,6 +186,10 @@ from rtctl.kernels.tick import degraded_tick, observe
 
 __all__ = ["control_load", "control_store", "paced_loop"]
 
+# The sample is judged (innovation, frozen) once the observer's velocity is an estimate,
+# not its start's assumption of 0: 20 samples = 1 ms = 10/h at the default h.
+OBSERVER_SETTLE_TICKS = 20
+
 
 @kernel
 def control_store(ctl: np.ndarray, index: int, value: int) -> None:
@@ -301,6 +307,7 @@ def _guards(
     g: np.ndarray,
     st: np.ndarray,
     obs_ready: bool,
+    held: bool,
     y: float,
     y_prev: float,
     v_prev: float,
@@ -318,24 +325,29 @@ def _guards(
 ) -> tuple[int, float, float, int]:
     """The model-based checks of a good sample (rtctl.kernels.guard): (TRIP_* or
     TRIP_NONE, value, limit, TU_*). ``obs_ready``: the observer had a previous sample;
+    ``held``: the driver's DS_HELD (the sample is not new);
     ``coast_peak``/``coast_miss``: the largest |x| of its coast when ``slots`` > 1 were
     skipped over, and how far from the sample the coast ended."""
     pos_limit = lim[LP_POSITION_LIMIT_M]
-    if not obs_ready:
+    # The sample is judged against the observer's estimate only once that is one (not
+    # its start's assumption of 0 velocity), and only when the sample is new.
+    settled = observer_age(g, obs_ready) > OBSERVER_SETTLE_TICKS
+    if not settled or held:
         frozen_reset(g)
-        return TRIP_NONE, 0.0, 0.0, TU_NONE
+        if not obs_ready:
+            return TRIP_NONE, 0.0, 0.0, TU_NONE
     innov_limit = lim[LP_INNOVATION_M]
     # The excursion no sample saw, on a coasted path that ended where the beam was found.
     if slots > 1 and coast_peak > pos_limit and coast_miss <= max(innov_limit, 1e-6):
         return TRIP_PREDICTED, coast_peak, pos_limit, TU_M
-    if slots == 1 and trust >= 1.0 and innov_limit > 0.0:
+    if slots == 1 and trust >= 1.0 and settled and not held and innov_limit > 0.0:
         r = innovation(y, y_prev, v_prev, applied, dt, m)
         r_nm = int(r * 1e9)
         if r_nm > st[ST_MAX_INNOVATION_NM]:
             st[ST_MAX_INNOVATION_NM] = r_nm
         if r > innov_limit:
             return TRIP_INNOVATION, r, innov_limit, TU_M
-    if frozen_ticks > 0:
+    if frozen_ticks > 0 and settled and not held:
         run, motion = frozen_check(g, y, v_hat, applied, slots, dt, lim[LP_FROZEN_BAND_M], m)
         if run > st[ST_MAX_FROZEN_TICKS]:
             st[ST_MAX_FROZEN_TICKS] = int(run)
@@ -517,7 +529,8 @@ def paced_loop(
         value = 0.0
         limit = 0.0
         unit = TU_NONE
-        if status != DS_OK:
+        good = status in (DS_OK, DS_HELD)
+        if not good:
             sensor_run += 1
             st[ST_SENSOR_FAULTS] += 1
             if sensor_run >= tm[TM_SENSOR_TICKS]:
@@ -529,7 +542,7 @@ def paced_loop(
                 reason, value, limit, unit = TRIP_NAN, y, 0.0, TU_NONE
             elif abs(y) > pos_limit:
                 reason, value, limit, unit = TRIP_POSITION, abs(y), pos_limit, TU_M
-        if not tripped and reason == TRIP_NONE and status == DS_OK:
+        if not tripped and reason == TRIP_NONE and good:
             slots = slot - last_sample_slot if last_sample_slot >= 0 else 1
             elapsed = slots * dt
             last_sample_slot = slot
@@ -561,6 +574,7 @@ def paced_loop(
                     g,
                     st,
                     ready,
+                    status == DS_HELD,
                     y,
                     y_prev,
                     v_prev,
