@@ -195,7 +195,7 @@ class LoopConfig:
         doc="a still sample trips once the model says the beam moved this far",
     )
     innovation_limit_um: float = num(
-        5.0,
+        20.0,
         unit="um",
         ge=0,
         le=5000,

@@ -6,9 +6,9 @@ excursion between samples or a run of late ticks is caught before it moves the b
 (docs/safety.md derives each bound):
 
 * **frozen sample** (:func:`frozen_check`): the sample stays within ``band`` of the first
-  of its run while a linear increment model, started from the observer's velocity at the
-  run's first sample and driven by the applied voltage less its mean over the run, says
-  the beam moved more than ``motion``. A still beam under a constant
+  of its run while a linear increment model, started from the observer's (averaged)
+  velocity at the run's first sample and driven by the applied voltage less its mean
+  over the run, says the beam moved more than ``motion``. A still beam under a constant
   voltage keeps that model at rest whatever the model's static error, so holding still
   never trips; a moving beam leaves the band within a tick or two.
 * **innovation** (:func:`innovation`): the sample against the model's one-step prediction
@@ -58,7 +58,12 @@ G_RUN = 4  # samples in the run (0: no run)
 G_TRUST = 5  # weight of the feedback in the output, 0..1
 G_DENSITY = 6  # missed-slot density, 0..1
 G_OBS_TICKS = 7  # good samples since the observer (re)started
-G_SIZE = 8
+G_V_MEAN = 8  # the observer's velocity, averaged over ~1/V_MEAN_GAIN samples, m/s
+G_SIZE = 9
+# A coarse ADC's code step kicks the velocity estimate for a sample or two (h x one code:
+# 5 mm/s at 0.49 um); a still run starts exactly there. Averaged over 8 samples the kick
+# is a quarter as large, a real velocity is kept (the run's start is judged with it).
+V_MEAN_GAIN = 0.125
 
 
 @inline_kernel
@@ -122,7 +127,8 @@ def frozen_check(
     voltage that chatters about a constant (a coarse ADC's code flicker makes the law do
     that) drives it with zero mean, where a single voltage taken as the anchor would be
     an offset of up to half the chatter. A law ramping against a frozen sample still
-    drives it, by half the ramp."""
+    drives it, by half the ramp. The model starts from the averaged velocity estimate."""
+    g[G_V_MEAN] += (v_hat - g[G_V_MEAN]) * V_MEAN_GAIN
     if g[G_RUN] > 0.0 and abs(y - g[G_ANCHOR_Y]) <= band_m:
         g[G_RUN] += 1.0
         g[G_ANCHOR_U] += applied_v
@@ -137,7 +143,7 @@ def frozen_check(
     g[G_ANCHOR_Y] = y
     g[G_ANCHOR_U] = applied_v
     g[G_DX] = 0.0
-    g[G_DV] = v_hat
+    g[G_DV] = g[G_V_MEAN]
     g[G_RUN] = 1.0
     return 1.0, 0.0
 

@@ -14,13 +14,18 @@ never accumulates. Overrun policy:
 * a tick whose output is written after the end of its slot, or that skipped slots, is
   ``missed``; the slots without a timely output (skipped ones, and a late tick's own) are
   the missed slots;
+* a tick that woke a period or more late outputs the model's feed-forward, and the
+  feedback comes back over the following on-time ticks (rtctl.kernels.tick.degraded_tick);
 * the loop trips (safe output in the same tick) after ``TM_TRIP_CONSECUTIVE`` consecutive
-  missed slots, or more than ``TM_WINDOW_MAX`` missed slots in one window of
-  ``TM_WINDOW_TICKS`` ticks.
+  missed slots, more than ``TM_WINDOW_MAX`` missed slots in one window of
+  ``TM_WINDOW_TICKS`` ticks, or a missed-slot density above ``LP_MAX_LATE_FRACTION``.
 
 Other trips: position beyond the limit, a NaN sample, a non-finite state, the sensor
-faulty for ``TM_SENSOR_TICKS`` consecutive ticks, a failed write. A tripped loop keeps
-ticking and writing the safe value, so the output stays safe and the statistics live.
+faulty for ``TM_SENSOR_TICKS`` consecutive ticks, a failed write, and the model-based
+guards of rtctl.kernels.guard (frozen sample, innovation, predicted excursion). A tripped
+loop keeps ticking and writing the safe value, so the output stays safe and the
+statistics live. Mode and arm changes, trips and overrun bursts go into the event ring at
+the tick they happen.
 
 Memory ordering: the control words the other side polls (state, tick, stop) go through
 atomic acquire/release operations, so neither LLVM nor the CPU can move them across the
@@ -317,6 +322,7 @@ def _guards(
     slots: int,
     coast_peak: float,
     coast_miss: float,
+    jitter_s: float,
     trust: float,
     dt: float,
     lim: np.ndarray,
@@ -327,7 +333,8 @@ def _guards(
     TRIP_NONE, value, limit, TU_*). ``obs_ready``: the observer had a previous sample;
     ``held``: the driver's DS_HELD (the sample is not new);
     ``coast_peak``/``coast_miss``: the largest |x| of its coast when ``slots`` > 1 were
-    skipped over, and how far from the sample the coast ended."""
+    skipped over, and how far from the sample the coast ended; ``jitter_s``: this tick's
+    and the previous one's lateness within their slots, added."""
     pos_limit = lim[LP_POSITION_LIMIT_M]
     # The sample is judged against the observer's estimate only once that is one (not
     # its start's assumption of 0 velocity), and only when the sample is new.
@@ -341,7 +348,9 @@ def _guards(
     if slots > 1 and coast_peak > pos_limit and coast_miss <= max(innov_limit, 1e-6):
         return TRIP_PREDICTED, coast_peak, pos_limit, TU_M
     if slots == 1 and trust >= 1.0 and settled and not held and innov_limit > 0.0:
-        r = innovation(y, y_prev, v_prev, applied, dt, m)
+        # A card that samples when the tick wakes took these two samples up to their
+        # ticks' lateness off their slots: the beam moved |v| x that meanwhile.
+        r = innovation(y, y_prev, v_prev, applied, dt, m) - abs(v_prev) * jitter_s
         r_nm = int(r * 1e9)
         if r_nm > st[ST_MAX_INNOVATION_NM]:
             st[ST_MAX_INNOVATION_NM] = r_nm
@@ -466,6 +475,7 @@ def paced_loop(
     applied = safe_v
     pending = safe_v
     last_sample_slot = -1
+    late_prev = 0  # the previous tick's lateness within its slot, ns
     sensor_run = 0
     window_end = tm[TM_WINDOW_TICKS]
     tripped = False
@@ -584,6 +594,7 @@ def paced_loop(
                     slots,
                     obs[O_PEAK],
                     obs[O_COAST_MISS],
+                    (late + late_prev) * 1e-9,
                     trust,
                     dt,
                     lim,
@@ -610,6 +621,7 @@ def paced_loop(
             applied = pending
             pending = u
         u_prev = u
+        late_prev = late
         live[LV_U] = u
         live[LV_Y] = y
         live[LV_XD] = xd
