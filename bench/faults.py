@@ -343,7 +343,10 @@ def main() -> int:
         f"config: defaults{' with the overrun trip off' if args.no_overrun_trip else ''}; "
         f"position limit {cfg.limits.position_limit_um:g} um, sensor_fault_ticks "
         f"{loop.sensor_fault_ticks}, trip after {loop.trip_consecutive_misses} consecutive "
-        f"missed slots or {100 * loop.max_miss_fraction:g} % in {loop.miss_window_s:g} s; "
+        f"missed slots, {100 * loop.max_miss_fraction:g} % in {loop.miss_window_s:g} s or a "
+        f"density over {loop.max_late_fraction:g} ({loop.late_window_s * 1e3:g} ms); frozen "
+        f"{loop.frozen_min_ticks} ticks / {loop.frozen_motion_um:g} um, innovation "
+        f"{loop.innovation_limit_um:g} um; "
         f"realtime requested: sched_fifo {rt.sched_fifo}, lock_memory {rt.lock_memory}"
     )
     try:

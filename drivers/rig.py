@@ -50,6 +50,7 @@ from drivers.ild_stream import (
     PS_FRAMES,
     PS_LAST_COUNTER,
     PS_LOST,
+    PS_REPEATED,
     PS_RESYNCS,
     PS_SIZE,
     FrameLayout,
@@ -103,6 +104,7 @@ from drivers.rig_kernels import (
     I_PS_OFF,
     I_READ_LIST,
     I_READ_N,
+    I_REPEATED,
     I_RS422,
     I_SINGLE,
     I_STALE,
@@ -117,7 +119,12 @@ __all__ = ["RigDriver"]
 
 _STREAM_BUFFER_BYTES = 16384
 _LOG_ROWS = 0  # the tick keeps no per-frame log
-_STREAM_HEALTH = {"frames": PS_FRAMES, "lost": PS_LOST, "resyncs": PS_RESYNCS}
+_STREAM_HEALTH = {
+    "frames": PS_FRAMES,
+    "lost": PS_LOST,
+    "resyncs": PS_RESYNCS,
+    "repeated": PS_REPEATED,
+}
 
 
 @register_backend
@@ -462,6 +469,7 @@ class RigDriver(Driver):
             "value_age_us": is_[I_AGE_NS] / 1e3,
             "value_age_mean_us": is_[I_AGE_SUM_NS] / 1e3 / ages if ages else 0.0,
             "value_age_max_us": is_[I_AGE_MAX_NS] / 1e3,
+            "repeated_reads": int(is_[I_REPEATED]),
         }
 
     def health(self) -> dict[str, float]:
