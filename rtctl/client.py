@@ -91,6 +91,9 @@ class Client:
     def _connect(self) -> zmq.Socket[bytes]:
         sock: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.DEALER)
         sock.setsockopt(zmq.LINGER, 0)
+        # A DEALER with no peer blocks its send: a peer whose handshake failed (a CURVE
+        # server to a keyless client) leaves none. Bounded like the reply's wait.
+        sock.setsockopt(zmq.SNDTIMEO, self.timeout_ms)
         server_key, client_keys = self._curve
         if server_key is not None and client_keys is not None:
             public, secret = client_keys
@@ -99,6 +102,14 @@ class Client:
             sock.setsockopt(zmq.CURVE_SECRETKEY, secret)
         sock.connect(self.endpoint)
         return sock
+
+    def _send(self, body: bytes) -> bool:
+        """Queue one request; False if no peer took it within the timeout."""
+        try:
+            self._sock.send_multipart([b"", body])
+        except zmq.Again:
+            return False
+        return True
 
     def _reconnect(self) -> None:
         """A fresh socket (a new identity): replies to abandoned requests go nowhere."""
@@ -128,8 +139,7 @@ class Client:
     def send_raw(self, body: bytes) -> dict[str, Any]:
         """Send raw bytes as one request and return the first reply, whatever its id
         (for tests and tools). ServiceUnavailableError after the timeout."""
-        self._sock.send_multipart([b"", body])
-        if not self._sock.poll(self.timeout_ms):
+        if not self._send(body) or not self._sock.poll(self.timeout_ms):
             self._reconnect()
             raise self._no_reply()
         reply: dict[str, Any] = msgpack.unpackb(self._sock.recv_multipart()[-1], raw=False)
@@ -172,8 +182,7 @@ class Client:
             )
         attempts = 1 + (self.retries if cmd in READ_ONLY_COMMANDS else 0)
         for _ in range(attempts):
-            self._sock.send_multipart([b"", body])
-            reply = self._await(req_id)
+            reply = self._await(req_id) if self._send(body) else None
             if reply is not None:
                 break
             self._reconnect()
