@@ -11,10 +11,11 @@ excursion between samples or a run of late ticks is caught before it moves the b
   over the run, says the beam moved more than ``motion``. A still beam under a constant
   voltage keeps that model at rest whatever the model's static error, so holding still
   never trips; a moving beam leaves the band within a tick or two.
-* **innovation** (:func:`innovation`): the sample against the model's one-step prediction
-  from the previous sample and velocity estimate, the voltage applied in between.
-* **predicted excursion** (:func:`next_excursion`): where the beam will be at the next
-  sample under the voltage about to be written; across skipped slots the observer's coast
+* **innovation**: the sample against the model's one-step prediction from the previous
+  sample and velocity estimate, the voltage applied in between (:func:`predict_next`,
+  made once per tick and kept in ``G_PRED``).
+* **predicted excursion** (:func:`predict_next`): where the beam will be at the next
+  sample under the voltage that acts until then; across skipped slots the observer's coast
   keeps the largest excursion no sample saw (``O_PEAK``).
 * **late ticks** (:func:`trust_after`, :func:`miss_density`): after a tick that woke a
   period or more late, the feedback's weight drops to 0 and comes back over the following
@@ -41,11 +42,10 @@ __all__ = [
     "frozen_check",
     "frozen_reset",
     "guard_reset",
-    "innovation",
     "late_trust",
     "miss_density",
-    "next_excursion",
     "observer_age",
+    "predict_next",
     "trust_after",
 ]
 
@@ -59,7 +59,8 @@ G_TRUST = 5  # weight of the feedback in the output, 0..1
 G_DENSITY = 6  # missed-slot density, 0..1
 G_OBS_TICKS = 7  # good samples since the observer (re)started
 G_V_MEAN = 8  # the observer's velocity, averaged over ~1/V_MEAN_GAIN samples, m/s
-G_SIZE = 9
+G_PRED = 9  # the position the last tick predicted for this sample, m
+G_SIZE = 10
 # A coarse ADC's code step kicks the velocity estimate for a sample or two (h x one code:
 # 5 mm/s at 0.49 um); a still run starts exactly there. Averaged over 8 samples the kick
 # is a quarter as large, a real velocity is kept (the run's start is judged with it).
@@ -149,19 +150,11 @@ def frozen_check(
 
 
 @inline_kernel
-def innovation(
-    y: float, y_prev: float, v_prev: float, applied_v: float, dt: float, m: Params
-) -> float:
-    """|y - the model's one-step prediction from the previous sample and estimate|, m."""
-    x_pred, _ = rk4_step(y_prev, v_prev, applied_v, dt, m)
-    return abs(y - x_pred)
-
-
-@inline_kernel
-def next_excursion(y: float, v_hat: float, volts: float, dt: float, m: Params) -> float:
-    """|position| the model predicts at the next sample with ``volts`` held, m."""
+def predict_next(y: float, v_hat: float, volts: float, dt: float, m: Params) -> float:
+    """The position the model predicts at the next sample with ``volts`` acting, m: the
+    excursion the limit is checked on now, and the next sample's innovation reference."""
     x_next, _ = rk4_step(y, v_hat, volts, dt, m)
-    return max(abs(y), abs(x_next))
+    return x_next
 
 
 @inline_kernel

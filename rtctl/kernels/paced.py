@@ -44,14 +44,14 @@ from rtctl.kernels.atomics import load_acquire, store_release
 from rtctl.kernels.clock import now_ns, wait_until_ns
 from rtctl.kernels.frozen import freeze_gains, freeze_model
 from rtctl.kernels.guard import (
+    G_PRED,
     G_SIZE,
     frozen_check,
     frozen_reset,
     guard_reset,
-    innovation,
     miss_density,
-    next_excursion,
     observer_age,
+    predict_next,
     trust_after,
 )
 from rtctl.kernels.jit import driver_kernel, kernel
@@ -314,11 +314,10 @@ def _guards(
     obs_ready: bool,
     held: bool,
     y: float,
-    y_prev: float,
     v_prev: float,
     v_hat: float,
     applied: float,
-    u: float,
+    volts_next: float,
     slots: int,
     coast_peak: float,
     coast_miss: float,
@@ -331,7 +330,8 @@ def _guards(
 ) -> tuple[int, float, float, int]:
     """The model-based checks of a good sample (rtctl.kernels.guard): (TRIP_* or
     TRIP_NONE, value, limit, TU_*). ``obs_ready``: the observer had a previous sample;
-    ``held``: the driver's DS_HELD (the sample is not new);
+    ``held``: the driver's DS_HELD (the sample is not new); ``applied``: the voltage that
+    acted up to this sample, ``volts_next``: the one that acts until the next;
     ``coast_peak``/``coast_miss``: the largest |x| of its coast when ``slots`` > 1 were
     skipped over, and how far from the sample the coast ended; ``jitter_s``: this tick's
     and the previous one's lateness within their slots, added."""
@@ -350,7 +350,7 @@ def _guards(
     if slots == 1 and trust >= 1.0 and settled and not held and innov_limit > 0.0:
         # A card that samples when the tick wakes took these two samples up to their
         # ticks' lateness off their slots: the beam moved |v| x that meanwhile.
-        r = innovation(y, y_prev, v_prev, applied, dt, m) - abs(v_prev) * jitter_s
+        r = abs(y - g[G_PRED]) - abs(v_prev) * jitter_s
         r_nm = int(r * 1e9)
         if r_nm > st[ST_MAX_INNOVATION_NM]:
             st[ST_MAX_INNOVATION_NM] = r_nm
@@ -362,7 +362,9 @@ def _guards(
             st[ST_MAX_FROZEN_TICKS] = int(run)
         if run >= frozen_ticks and motion > lim[LP_FROZEN_MOTION_M]:
             return TRIP_FROZEN, motion, lim[LP_FROZEN_MOTION_M], TU_M
-    excursion = next_excursion(y, v_hat, u, dt, m)
+    x_next = predict_next(y, v_hat, volts_next, dt, m)
+    g[G_PRED] = x_next  # the next sample's innovation: one model step per tick, not two
+    excursion = max(abs(y), abs(x_next))
     if excursion > pos_limit:
         return TRIP_PREDICTED, excursion, pos_limit, TU_M
     return TRIP_NONE, 0.0, 0.0, TU_NONE
@@ -557,7 +559,6 @@ def paced_loop(
             elapsed = slots * dt
             last_sample_slot = slot
             ready = obs[O_READY] != 0.0
-            y_prev = obs[O_Y]
             v_prev = obs[O_V]
             trust = trust_after(g, skip > 0, trust_step)
             if trust < 1.0:
@@ -586,11 +587,10 @@ def paced_loop(
                     ready,
                     status == DS_HELD,
                     y,
-                    y_prev,
                     v_prev,
                     v_hat,
                     applied,
-                    u,
+                    u if cc[C_DELAY] == 0.0 else u_prev,  # what acts until the next sample
                     slots,
                     obs[O_PEAK],
                     obs[O_COAST_MISS],
