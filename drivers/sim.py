@@ -37,41 +37,55 @@ from drivers.base import Driver, DriverInfo
 from drivers.registry import register_backend
 from rtctl.config import ModelConfig, RtctlConfig, load_model
 from rtctl.errors import ConfigError, DriverError
+from rtctl.kernels.beam import beam_period, beam_tip, output_delay, sensor_push, sensor_value
 from rtctl.kernels.clock import now_ns, spin_until_ns
 from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import (
+    B_HIGH,
+    B_PEAK,
+    B_QUEUE,
+    B_QUEUE_N,
+    B_SIZE,
+    B_X,
     DS_NO_DATA,
     DS_OK,
     DS_SENSOR_ERROR,
     DS_WRITE_FAILED,
     M_SIZE,
+    S_AVERAGE,
     S_DELAY,
     S_DIST_AMP,
     S_DIST_FREQ,
     S_DIST_OFFSET,
     S_GAIN_RATIO,
+    S_LATENCY,
     S_NOISE,
     S_OUT_LIMIT,
     S_RESOLUTION,
     S_SIZE,
     S_SUBSTEPS,
+    X_N,
+    X_SIZE,
 )
-from rtctl.kernels.plant import rk4_step
-from rtctl.kernels.simplant import plant_volts, sensor_sample
+from rtctl.kernels.simplant import amplifier_target, disturbance, sensor_sample
 from rtctl.model import modal_model
-from rtctl.simenv import SimDriverConfig, check_substeps, environment_array
+from rtctl.simenv import (
+    SimDriverConfig,
+    beam_array,
+    beam_state,
+    check_substeps,
+    environment_array,
+)
 
 __all__ = ["FAULT_KINDS", "FaultSpec", "SimDriver", "SimDriverConfig", "parse_fault"]
 
 FAULT_KINDS = ("dropout", "error_value", "nan", "stuck", "write_fail", "stall")
 _DROPOUT, _ERROR, _NAN, _STUCK, _WRITE_FAIL, _STALL = range(len(FAULT_KINDS))
 
-# fstate layout: beam state, output, then the environment (S_*), the plant model (M_*),
-# then one (start tick, length, value) triple per fault kind.
-F_X = 0  # tip position, m
-F_V = 1  # tip velocity, m/s
-F_V_NOW = 2  # commanded voltage acting over the current period
-F_V_NEXT = 3  # commanded voltage for the next period (one-sample delay)
+# fstate layout: outputs, peaks, then the environment (S_*), the plant model (M_*), one
+# (start tick, length, value) triple per fault kind, the beam (B_*) and its higher modes (X_*).
+F_WRITTEN = 0  # the last voltage written (it acts after the output delay)
+F_ACTING = 2  # the commanded voltage that acted over the last integrated period
 F_LAST_Y = 4  # last reported sample, m
 F_STUCK_Y = 5  # the frozen sample of a stuck fault
 F_DT = 6  # sample period, s
@@ -83,7 +97,9 @@ F_PEAK_X_AFTER = 11  # true peak |x| from the mark tick's read on (its integrati
 F_ENV = 12
 F_MODEL = F_ENV + S_SIZE
 F_FAULTS = F_MODEL + M_SIZE
-F_SIZE = F_FAULTS + 3 * len(FAULT_KINDS)
+F_BEAM = F_FAULTS + 3 * len(FAULT_KINDS)
+F_XM = F_BEAM + B_SIZE
+F_SIZE = F_XM + X_SIZE
 # istate layout
 I_SLOT = 0  # the slot the beam has been integrated to
 I_TICK = 1  # reads so far (the tick the faults are scheduled in)
@@ -175,11 +191,12 @@ def _fault_active(fs: np.ndarray, kind: int, tick: int) -> bool:
 
 @kernel
 def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
-    """Integrate the beam from its last slot to ``slot`` with the held voltage, keeping
-    the true peaks (|x| at every substep, |commanded volts| per period)."""
+    """Integrate the beam from its last slot to ``slot``, each period with the voltage the
+    output delay makes act then, keeping the sensor's history (one tip per slot) and the
+    true peaks (|tip| at every substep, |commanded volts| per period)."""
     dt = fs[F_DT]
     substeps = int(fs[F_ENV + S_SUBSTEPS])
-    h = dt / substeps
+    delay = int(fs[F_ENV + S_DELAY])
     m = (
         fs[F_MODEL],
         fs[F_MODEL + 1],
@@ -188,31 +205,32 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
         fs[F_MODEL + 4],
         fs[F_MODEL + 5],
     )
-    x = fs[F_X]
-    v = fs[F_V]
+    beam = fs[F_BEAM : F_BEAM + B_SIZE]
+    xm = fs[F_XM : F_XM + X_SIZE]
     peak_x = 0.0
     peak_v = fs[F_PEAK_V]
     for s in range(is_[I_SLOT], slot):
-        commanded = fs[F_V_NOW]
+        commanded = output_delay(beam, fs[F_WRITTEN], delay)
+        fs[F_ACTING] = commanded
         if abs(commanded) > peak_v:
             peak_v = abs(commanded)
-        volts = plant_volts(
-            commanded,
-            fs[F_ENV + S_GAIN_RATIO],
-            fs[F_ENV + S_OUT_LIMIT],
-            fs[F_ENV + S_DIST_AMP],
-            fs[F_ENV + S_DIST_FREQ],
-            fs[F_ENV + S_DIST_OFFSET],
-            (s + 0.5) * dt,
+        beam_period(
+            beam,
+            amplifier_target(commanded, fs[F_ENV + S_GAIN_RATIO], fs[F_ENV + S_OUT_LIMIT]),
+            disturbance(
+                fs[F_ENV + S_DIST_AMP],
+                fs[F_ENV + S_DIST_FREQ],
+                fs[F_ENV + S_DIST_OFFSET],
+                (s + 0.5) * dt,
+            ),
+            dt,
+            substeps,
+            m,
+            xm,
         )
-        for _ in range(substeps):
-            x, v = rk4_step(x, v, volts, h, m)
-            if abs(x) > peak_x:  # NaN never compares greater: a NaN beam shows in F_X
-                peak_x = abs(x)
-        if fs[F_ENV + S_DELAY] != 0.0:
-            fs[F_V_NOW] = fs[F_V_NEXT]
-    fs[F_X] = x
-    fs[F_V] = v
+        if beam[B_PEAK] > peak_x:
+            peak_x = beam[B_PEAK]
+        sensor_push(beam, beam_tip(beam, xm))
     fs[F_PEAK_V] = peak_v
     if peak_x > fs[F_PEAK_X]:
         fs[F_PEAK_X] = peak_x
@@ -242,7 +260,9 @@ def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float
         return fs[F_LAST_Y], DS_NO_DATA
     if _fault_active(fs, _ERROR, tick):
         return math.nan, DS_SENSOR_ERROR
-    y = sensor_sample(fs[F_X], fs[F_ENV + S_NOISE], fs[F_ENV + S_RESOLUTION])
+    beam = fs[F_BEAM : F_BEAM + B_SIZE]
+    reported = sensor_value(beam, fs[F_ENV + S_LATENCY], int(fs[F_ENV + S_AVERAGE]))
+    y = sensor_sample(reported, fs[F_ENV + S_NOISE], fs[F_ENV + S_RESOLUTION])
     if _fault_active(fs, _NAN, tick):
         y = math.nan
     if _fault_active(fs, _STUCK, tick):
@@ -255,13 +275,10 @@ def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float
 
 @kernel
 def sim_write_voltage(fs: np.ndarray, is_: np.ndarray, slot: int, volts: float) -> int:
-    """The driver contract's write: the voltage acts from now (delay 0) or the next slot."""
+    """The driver contract's write: the voltage acts from now, or after the output delay."""
     if _fault_active(fs, _WRITE_FAIL, is_[I_TICK] - 1):
         return DS_WRITE_FAILED
-    if fs[F_ENV + S_DELAY] == 0.0:
-        fs[F_V_NOW] = volts
-    else:
-        fs[F_V_NEXT] = volts
+    fs[F_WRITTEN] = volts
     return DS_OK
 
 
@@ -300,15 +317,19 @@ class SimDriver(Driver):
 
     def open(self) -> None:
         plant = modal_model(self._plant)
-        check_substeps(plant, self._cfg.loop.dt_s, self._options.substeps)
+        dt = self._cfg.loop.dt_s
+        check_substeps(plant, dt, self._options.substeps)
         fs = np.zeros(F_SIZE)
-        fs[F_X] = self._options.start_um * 1e-6
-        fs[F_LAST_Y] = fs[F_X]
-        fs[F_DT] = self._cfg.loop.dt_s
-        fs[F_PEAK_X] = abs(fs[F_X])
+        start_m = self._options.start_um * 1e-6
+        fs[F_LAST_Y] = start_m
+        fs[F_DT] = dt
+        fs[F_PEAK_X] = abs(start_m)
         fs[F_MARK_TICK] = _NEVER
-        fs[F_ENV : F_ENV + S_SIZE] = environment_array(self._cfg, self._options)
+        fs[F_ENV : F_ENV + S_SIZE] = environment_array(self._cfg, self._options, plant)
         fs[F_MODEL : F_MODEL + M_SIZE] = plant.kernel_array()
+        fs[F_BEAM : F_BEAM + B_SIZE] = beam_state(plant, start_m)
+        fs[F_XM : F_XM + X_SIZE] = beam_array(plant, dt, self._options)
+        self._plant_model = plant
         fs[F_FAULTS::3][: len(FAULT_KINDS)] = _NEVER
         istate = np.zeros(I_SIZE, dtype=np.int64)
         istate[I_SEED] = self._options.seed
@@ -331,8 +352,9 @@ class SimDriver(Driver):
 
     def safe(self) -> None:
         self._require_open()
-        self.fstate[F_V_NOW] = 0.0
-        self.fstate[F_V_NEXT] = 0.0
+        self.fstate[F_WRITTEN] = 0.0
+        self.fstate[F_BEAM + B_QUEUE : F_BEAM + B_QUEUE + B_QUEUE_N] = 0.0
+        self.fstate[F_ACTING] = 0.0
 
     def close(self) -> None:
         self._opened = False
@@ -380,7 +402,7 @@ class SimDriver(Driver):
         """Start both peaks afresh: |x| from the beam's position now, the voltage from 0.
         Meant for a stopped loop; while it runs, a reset may be lost to a read in flight."""
         self._require_open()
-        self.fstate[F_PEAK_X] = abs(self.fstate[F_X])
+        self.fstate[F_PEAK_X] = abs(self.position_m)
         self.fstate[F_PEAK_V] = 0.0
         self.fstate[F_PEAK_X_BEFORE] = self.fstate[F_PEAK_X]
         self.fstate[F_PEAK_X_AFTER] = 0.0
@@ -408,13 +430,19 @@ class SimDriver(Driver):
 
     @property
     def position_m(self) -> float:
-        """The true tip position (what the sensor would see without noise)."""
-        return float(self.fstate[F_X])
+        """The true tip position now: every mode (what the sensor would see without noise,
+        latency or averaging)."""
+        b = self.fstate[F_BEAM : F_BEAM + B_SIZE]
+        n = int(self.fstate[F_XM + X_N])
+        return float(b[B_X] + sum(b[B_HIGH + 2 * j] for j in range(n)))
 
     @property
     def output_v(self) -> float:
-        """The commanded voltage the simulated amplifier holds now."""
-        return float(self.fstate[F_V_NOW])
+        """The commanded voltage the simulated amplifier holds now: the last one written,
+        or with an output delay the one whose turn comes next."""
+        if self.fstate[F_ENV + S_DELAY] == 0.0:
+            return float(self.fstate[F_WRITTEN])
+        return float(self.fstate[F_BEAM + B_QUEUE])
 
     def _require_open(self) -> None:
         if not self._opened:

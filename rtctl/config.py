@@ -28,11 +28,13 @@ __all__ = [
     "ControllerConfig",
     "DriverConfig",
     "Dynamics",
+    "HigherMode",
     "LimitsConfig",
     "LoopConfig",
     "ModelConfig",
     "RealtimeConfig",
     "RtctlConfig",
+    "SensorTiming",
     "ServiceConfig",
     "load_config",
     "load_model",
@@ -81,11 +83,84 @@ class Dynamics:
 
 
 @dataclass(frozen=True)
+class HigherMode:
+    """One linear bending mode above the first (``[[higher_modes]]``), in tip terms.
+
+    ``static_tip_ratio`` is the mode's static tip deflection per volt relative to mode 1's,
+    signed: for this beam mode 2 gives +0.088 and mode 3 +0.019 (docs/plant.md derives them).
+    """
+
+    freq_rad_s: float = num(16526.0, unit="rad/s", gt=0, le=1e7, doc="natural frequency")
+    damping_ratio: float = num(0.01, gt=0, lt=1, doc="modal damping ratio")
+    static_tip_ratio: float = num(
+        0.088, ge=-10, le=10, doc="static tip deflection per volt relative to mode 1's, signed"
+    )
+
+
+MOVING_AVERAGE_VALUES = (1, 2, 4, 8, 16, 32, 64, 128)  # the ILD2300's moving-average settings
+
+
+@dataclass(frozen=True)
+class SensorTiming:
+    """When the position sensor's value was taken (``[sensor]`` of a plant description).
+
+    The value reported at sample k is the mean of the tip over the ``moving_average_values``
+    measuring cycles ending at (k - latency_samples) dt: the optoNCDT 2300 reports each value
+    about two cycles after it was taken, and averages over 1-128 values (its
+    AVERAGE_TYPE MOVING setting, powers of two). A controller model compensates what it
+    declares here (docs/controller.md).
+    """
+
+    latency_samples: float = num(
+        0.0, unit="samples", ge=0, le=8, doc="age of a value when reported (fractional allowed)"
+    )
+    moving_average_values: int = num(
+        1, integer=True, ge=1, le=128, doc="moving average over this many values (1, 2, 4..128)"
+    )
+
+    def __post_init__(self) -> None:
+        if self.moving_average_values not in MOVING_AVERAGE_VALUES:
+            raise ConfigError(
+                "moving_average_values",
+                f"{self.moving_average_values}: allowed "
+                + ", ".join(map(str, MOVING_AVERAGE_VALUES)),
+            )
+
+    @property
+    def total_latency_samples(self) -> float:
+        """The value's mean age: the latency plus the moving average's (N - 1)/2."""
+        return self.latency_samples + 0.5 * (self.moving_average_values - 1)
+
+
+MAX_MODES = 5
+
+
+@dataclass(frozen=True)
 class ModelConfig:
-    """A plant description: what the controller believes, or what the simulator is."""
+    """A plant description: what the controller believes, or what the simulator is.
+
+    The plant has ``modes`` bending modes: mode 1 is the paper's nonlinear single-mode
+    equation (21); modes 2.. are linear, taken from ``[[higher_modes]]`` in order where
+    given and otherwise derived from the clamped-free beam of ``[actuator]``. Listing more
+    higher modes than ``modes - 1`` raises ``modes`` to match.
+    """
 
     actuator: Actuator = field(default_factory=Actuator)
     dynamics: Dynamics = field(default_factory=Dynamics)
+    modes: int = num(1, integer=True, ge=1, le=MAX_MODES, doc="bending modes in the plant")
+    higher_modes: tuple[HigherMode, ...] = ()
+    sensor: SensorTiming = field(default_factory=SensorTiming)
+
+    def __post_init__(self) -> None:
+        if len(self.higher_modes) > MAX_MODES - 1:
+            raise ConfigError(
+                "higher_modes", f"{len(self.higher_modes)} given: allowed at most {MAX_MODES - 1}"
+            )
+
+    @property
+    def mode_count(self) -> int:
+        """How many modes the plant has: ``modes``, or more if [[higher_modes]] lists more."""
+        return max(self.modes, 1 + len(self.higher_modes))
 
 
 @dataclass(frozen=True)
@@ -151,7 +226,11 @@ class LoopConfig:
 
     rate_hz: float = num(20000.0, unit="Hz", ge=100, le=200000, doc="sample rate")
     computation_delay_samples: int = num(
-        0, integer=True, ge=0, le=1, doc="0: the new voltage applies at once; 1: a sample later"
+        0,
+        integer=True,
+        ge=0,
+        le=3,
+        doc="output delay: the new voltage applies this many samples later (0: at once)",
     )
     spin_margin_us: float = num(
         20.0, unit="us", ge=0, le=1000, doc="sleep until this long before a deadline, then spin"

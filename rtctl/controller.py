@@ -15,6 +15,7 @@ from rtctl.kernels.layout import (
     C_H,
     C_K,
     C_LAMBDA,
+    C_LATENCY,
     C_PHI,
     C_SIZE,
     C_VMAX,
@@ -39,4 +40,5 @@ def gain_array(cfg: RtctlConfig, model: ModalModel) -> np.ndarray:
     c[C_DV] = cfg.limits.slew_v_per_s * cfg.loop.dt_s
     c[C_DT] = cfg.loop.dt_s
     c[C_DELAY] = cfg.loop.computation_delay_samples
+    c[C_LATENCY] = model.total_latency_samples
     return c

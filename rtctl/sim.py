@@ -28,6 +28,8 @@ from rtctl.simenv import (
     DisturbanceConfig,
     PlantEnvironment,
     SensorConfig,
+    beam_array,
+    beam_state,
     check_substeps,
     environment_array,
 )
@@ -87,15 +89,15 @@ def simulate(
     check_substeps(plant_model, cfg.loop.dt_s, sim.substeps)
     n = round(sim.seconds * cfg.loop.rate_hz)
     trace = np.zeros((n, len(TRACE_COLUMNS)))
-    state = np.array([traj.offset_um * 1e-6, 0.0])  # at rest where the reference starts
     closed_loop(
         n,
-        state,
+        beam_state(plant_model, traj.offset_um * 1e-6),  # at rest where the reference starts
         plant_model.kernel_array(),
+        beam_array(plant_model, cfg.loop.dt_s, sim),
         model.kernel_array(),
         gain_array(cfg, model),
         reference_pair(ref),
-        environment_array(cfg, sim),
+        environment_array(cfg, sim, plant_model),
         np.zeros(O_SIZE),
         sim.seed,
         trace,

@@ -14,16 +14,30 @@ import numpy as np
 
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import (
+    B_COUNT,
+    B_RING,
+    B_RING_N,
+    B_SIZE,
+    B_X,
+    S_AVERAGE,
     S_DELAY,
     S_DIST_AMP,
     S_DIST_FREQ,
     S_DIST_OFFSET,
     S_GAIN_RATIO,
+    S_LATENCY,
     S_NOISE,
     S_OUT_LIMIT,
     S_RESOLUTION,
     S_SIZE,
     S_SUBSTEPS,
+    X_AMP_E,
+    X_AMP_EH,
+    X_MAX_MODES,
+    X_MODE_STRIDE,
+    X_MODES,
+    X_N,
+    X_SIZE,
 )
 from rtctl.schema import num, text
 
@@ -35,6 +49,8 @@ __all__ = [
     "PlantEnvironment",
     "SensorConfig",
     "SimDriverConfig",
+    "beam_array",
+    "beam_state",
     "check_substeps",
     "environment_array",
 ]
@@ -68,12 +84,16 @@ class PlantEnvironment:
     amplifier_gain_ratio: float = num(
         1.0, gt=0, le=10, doc="actual amplifier gain / configured gain (a gain error)"
     )
+    amplifier_bandwidth_hz: float = num(
+        0.0, unit="Hz", ge=0, le=1e7, doc="the amplifier's first-order pole (0: ideal)"
+    )
     sensor: SensorConfig = field(default_factory=SensorConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
 
-def environment_array(cfg: Any, sim: PlantEnvironment) -> np.ndarray:
-    """The sensor/amplifier/disturbance/delay settings as the closed_loop kernel reads them."""
+def environment_array(cfg: Any, sim: PlantEnvironment, plant: ModalModel) -> np.ndarray:
+    """The sensor/amplifier/disturbance/delay settings as the closed_loop kernel reads them;
+    the sensor's timing is the plant's ([sensor] of its description)."""
     env = np.zeros(S_SIZE)
     env[S_RESOLUTION] = sim.sensor.resolution_nm * 1e-9
     env[S_NOISE] = sim.sensor.noise_nm_rms * 1e-9
@@ -84,7 +104,65 @@ def environment_array(cfg: Any, sim: PlantEnvironment) -> np.ndarray:
     env[S_DIST_OFFSET] = sim.disturbance.offset_v
     env[S_DELAY] = cfg.loop.computation_delay_samples
     env[S_SUBSTEPS] = sim.substeps
+    env[S_LATENCY] = plant.sensor_latency_samples
+    env[S_AVERAGE] = plant.moving_average_values
     return env
+
+
+def beam_state(plant: ModalModel, tip_m: float) -> np.ndarray:
+    """A beam at rest with its tip at ``tip_m`` (layout B_*): mode 1 holds the offset,
+    the higher modes are at rest, and the sensor's past is that position."""
+    b = np.zeros(B_SIZE)
+    b[B_X] = tip_m
+    b[B_RING : B_RING + B_RING_N] = tip_m
+    b[B_COUNT] = 1.0
+    return b
+
+
+def beam_array(plant: ModalModel, dt_s: float, sim: PlantEnvironment) -> np.ndarray:
+    """The higher modes and the amplifier's pole as exact maps over one RK4 substep
+    (layout X_*, read by rtctl.kernels.beam)."""
+    x = np.zeros(X_SIZE)
+    h = dt_s / sim.substeps
+    a = 2.0 * math.pi * sim.amplifier_bandwidth_hz
+    if a > 0.0:
+        x[X_AMP_E] = math.exp(-a * h)
+        x[X_AMP_EH] = math.exp(-0.5 * a * h)
+    modes = plant.higher_modes[:X_MAX_MODES]
+    x[X_N] = len(modes)
+    for j, mode in enumerate(modes):
+        w = mode.freq_rad_s
+        # State (x, v, gap, held): the input is held + gap, the gap decaying at the pole.
+        aug = np.array(
+            [
+                [0.0, 1.0, 0.0, 0.0],
+                [-(w**2), -2.0 * mode.damping_ratio * w, 1.0, 1.0],
+                [0.0, 0.0, -a, 0.0],
+                [0.0, 0.0, 0.0, 0.0],
+            ]
+        )
+        aug[1, 2:] *= mode.b_tip_m_s2_per_v
+        phi = expm(aug * h)
+        k = X_MODES + X_MODE_STRIDE * j
+        x[k : k + 4] = phi[:2, :2].ravel()
+        x[k + 4 : k + 6] = phi[:2, 3]
+        x[k + 6 : k + 8] = phi[:2, 2]
+    return x
+
+
+def expm(a: np.ndarray) -> np.ndarray:
+    """The matrix exponential by scaling and squaring a Taylor series (small matrices)."""
+    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    scaled = a / 2.0**squarings
+    term = np.eye(a.shape[0])
+    out = term.copy()
+    for i in range(1, 20):
+        term = term @ scaled / i
+        out = out + term
+    for _ in range(squarings):
+        out = out @ out
+    return out
 
 
 def check_substeps(plant: ModalModel, dt_s: float, substeps: int) -> None:

@@ -86,7 +86,7 @@ def test_save_writes_the_trace_with_units(
             "trajectory.amplitude_um (--amplitude-um): -5.0 is out of range",
         ),
         (["--freq-rad-s", "30000"], "freq_rad_s (--freq-rad-s): 30000 rad/s is too fast"),
-        (["--delay-samples", "2"], "loop.computation_delay_samples (--delay-samples)"),
+        (["--delay-samples", "4"], "loop.computation_delay_samples (--delay-samples)"),
         (["--noise-nm", "nan"], "sim.sensor.noise_nm_rms (--noise-nm)"),
         (["--seconds", "0.01"], "sim.seconds (--seconds): 0.01 s holds only 0.0 steady-state"),
         (["--kind", "hold", "--offset-um", "300"], "trajectory.offset_um (--offset-um): peak"),

@@ -31,6 +31,7 @@ from rtctl.model import modal_model
 from rtctl.reference import SineComponent, Trajectory, reference_array, reference_pair
 from rtctl.schema import replace
 from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, environment_array, simulate
+from rtctl.simenv import beam_array, beam_state
 
 TABLE3 = [
     (20.0, 2500.0, 5.6),
@@ -93,16 +94,17 @@ def _kernel_run(
     c = gain_array(cfg, model)
     for index, value in c_overrides.items():
         c[index] = value
-    plant = modal_model(mismatched_plant(cfg.model, DECLARED)).kernel_array()
+    plant = modal_model(mismatched_plant(cfg.model, DECLARED))
     trace = np.zeros((ticks, len(TRACE_COLUMNS)))
     closed_loop(
         ticks,
-        np.zeros(2),
-        plant,
+        beam_state(plant, 0.0),
+        plant.kernel_array(),
+        beam_array(plant, cfg.loop.dt_s, SimConfig()),
         model.kernel_array(),
         c,
         reference_pair(reference_array(traj, cfg.loop.rate_hz)),
-        environment_array(cfg, SimConfig()),
+        environment_array(cfg, SimConfig(), plant),
         np.zeros(O_SIZE),
         0,
         trace,

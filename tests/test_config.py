@@ -58,7 +58,7 @@ def test_defaults_are_the_papers_values() -> None:
         (
             {"loop": {"computation_delay_samples": True}},
             "loop.computation_delay_samples",
-            "an integer in [0, 1]",
+            "an integer in [0, 3]",
         ),
         ({"loop": {"computation_delay_samples": 0.5}}, "loop.computation_delay_samples", "integer"),
         ({"loop": 3}, "loop", "expected a table"),

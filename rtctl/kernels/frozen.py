@@ -18,7 +18,7 @@ __all__ = ["freeze_gains", "freeze_model"]
 
 # The literal tuples below must list every index: a new layout entry must be added here.
 assert M_SIZE == 6, "freeze_model lists M_SIZE entries"
-assert C_SIZE == 10, "freeze_gains lists C_SIZE entries"
+assert C_SIZE == 11, "freeze_gains lists C_SIZE entries"
 
 
 @kernel
@@ -30,4 +30,4 @@ def freeze_model(m: np.ndarray) -> tuple[float, float, float, float, float, floa
 @kernel
 def freeze_gains(c: np.ndarray) -> tuple[float, ...]:
     """The gain array (layout C_*) as a tuple."""
-    return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9])
+    return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10])

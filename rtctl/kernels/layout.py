@@ -32,8 +32,9 @@ C_VMIN = 5  # voltage limits, V
 C_VMAX = 6
 C_DV = 7  # largest voltage change per sample, V
 C_DT = 8  # sample period, s
-C_DELAY = 9  # computation delay the law compensates, samples (0 or 1)
-C_SIZE = 10
+C_DELAY = 9  # output delay the law compensates, samples (0..3)
+C_LATENCY = 10  # the sensor value's age the law compensates, samples (fractional)
+C_SIZE = 11
 
 # Observer state.
 O_W = 0  # observer internal state w, m/s
@@ -43,7 +44,9 @@ O_READY = 3  # 0 until the first sample initialised it
 O_Y2 = 4  # position two samples back, m
 O_PEAK = 5  # largest |position| along the last coast through skipped slots, m
 O_COAST_MISS = 6  # |where that coast ended - the sample found there|, m
-O_SIZE = 7
+O_HIST = 7  # the outputs issued by the last O_HIST_N ticks, newest first, V
+O_HIST_N = 12  # covers the longest compensated latency (3 + 8 samples) plus one
+O_SIZE = O_HIST + O_HIST_N
 
 # Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform
 # table (samples and the periodic cubic spline's second derivatives). References come in
@@ -123,9 +126,34 @@ S_OUT_LIMIT = 3  # amplifier output saturation, V
 S_DIST_AMP = 4  # matched disturbance amplitude, equivalent plant volts
 S_DIST_FREQ = 5  # its frequency, rad/s
 S_DIST_OFFSET = 6  # its constant part, V
-S_DELAY = 7  # computation delay, samples (0 or 1)
+S_DELAY = 7  # output delay, samples (0..3)
 S_SUBSTEPS = 8  # RK4 substeps per sample
-S_SIZE = 9
+S_LATENCY = 9  # sensor latency, samples (fractional)
+S_AVERAGE = 10  # the sensor's moving average, values
+S_SIZE = 11
+
+# The simulated beam's higher modes and amplifier pole, as exact per-substep maps (built
+# by rtctl.simenv.beam_array for one substep length h).
+X_AMP_E = 0  # exp(-a h) of the amplifier's pole a (0: an ideal amplifier)
+X_AMP_EH = 1  # exp(-a h / 2)
+X_N = 2  # number of higher modes
+X_MODES = 3  # per mode: A (2x2, row-major), B for the held input, B for the pole's decay
+X_MODE_STRIDE = 8
+X_MAX_MODES = 4
+X_SIZE = X_MODES + X_MODE_STRIDE * X_MAX_MODES
+
+# The simulated beam's state (float64, rtctl.kernels.beam).
+B_X = 0  # mode 1 tip displacement, m
+B_V = 1  # its velocity, m/s
+B_VA = 2  # the amplifier's output (before the disturbance), V
+B_HIGH = 3  # (x, v) of each higher mode in tip metres
+B_PEAK = B_HIGH + 2 * X_MAX_MODES  # largest |tip| over the substeps of the last period, m
+B_QUEUE = B_PEAK + 1  # outputs waiting for the output delay, oldest first, V
+B_QUEUE_N = 3
+B_COUNT = B_QUEUE + B_QUEUE_N  # tip samples pushed so far
+B_RING = B_COUNT + 1  # the tip at the last B_RING_N sample instants (the sensor's past)
+B_RING_N = 256
+B_SIZE = B_RING + B_RING_N
 
 # Paced loop: timing settings (int64 array).
 TM_PERIOD_NS = 0  # sample period

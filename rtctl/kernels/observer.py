@@ -17,7 +17,18 @@ from __future__ import annotations
 import numpy as np
 
 from rtctl.kernels.jit import inline_kernel, kernel
-from rtctl.kernels.layout import M_B, O_COAST_MISS, O_PEAK, O_READY, O_V, O_W, O_Y, O_Y2, Params
+from rtctl.kernels.layout import (
+    M_B,
+    O_COAST_MISS,
+    O_HIST,
+    O_PEAK,
+    O_READY,
+    O_V,
+    O_W,
+    O_Y,
+    O_Y2,
+    Params,
+)
 from rtctl.kernels.plant import drift, rk4_step
 
 __all__ = ["observer_coast", "observer_reset", "observer_step", "observer_step_euler"]
@@ -25,8 +36,9 @@ __all__ = ["observer_coast", "observer_reset", "observer_step", "observer_step_e
 
 @inline_kernel
 def observer_reset(o: np.ndarray) -> None:
-    """Forget the past: the next sample re-initialises the observer at zero velocity."""
-    o[:] = 0.0
+    """Forget the past: the next sample re-initialises the observer at zero velocity. The
+    record of issued outputs (O_HIST) stays: those outputs still act on the beam."""
+    o[:O_HIST] = 0.0
 
 
 @inline_kernel

@@ -187,7 +187,7 @@ from rtctl.kernels.observer import observer_reset
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
 from rtctl.kernels.smc import limit_voltage
-from rtctl.kernels.tick import degraded_tick, observe
+from rtctl.kernels.tick import degraded_tick, observe, push_output
 
 __all__ = ["control_load", "control_store", "paced_loop"]
 
@@ -639,6 +639,7 @@ def paced_loop(
             u = safe_v
             u_prev = safe_v
             live[LV_U] = safe_v
+        push_output(obs, u)  # the latency predictor's record of what was issued
         if tick + 1 >= window_end:
             window_end += tm[TM_WINDOW_TICKS]
             st[ST_WINDOW_MISSES] = 0

@@ -12,7 +12,7 @@ import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
 
-__all__ = ["plant_volts", "quantize", "sensor_sample"]
+__all__ = ["amplifier_target", "disturbance", "plant_volts", "quantize", "sensor_sample"]
 
 
 @inline_kernel
@@ -33,6 +33,23 @@ def sensor_sample(x: float, noise_std_m: float, quantum_m: float) -> float:
 
 
 @inline_kernel
+def amplifier_target(commanded_v: float, gain_ratio: float, output_limit_v: float) -> float:
+    """The amplifier's output for a commanded voltage: its actual gain, then its swing."""
+    volts = commanded_v * gain_ratio
+    if volts > output_limit_v:
+        return output_limit_v
+    if volts < -output_limit_v:
+        return -output_limit_v
+    return volts
+
+
+@inline_kernel
+def disturbance(amp_v: float, freq_rad_s: float, offset_v: float, t_s: float) -> float:
+    """The matched disturbance at time ``t_s``, in volts at the plant's input."""
+    return offset_v + amp_v * math.sin(freq_rad_s * t_s)
+
+
+@inline_kernel
 def plant_volts(
     commanded_v: float,
     gain_ratio: float,
@@ -44,9 +61,6 @@ def plant_volts(
 ) -> float:
     """The voltage the beam gets: the amplifier's actual gain and saturation applied to
     the commanded voltage, plus the matched disturbance at mid-interval ``t_mid_s``."""
-    volts = commanded_v * gain_ratio
-    if volts > output_limit_v:
-        volts = output_limit_v
-    elif volts < -output_limit_v:
-        volts = -output_limit_v
-    return volts + dist_offset_v + dist_amp_v * math.sin(dist_freq_rad_s * t_mid_s)
+    return amplifier_target(commanded_v, gain_ratio, output_limit_v) + disturbance(
+        dist_amp_v, dist_freq_rad_s, dist_offset_v, t_mid_s
+    )

@@ -3,11 +3,15 @@
 This is the function both the offline simulation and the paced loop call, so what the
 benchmarks and tests measure is what runs on the rig.
 
-With a one-sample computation delay the voltage computed now only acts from the next
-sample on, while the previous output acts until then. The law is then evaluated on the
-state predicted one sample ahead (the model integrated over that interval with the
-previous output) against the reference at that time: a model-based predictor that removes
-most of the delay's cost (docs/controller.md).
+With an output delay of D samples the voltage computed now only acts D samples later, and
+with a sensor latency of L samples the sample describes the beam L samples ago. The
+observer then runs on the late sample, with the voltage that acted on the beam at that
+time (from the tick's own record of the outputs it issued, O_HIST), and the state is
+propagated by the model over the L + D samples to when the new output starts acting, with
+the outputs that act meanwhile. The law is evaluated on that predicted state against the
+reference at that time: a model-based predictor that removes most of the latency's cost
+(docs/controller.md). With L = 0 and D <= 1 this is the one-step predictor of earlier
+releases, computed from the ``applied_volts`` and ``u_prev`` arguments.
 
 A non-finite sample, or a non-finite observer state or law output, never reaches the
 amplifier and never poisons the observer: the tick outputs 0 V at once (the amplifier's
@@ -26,10 +30,13 @@ from rtctl.kernels.layout import (
     C_DELAY,
     C_DT,
     C_H,
+    C_LATENCY,
     F_BAD_SAMPLE,
     F_BAD_STATE,
     F_CLAMPED,
     F_SLEWED,
+    O_HIST,
+    O_HIST_N,
     Params,
 )
 from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
@@ -37,7 +44,13 @@ from rtctl.kernels.plant import rk4_step
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.smc import limit_voltage, smc_voltage
 
-__all__ = ["control_tick", "degraded_tick", "feedforward_voltage", "observe"]
+__all__ = [
+    "control_tick",
+    "degraded_tick",
+    "feedforward_voltage",
+    "observe",
+    "push_output",
+]
 
 
 @inline_kernel
@@ -59,7 +72,7 @@ def feedforward_voltage(t: float, hold_s: float, refs: np.ndarray, c: Params, m:
     the slots' midpoints. A held sine sample lags by half the hold; its mean does not, and
     over a hold longer than the period it tends to the reference's own mean."""
     dt = c[C_DT]
-    t0 = t + dt if c[C_DELAY] != 0.0 else t
+    t0 = t + c[C_DELAY] * dt
     n = max(1, min(64, int(hold_s / dt + 0.5)))
     h = hold_s / n
     total = 0.0
@@ -68,6 +81,44 @@ def feedforward_voltage(t: float, hold_s: float, refs: np.ndarray, c: Params, m:
         u, _ = smc_voltage(xd, vd, xd, vd, ad, c, m)
         total += u
     return total / n
+
+
+@inline_kernel
+def push_output(obs: np.ndarray, volts: float) -> None:
+    """Record the output this tick issued (the latency predictor's history, newest first)."""
+    for i in range(O_HIST_N - 1, 0, -1):
+        obs[O_HIST + i] = obs[O_HIST + i - 1]
+    obs[O_HIST] = volts
+
+
+@inline_kernel
+def _issued(obs: np.ndarray, age: int) -> float:
+    """The output issued ``age`` >= 1 ticks before this one (the oldest kept if older)."""
+    return obs[O_HIST + min(age, O_HIST_N) - 1]
+
+
+@inline_kernel
+def _predicted_state(
+    dt: float, y: float, obs: np.ndarray, c: Params, m: Params
+) -> tuple[float, float, float]:
+    """The latency predictor: the observer on a sample L samples old, then the model over
+    the L + D samples to when this tick's output starts acting. Returns (x, v) predicted
+    then and the velocity estimate at the sample."""
+    latency = c[C_LATENCY]
+    delay = int(c[C_DELAY])
+    n = int(latency)
+    f = latency - n
+    # What acted on the beam between the sample before this one and this one: the output
+    # issued n + 1 + D ticks ago, and for a fractional L the one before it for the part f.
+    held = (1.0 - f) * _issued(obs, n + 1 + delay) + f * _issued(obs, n + 2 + delay)
+    v_hat = observe(obs, y, held, dt, c, m)
+    x = y
+    v = v_hat
+    if f > 0.0:
+        x, v = rk4_step(x, v, _issued(obs, n + 1 + delay), f * dt, m)
+    for age in range(n + delay, 0, -1):
+        x, v = rk4_step(x, v, _issued(obs, age), dt, m)
+    return x, v, v_hat
 
 
 @inline_kernel
@@ -94,6 +145,16 @@ def control_tick(
     if not math.isfinite(y):
         observer_reset(obs)
         return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
+    if c[C_LATENCY] != 0.0 or c[C_DELAY] > 1.0:
+        x_ahead, v_ahead, v_hat = _predicted_state(dt, y, obs, c, m)
+        xd1, vd1, ad1 = reference_at(t + c[C_DELAY] * dt, refs)
+        u, s = smc_voltage(x_ahead, v_ahead, xd1, vd1, ad1, c, m)
+        xd = reference_at(t, refs)[0]
+        if not (math.isfinite(u) and math.isfinite(v_hat)):
+            observer_reset(obs)
+            return 0.0, s, xd, v_hat, F_BAD_STATE
+        volts, flags = limit_voltage(u, u_prev, c)
+        return volts, s, xd, v_hat, flags
     v_hat = observe(obs, y, applied_volts, dt, c, m)
     if c[C_DELAY] == 0.0:
         xd, vd, ad = reference_at(t, refs)
