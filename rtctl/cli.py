@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rtctl import cli_identify, cli_service, cli_telemetry
+from rtctl import cli_identify, cli_margins, cli_service, cli_telemetry
 from rtctl.cli_common import apply_model_option, realtime_option
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model, load_toml
 from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
@@ -24,7 +24,8 @@ from rtctl.sim import SimConfig, json_safe, simulate
 
 __all__ = ["main"]
 
-# CLI option -> dotted path inside {"config", "trajectory", "sim"}
+# CLI option -> dotted path inside {"config", "trajectory", "sim", "plant"}; "plant" options
+# change the simulated plant (the controller's model unless --plant or [plant] give one).
 _SIM_OPTIONS: dict[str, tuple[str, type]] = {
     "kind": ("trajectory.kind", str),
     "amplitude_um": ("trajectory.amplitude_um", float),
@@ -41,7 +42,12 @@ _SIM_OPTIONS: dict[str, tuple[str, type]] = {
     "disturbance_v": ("sim.disturbance.amplitude_v", float),
     "disturbance_freq_rad_s": ("sim.disturbance.freq_rad_s", float),
     "amplifier_gain_ratio": ("sim.amplifier_gain_ratio", float),
+    "amplifier_bandwidth_hz": ("sim.amplifier_bandwidth_hz", float),
     "delay_samples": ("config.loop.computation_delay_samples", int),
+    # The simulated plant's (not the controller's model's): what a real beam has.
+    "modes": ("plant.modes", int),
+    "sensor_latency_samples": ("plant.sensor.latency_samples", float),
+    "moving_average_values": ("plant.sensor.moving_average_values", int),
 }
 
 
@@ -92,6 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     cli_service.add_parsers(sub)
     cli_telemetry.add_parsers(sub)
     cli_identify.add_parsers(sub)
+    cli_margins.add_parsers(sub)
     return p
 
 
@@ -159,6 +166,8 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
         plant = load_model(args.plant)
     elif "plant" in scenario:
         plant = build(ModelConfig, scenario["plant"], "plant")
+    if "plant" in over:
+        plant = replace(plant or cfg.model, over["plant"], "plant")
     return cfg, traj, sim, plant
 
 
@@ -170,12 +179,20 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.json:
         doc = {"metrics": result.metrics.as_dict(), **result.meta}
         print(json.dumps(json_safe(doc), indent=2, allow_nan=False))
-    else:
-        print(
-            format_sim(
-                cfg, traj, sim, args.plant or ("scenario [plant]" if plant else None), result
-            )
-        )
+        return 0
+    # The plant's label: --plant's file, the scenario's [plant] or the controller's model,
+    # with the plant options (--modes, ...) that changed it.
+    label: str | None = str(args.plant) if args.plant else None
+    if label is None and plant is not None and args.scenario:
+        label = "scenario [plant]" if "plant" in load_toml(args.scenario) else None
+    changes = [
+        f"--{opt.replace('_', '-')} {getattr(args, opt):g}"
+        for opt, (path, _) in _SIM_OPTIONS.items()
+        if path.startswith("plant.") and getattr(args, opt, None) is not None
+    ]
+    if changes:
+        label = f"{label or 'the controller model'} with {' '.join(changes)}"
+    print(format_sim(cfg, traj, sim, label, result))
     return 0
 
 
@@ -273,6 +290,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         **cli_service.HANDLERS,
         **cli_telemetry.HANDLERS,
         **cli_identify.HANDLERS,
+        **cli_margins.HANDLERS,
     }
     try:
         return handlers[args.command](args)

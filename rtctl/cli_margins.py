@@ -1,0 +1,130 @@
+"""``rtctl margins``: the sampled loop's stability margins (rtctl.margins), and the
+load-time warning ``rtctl sim`` and ``rtctl serve`` print when the delay margin is thin."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from rtctl.cli_common import apply_model_option
+from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
+from rtctl.errors import RtctlError
+from rtctl.reference import Trajectory
+from rtctl.schema import build, replace, to_dict
+
+__all__ = ["HANDLERS", "add_parsers", "format_margins", "margin_warning"]
+
+MIN_DELAY_MARGIN_SAMPLES = 1.0
+
+
+def add_parsers(sub: Any) -> None:
+    p = sub.add_parser("margins", help="gain, phase and delay margins of the loop on a trajectory")
+    p.add_argument("--config", type=Path, help="rtctl TOML config (controller, model, loop)")
+    p.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
+    p.add_argument("--plant", type=Path, help="plant TOML in the model schema (default: the model)")
+    p.add_argument("--amplitude-um", type=float, help="trajectory.amplitude_um")
+    p.add_argument("--freq-rad-s", type=float, help="trajectory.freq_rad_s")
+    p.add_argument("--modes", type=int, help="plant.modes")
+    p.add_argument("--sensor-latency-samples", type=float, help="plant.sensor.latency_samples")
+    p.add_argument("--delay-samples", type=int, help="config.loop.computation_delay_samples")
+    p.add_argument("--points", type=int, default=8, help="points per period (default 8)")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def _inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, ModelConfig]:
+    cfg = apply_model_option(load_config(args.config), args.model)
+    if args.delay_samples is not None:
+        cfg = replace(cfg, {"loop": {"computation_delay_samples": args.delay_samples}})
+    traj_data = to_dict(cfg.trajectory)
+    for opt, key in (("amplitude_um", "amplitude_um"), ("freq_rad_s", "freq_rad_s")):
+        if getattr(args, opt) is not None:
+            traj_data[key] = getattr(args, opt)
+    traj = build(Trajectory, traj_data, "trajectory")
+    plant = load_model(args.plant) if args.plant else cfg.model
+    over: dict[str, Any] = {}
+    if args.modes is not None:
+        over["modes"] = args.modes
+    if args.sensor_latency_samples is not None:
+        over["sensor"] = {"latency_samples": args.sensor_latency_samples}
+    if over:
+        plant = replace(plant, over, "plant")
+    return cfg, traj, plant
+
+
+def _fmt(value: float, unit: str, digits: int = 2) -> str:
+    return "inf" if math.isinf(value) else f"{value:.{digits}f}{unit}"
+
+
+def format_margins(m: Any) -> str:
+    """One screen: the worst margins, then each point."""
+    t = m.trajectory
+    verdict = "stable" if m.stable else f"UNSTABLE (spectral radius {m.spectral_radius:.4f} >= 1)"
+    rows = [
+        f"rtctl margins: {t['kind']} {t['amplitude_um']:g} um at {t['freq_rad_s']:g} rad/s; "
+        f"the loop frozen at {len(m.points)} points of its steady state",
+        f"verdict          {verdict}",
+        f"gain margin      {_fmt(m.gain_margin_db, ' dB')}",
+        f"phase margin     {_fmt(m.phase_margin_deg, ' deg', 1)}",
+        f"delay margin     {_fmt(m.delay_margin_samples, ' samples')}"
+        + ("  (under one sample)" if m.delay_margin_samples < MIN_DELAY_MARGIN_SAMPLES else ""),
+        f"peak sensitivity {m.peak_sensitivity:.2f}  (|1/(1+L)|, worst point)",
+        "  t (ms)   tip (um)   GM (dB)   PM (deg)   wc (rad/s)   DM (samples)   Ms    radius",
+    ]
+    for p in m.points:
+        rows.append(
+            f"  {p.t_s * 1e3:6.2f}   {p.tip_um:8.2f}   {_fmt(p.gain_margin_db, ''):>7}   "
+            f"{_fmt(p.phase_margin_deg, '', 1):>8}   {p.crossover_rad_s:10.0f}   "
+            f"{_fmt(p.delay_margin_samples, ''):>12}   {p.peak_sensitivity:5.2f}  "
+            f"{p.spectral_radius:.4f}"
+        )
+    if not m.stable:
+        rows.append("  (an unstable frozen loop's margins are not margins: the loop diverges)")
+    return "\n".join(rows)
+
+
+def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None) -> str | None:
+    """A warning when the loop's delay margin on ``traj`` is under one sample (or it is
+    unstable there); None when it is fine or cannot be judged (not a sine)."""
+    from rtctl.margins import loop_margins
+
+    if traj.kind != "sine":
+        return None
+    try:
+        m = loop_margins(cfg, traj, plant, points=2)
+    except RtctlError:
+        return None
+    if not m.stable:
+        return (
+            f"the loop is predicted unstable on this plant (spectral radius "
+            f"{m.spectral_radius:.3f}); see rtctl margins"
+        )
+    if m.delay_margin_samples < MIN_DELAY_MARGIN_SAMPLES:
+        return (
+            f"the loop's delay margin is {m.delay_margin_samples:.2f} samples, under one: an "
+            "unmodelled sample of latency would destabilise it (rtctl margins)"
+        )
+    return None
+
+
+def _cmd_margins(args: argparse.Namespace) -> int:
+    from rtctl.margins import loop_margins
+
+    cfg, traj, plant = _inputs(args)
+    if not 1 <= args.points <= 64:
+        from rtctl.errors import ConfigError
+
+        raise ConfigError("points", f"{args.points}: allowed 1..64")
+    m = loop_margins(cfg, traj, plant, points=args.points)
+    if args.json:
+        from rtctl.sim import json_safe
+
+        print(json.dumps(json_safe(m.as_dict()), indent=2, allow_nan=False))
+    else:
+        print(format_margins(m))
+    return 0 if m.stable else 1
+
+
+HANDLERS = {"margins": _cmd_margins}
