@@ -4,9 +4,11 @@ The 20 kHz loop has a 50 us budget per sample and the offline studies run many s
 seconds, so both the per-tick cost and the compile/cache-load time matter. This script
 measures, on the machine it runs on:
 
-* ns per tick of rtctl.kernels.closedloop.closed_loop (reference, RK4 observer, SMC,
-  limits, 4-substep RK4 plant, trace row), with the arrays built exactly as
-  rtctl.sim.simulate builds them (default config, 20 um at 2500 rad/s, no sensor noise);
+* ns per tick of rtctl.kernels.closedloop.closed_loop (sensor ring push and lookup,
+  reference, RK4 observer, SMC, limits, output record and delay queue, 4-substep RK4 beam,
+  trace row), with the arrays built exactly as rtctl.sim.simulate builds them (default
+  config: the single-mode beam, ideal amplifier, no sensor latency; 20 um at 2500 rad/s, no
+  sensor noise);
 * the same tick in C (bench/tick_ref.c), built now with the system gcc and called through
   ctypes on the very same numpy arrays, its trace checked against numba's (same arithmetic,
   so the traces must agree to rounding; the script exits non-zero otherwise), plus two
@@ -55,6 +57,7 @@ from rtctl.model import modal_model
 from rtctl.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import replace
 from rtctl.sim import SensorConfig, SimConfig, environment_array, simulate
+from rtctl.simenv import beam_array, beam_state
 
 C_SOURCE = Path(__file__).resolve().with_name("tick_ref.c")
 # The kernels compile for the host CPU with fastmath={"contract"} (a*b+c may become one
@@ -110,8 +113,9 @@ class KernelInputs:
 
     n_ticks: int
     dt_s: float
-    plant_state: np.ndarray
+    beam: np.ndarray
     plant_m: np.ndarray
+    plant_x: np.ndarray
     model_m: np.ndarray
     gains: np.ndarray
     ref: np.ndarray
@@ -124,14 +128,15 @@ def build_inputs(cfg: RtctlConfig, sim: SimConfig) -> KernelInputs:
     traj = bench_trajectory()
     model = modal_model(cfg.model)
     plant = modal_model(cfg.model)
-    env = environment_array(cfg, sim)
+    env = environment_array(cfg, sim, plant)
     if env[S_NOISE] != 0.0:
         raise SystemExit("bench: sensor noise must be 0 (the C tick has no RNG)")
     return KernelInputs(
         n_ticks=round(sim.seconds * cfg.loop.rate_hz),
         dt_s=cfg.loop.dt_s,
-        plant_state=np.array([traj.offset_um * 1e-6, 0.0]),
+        beam=beam_state(plant, traj.offset_um * 1e-6),
         plant_m=plant.kernel_array(),
+        plant_x=beam_array(plant, cfg.loop.dt_s, sim),
         model_m=model.kernel_array(),
         gains=gain_array(cfg, model),
         ref=reference_pair(reference_array(traj, cfg.loop.rate_hz)),
@@ -160,7 +165,7 @@ def check_scenarios() -> dict[str, KernelInputs]:
 class RunBuffers:
     """The arrays a run mutates, fresh for every run so each starts from the same state."""
 
-    plant_state: np.ndarray
+    beam: np.ndarray
     obs: np.ndarray
     trace: np.ndarray
 
@@ -169,7 +174,7 @@ def fresh_buffers(inputs: KernelInputs) -> RunBuffers:
     """New mutable arrays. The trace is filled (NaN) here, not calloc'd, so that first-touch
     page faults land outside the timed call, and a row the kernel failed to write shows."""
     return RunBuffers(
-        plant_state=inputs.plant_state.copy(),
+        beam=inputs.beam.copy(),
         obs=np.zeros(O_SIZE),
         trace=np.full((inputs.n_ticks, len(TRACE_COLUMNS)), np.nan),
     )
@@ -186,8 +191,9 @@ def run_numba(inputs: KernelInputs) -> tuple[int, np.ndarray]:
     t0 = time.perf_counter_ns()
     closed_loop(
         inputs.n_ticks,
-        buf.plant_state,
+        buf.beam,
         inputs.plant_m,
+        inputs.plant_x,
         inputs.model_m,
         inputs.gains,
         inputs.ref,
@@ -226,7 +232,7 @@ def load_c_runner(lib_path: Path) -> Runner:
     out_vec = np.ctypeslib.ndpointer(dtype=np.float64, ndim=1, flags=["C_CONTIGUOUS", "WRITEABLE"])
     out_mat = np.ctypeslib.ndpointer(dtype=np.float64, ndim=2, flags=["C_CONTIGUOUS", "WRITEABLE"])
     fn = ctypes.CDLL(str(lib_path)).rtctl_closed_loop
-    fn.argtypes = [ctypes.c_long, out_vec, vec, vec, vec, vec, vec, out_vec, out_mat]
+    fn.argtypes = [ctypes.c_long, out_vec, vec, vec, vec, vec, vec, vec, out_vec, out_mat]
     fn.restype = ctypes.c_int
 
     def run(inputs: KernelInputs) -> tuple[int, np.ndarray]:
@@ -235,8 +241,9 @@ def load_c_runner(lib_path: Path) -> Runner:
         t0 = time.perf_counter_ns()
         rc = fn(
             inputs.n_ticks,
-            buf.plant_state,
+            buf.beam,
             inputs.plant_m,
+            inputs.plant_x,
             inputs.model_m,
             inputs.gains,
             ref,
@@ -246,7 +253,8 @@ def load_c_runner(lib_path: Path) -> Runner:
         )
         elapsed = time.perf_counter_ns() - t0
         if rc != 0:
-            raise SystemExit(f"bench: C closed loop refused the inputs (rc={rc})")
+            why = "sensor noise" if rc == -1 else "higher modes, amplifier pole or latency"
+            raise SystemExit(f"bench: C closed loop refused the inputs ({why}; rc={rc})")
         return elapsed, buf.trace
 
     return run

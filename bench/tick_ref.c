@@ -2,28 +2,37 @@
  *
  * This is the yardstick bench/kernels.py measures the numba kernels against, so it must do
  * the same arithmetic in the same order: every expression below mirrors one line of
- * rtctl/kernels/{plant,observer,smc,reference,tick,closedloop}.py (left-to-right evaluation,
- * no reassociation). Like the kernels (fastmath={"contract"}), gcc may fuse a*b+c into an
+ * rtctl/kernels/{plant,beam,observer,smc,reference,tick,closedloop}.py (left-to-right
+ * evaluation, no reassociation). Like the kernels (fastmath={"contract"}), gcc may fuse a*b+c into an
  * FMA (-ffp-contract=fast; only with -march=native is FMA available), so the traces agree
  * to rounding, not bit for bit.
  *
- * The array indices (M_*, C_*, O_*, R_*, S_*, REF_*) are not written here: bench/kernels.py
+ * The array indices (M_*, C_*, O_*, R_*, S_*, B_*, X_*, REF_*) are not written here: bench/kernels.py
  * passes them as -D flags taken from rtctl.kernels.layout and rtctl.kernels.closedloop, so
  * the two implementations cannot disagree about the layout.
  *
  * Sensor noise is not implemented (it would need numba's Mersenne Twister and Gaussian
  * transform to compare traces): rtctl_closed_loop refuses env[S_NOISE] > 0.
+ *
+ * The beam is the single-mode one with an ideal amplifier (beam.py's fast path: no higher
+ * modes, no amplifier pole), and the tick's latency predictor (C_LATENCY != 0 or C_DELAY >
+ * 1) is not written out either: rtctl_closed_loop refuses those inputs too. The per-tick
+ * work of that path is all here: the sensor's ring of past tips (push, then the lookup at
+ * the sensor's latency and averaging), the record of issued outputs (O_HIST, a shift
+ * register), the output delay queue and the beam's peak over the substeps.
  */
 
 #include <math.h>
 
 #if !defined(M_MU) || !defined(C_DT) || !defined(C_DELAY) || !defined(O_READY) \
     || !defined(O_Y2) || !defined(R_NCOMP) || !defined(S_SUBSTEPS) || !defined(REF_SINES) \
-    || !defined(TRACE_NCOL) || !defined(F_CLAMPED) || !defined(O_SIZE)
+    || !defined(TRACE_NCOL) || !defined(F_CLAMPED) || !defined(O_SIZE) || !defined(O_HIST_N) \
+    || !defined(B_RING_N) || !defined(B_QUEUE) || !defined(X_AMP_E) || !defined(S_AVERAGE) \
+    || !defined(C_LATENCY)
 #error "build through bench/kernels.py: the layout indices come from rtctl as -D flags"
 #endif
 
-/* plant.py: drift, acceleration, rk4_step, plant_step */
+/* plant.py: drift, acceleration, rk4_step */
 
 static inline double drift(double x, double v, const double *m)
 {
@@ -53,17 +62,107 @@ static inline void rk4_step(double x, double v, double volts, double h, const do
     *v_out = v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4);
 }
 
-static inline void plant_step(double *state, double volts, double dt, long substeps,
-                              const double *m)
+/* beam.py: beam_tip, beam_tip_velocity, beam_period (the single-mode path: no higher modes,
+ * an ideal amplifier), output_delay, sensor_push, _tip_back, _tip_at, sensor_value */
+
+static inline double beam_tip(const double *b, const double *xm)
+{
+    double x = b[B_X];
+    long n_high = (long)xm[X_N];
+    for (long j = 0; j < n_high; j++) {
+        x += b[B_HIGH + 2 * j];
+    }
+    return x;
+}
+
+static inline double beam_tip_velocity(const double *b, const double *xm)
+{
+    double v = b[B_V];
+    long n_high = (long)xm[X_N];
+    for (long j = 0; j < n_high; j++) {
+        v += b[B_HIGH + 2 * j + 1];
+    }
+    return v;
+}
+
+static inline void beam_period(double *b, double target_v, double disturbance_v, double dt,
+                               long substeps, const double *m)
 {
     double h = dt / (double)substeps;
-    double x = state[0];
-    double v = state[1];
+    double x = b[B_X];
+    double v = b[B_V];
+    double peak = 0.0;
+    double volts = target_v + disturbance_v;
     for (long i = 0; i < substeps; i++) {
         rk4_step(x, v, volts, h, m, &x, &v);
+        if (fabs(x) > peak) { /* NaN never compares greater: a NaN beam shows in B_X */
+            peak = fabs(x);
+        }
     }
-    state[0] = x;
-    state[1] = v;
+    b[B_X] = x;
+    b[B_V] = v;
+    b[B_VA] = target_v;
+    b[B_PEAK] = peak;
+}
+
+static inline double output_delay(double *b, double volts, long delay)
+{
+    if (delay <= 0) {
+        return volts;
+    }
+    double acting = b[B_QUEUE];
+    for (long i = 0; i < delay - 1; i++) {
+        b[B_QUEUE + i] = b[B_QUEUE + i + 1];
+    }
+    b[B_QUEUE + delay - 1] = volts;
+    return acting;
+}
+
+static inline void sensor_push(double *b, double tip_m)
+{
+    long n = (long)b[B_COUNT];
+    b[B_RING + n % B_RING_N] = tip_m;
+    b[B_COUNT] = (double)(n + 1);
+}
+
+static inline double tip_back(const double *b, long back)
+{
+    long n = (long)b[B_COUNT];
+    if (back > n - 1) {
+        back = n - 1;
+    }
+    return b[B_RING + (n - 1 - back) % B_RING_N]; /* n - 1 - back >= 0: C's % is Python's */
+}
+
+static inline double tip_at(const double *b, double age)
+{
+    long k = (long)age; /* age >= 0 */
+    double f = age - (double)k;
+    if (f == 0.0) {
+        return tip_back(b, k);
+    }
+    long j0 = k - 1 > 0 ? k - 1 : 0;
+    double s = age - (double)j0;
+    double p0 = tip_back(b, j0);
+    double p1 = tip_back(b, j0 + 1);
+    double p2 = tip_back(b, j0 + 2);
+    double p3 = tip_back(b, j0 + 3);
+    return -(s - 1.0) * (s - 2.0) * (s - 3.0) / 6.0 * p0
+           + s * (s - 2.0) * (s - 3.0) / 2.0 * p1
+           - s * (s - 1.0) * (s - 3.0) / 2.0 * p2
+           + s * (s - 1.0) * (s - 2.0) / 6.0 * p3;
+}
+
+static inline double sensor_value(const double *b, double latency, long n_average)
+{
+    if (n_average <= 1) {
+        return tip_at(b, latency);
+    }
+    double total = 0.0;
+    for (long i = 0; i < n_average; i++) {
+        total += tip_at(b, latency + (double)i);
+    }
+    return total / (double)n_average;
 }
 
 /* observer.py: _w_dot, observer_step (RK4; y at mid-sample from the quadratic through
@@ -208,14 +307,15 @@ static inline void reference_eval(double t, const double *r, double *xd, double 
     *ad = ddg * x + 2.0 * dg * dx + g * ddx;
 }
 
-/* tick.py: control_tick. Returns the limited voltage; s, xd (the reference at t), x2_hat
- * and the F_* flags through the pointers. With a computation delay the law acts on the state
- * predicted one sample ahead with the previous output, against the reference at t + dt. A
- * non-finite sample or state gives 0 V and resets the observer. */
+/* tick.py: control_tick (its L = 0, D <= 1 path), push_output. control_tick returns the
+ * limited voltage; s, xd (the reference at t), x2_hat and the F_* flags through the
+ * pointers. With a computation delay the law acts on the state predicted one sample ahead
+ * with the previous output, against the reference at t + dt. A non-finite sample or state
+ * gives 0 V and resets the observer (not its record of issued outputs, O_HIST). */
 
 static inline void observer_reset(double *o)
 {
-    for (long i = 0; i < O_SIZE; i++) {
+    for (long i = 0; i < O_HIST; i++) {
         o[i] = 0.0;
     }
 }
@@ -257,7 +357,15 @@ static inline double control_tick(double t, double y, double applied_volts, doub
     return limit_voltage(u, u_prev, c, flags);
 }
 
-/* closedloop.py: quantize, closed_loop */
+static inline void push_output(double *obs, double volts)
+{
+    for (long i = O_HIST_N - 1; i > 0; i--) {
+        obs[O_HIST + i] = obs[O_HIST + i - 1];
+    }
+    obs[O_HIST] = volts;
+}
+
+/* simplant.py: quantize, amplifier_target, disturbance; closedloop.py: closed_loop */
 
 static inline double quantize(double x, double quantum)
 {
@@ -267,49 +375,62 @@ static inline double quantize(double x, double quantum)
     return quantum * floor(x / quantum + 0.5);
 }
 
+static inline double amplifier_target(double commanded_v, double gain_ratio,
+                                      double output_limit_v)
+{
+    double volts = commanded_v * gain_ratio;
+    if (volts > output_limit_v) {
+        return output_limit_v;
+    }
+    if (volts < -output_limit_v) {
+        return -output_limit_v;
+    }
+    return volts;
+}
+
+static inline double disturbance(double amp_v, double freq_rad_s, double offset_v, double t_s)
+{
+    return offset_v + amp_v * sin(freq_rad_s * t_s);
+}
+
 /* Run n_ticks samples; row k of trace (n_ticks x TRACE_NCOL, C order) holds the columns of
- * rtctl.kernels.closedloop.TRACE_COLUMNS at t = k dt. Returns 0, or -1 if noise is asked. */
-int rtctl_closed_loop(long n_ticks, double *plant_state, const double *plant_m,
+ * rtctl.kernels.closedloop.TRACE_COLUMNS at t = k dt. beam (layout B_*) is the beam's state,
+ * plant_x (X_*) its higher modes and amplifier pole. Returns 0, -1 if noise is asked, or -2
+ * for what is not written here (higher modes, an amplifier pole, the latency predictor). */
+int rtctl_closed_loop(long n_ticks, double *beam, const double *plant_m, const double *plant_x,
                       const double *model_m, const double *c, const double *ref,
                       const double *env, double *obs, double *trace)
 {
     if (env[S_NOISE] > 0.0) {
         return -1;
     }
+    if (plant_x[X_N] != 0.0 || plant_x[X_AMP_E] != 0.0 || c[C_LATENCY] != 0.0
+        || c[C_DELAY] > 1.0) {
+        return -2;
+    }
     double dt = c[C_DT];
     long substeps = (long)env[S_SUBSTEPS];
     long delay = (long)env[S_DELAY];
+    double latency = env[S_LATENCY];
+    long n_average = (long)env[S_AVERAGE];
     double u_prev = 0.0;
     double applied = 0.0;
-    double pending = 0.0;
     for (long k = 0; k < n_ticks; k++) {
         double t = (double)k * dt;
-        double x = plant_state[0];
-        double y = quantize(x, env[S_RESOLUTION]);
+        double x = beam_tip(beam, plant_x);
+        sensor_push(beam, x);
+        double y = quantize(sensor_value(beam, latency, n_average), env[S_RESOLUTION]);
         double s, xd, v_hat;
         long flags;
         double u = control_tick(t, y, applied, u_prev, obs, ref, c, model_m, &s, &xd, &v_hat,
                                 &flags);
-        /* delay, amplifier, disturbance */
-        if (delay == 0) {
-            applied = u;
-        } else {
-            applied = pending;
-            pending = u;
-        }
+        push_output(obs, u);
+        applied = output_delay(beam, u, delay);
         u_prev = u;
-        double volts = applied * env[S_GAIN_RATIO];
-        double lim = env[S_OUT_LIMIT];
-        if (volts > lim) {
-            volts = lim;
-        } else if (volts < -lim) {
-            volts = -lim;
-        }
-        volts += env[S_DIST_OFFSET] + env[S_DIST_AMP] * sin(env[S_DIST_FREQ] * (t + 0.5 * dt));
         double *row = trace + k * TRACE_NCOL;
         row[0] = t;
         row[1] = x;
-        row[2] = plant_state[1];
+        row[2] = beam_tip_velocity(beam, plant_x);
         row[3] = y;
         row[4] = xd;
         row[5] = v_hat;
@@ -317,7 +438,16 @@ int rtctl_closed_loop(long n_ticks, double *plant_state, const double *plant_m,
         row[7] = s;
         row[8] = applied;
         row[9] = (double)flags;
-        plant_step(plant_state, volts, dt, substeps, plant_m);
+        beam_period(beam, amplifier_target(applied, env[S_GAIN_RATIO], env[S_OUT_LIMIT]),
+                    disturbance(env[S_DIST_AMP], env[S_DIST_FREQ], env[S_DIST_OFFSET],
+                                t + 0.5 * dt),
+                    dt, substeps, plant_m);
+        if (beam[B_X] != beam[B_X]) { /* NaN: the beam diverged; the rest would be NaN too */
+            for (long j = k + 1; j < n_ticks; j++) {
+                trace[j * TRACE_NCOL + 1] = NAN;
+            }
+            break;
+        }
     }
     return 0;
 }
