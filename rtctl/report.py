@@ -8,6 +8,7 @@ from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.model import ModalModel
 from rtctl.reference import Trajectory
 from rtctl.runner import RunReport
+from rtctl.schema import to_dict
 from rtctl.sim import SimConfig, SimResult
 
 __all__ = ["format_model", "format_run", "format_sim"]
@@ -53,8 +54,56 @@ def format_model(cfg: ModelConfig, m: ModalModel) -> str:
         f"  mu1                      {m.mu1_tip_per_s_m2:.6g} 1/(s m^2)",
         f"  k1                       {m.k1_tip_per_s2_m2:.6g} 1/(s^2 m^2)",
         f"  k2                       {m.k2_tip_per_s2_m4:.6g} 1/(s^2 m^4)",
+        *_mode_rows(m),
+        *_sensor_rows(m),
     ]
     return "\n".join(rows)
+
+
+def _mode_rows(m: ModalModel) -> list[str]:
+    """The plant's bending modes: mode 1 (eq. 21) and each linear higher mode."""
+    n = 1 + len(m.higher_modes)
+    rows = [
+        f"modes ({n}; tip = x1 + sum x_j, x_j'' = -2 xi_j w_j x_j' - w_j^2 x_j + b_j V)",
+        f"  mode 1 (eq. 21)          {m.wn_rad_s:.6g} rad/s, xi {m.damping_ratio:g}, "
+        f"static {m.static_tip_um_per_v:.4g} um/V, b {m.b_tip_m_s2_per_v:.6g} m/s^2 per V",
+    ]
+    if not m.higher_modes:
+        rows.append("  higher modes             none (modes = 1: the single-mode plant)")
+        return rows
+    for h in m.higher_modes:
+        rows += [
+            f"  mode {h.index} ({h.source})".ljust(27)
+            + f"{h.freq_rad_s:.6g} rad/s (beam formula {h.freq_theory_rad_s:.6g} rad/s), "
+            f"xi {h.damping_ratio:g}",
+            f"    static tip ratio       {h.static_tip_ratio:+.4g} of mode 1's; b "
+            f"{h.b_tip_m_s2_per_v:.6g} m/s^2 per V ({h.b_tip_m_s2_per_v / m.b_tip_m_s2_per_v:.4g}"
+            " x mode 1's)",
+        ]
+        if h.source == "derived":
+            rows.append(
+                f"    phi{h.index}(l), phi{h.index}'(l)".ljust(27)
+                + f"{h.tip_mode_phi_l:.6g} kg^-0.5, {h.tip_slope_dphi_l:.6g} m^-1 kg^-0.5"
+            )
+    total = 1.0 + sum(h.static_tip_ratio for h in m.higher_modes)
+    rows.append(
+        f"  static tip, all modes    {m.static_tip_um_per_v * total:.4g} um/V "
+        f"({total:.4f} x mode 1's)"
+    )
+    return rows
+
+
+def _sensor_rows(m: ModalModel) -> list[str]:
+    """When the sensor's value was taken ([sensor])."""
+    n = m.moving_average_values
+    return [
+        "sensor timing ([sensor]; value at sample k = mean of the tip over N values ending at "
+        "k - L)",
+        f"  latency L                {m.sensor_latency_samples:g} samples",
+        f"  moving average N         {n} value{'s' if n != 1 else ''}  "
+        f"(mean age (N - 1)/2 = {0.5 * (n - 1):g} samples)",
+        f"  total mean age           {m.total_latency_samples:g} samples",
+    ]
 
 
 def format_sim(
@@ -73,7 +122,8 @@ def format_sim(
     rows = [
         f"rtctl sim: {what}, {sim.seconds:g} s = {ticks} ticks at {cfg.loop.rate_hz:g} Hz, "
         f"computation delay {cfg.loop.computation_delay_samples} sample(s)",
-        f"plant: {plant if plant else 'the controller model itself (exact model)'}; "
+        f"plant: {plant if plant else 'the controller model itself (exact model)'}, "
+        f"{_plant_timing(cfg, sim, r)}; "
         f"sensor {sim.sensor.resolution_nm:g} nm, noise {sim.sensor.noise_nm_rms:g} nm rms; "
         f"disturbance {sim.disturbance.amplitude_v:g} V",
         f"steady-state window {m.window_start_s:.4f}-{m.window_end_s:.4f} s"
@@ -89,6 +139,30 @@ def format_sim(
         f"non-finite input or state {m.fault_samples} of {ticks} samples",
     ]
     return "\n".join(rows)
+
+
+def _plant_timing(cfg: RtctlConfig, sim: SimConfig, r: SimResult) -> str:
+    """The simulated plant's modes, sensor timing, output delay and amplifier, from the
+    plant description the run used (``r.meta["plant"]``; the controller's model if absent)."""
+    plant = r.meta.get("plant") or to_dict(cfg.model)
+    modes = max(int(plant.get("modes", 1)), 1 + len(plant.get("higher_modes") or ()))
+    sensor = plant.get("sensor") or {}
+    latency = float(sensor.get("latency_samples", 0.0))
+    average = int(sensor.get("moving_average_values", 1))
+    delay = cfg.loop.computation_delay_samples
+    bw = sim.amplifier_bandwidth_hz
+    return ", ".join(
+        [
+            f"{modes} mode{'s' if modes != 1 else ''}",
+            f"sensor latency {latency:g} sample{'s' if latency != 1 else ''}",
+            "no moving average"
+            if average == 1
+            else f"moving average {average} values (mean age "
+            f"{latency + 0.5 * (average - 1):g} samples)",
+            f"output delay {delay} sample{'s' if delay != 1 else ''}",
+            f"amplifier bandwidth {bw:g} Hz" if bw > 0 else "ideal amplifier",
+        ]
+    )
 
 
 def _opt(value: float | None, unit: str) -> str:
