@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,13 @@ from rtctl.errors import RtctlError
 from rtctl.reference import Trajectory
 from rtctl.schema import build, replace, to_dict
 
-__all__ = ["HANDLERS", "add_parsers", "format_margins", "margin_warning"]
+__all__ = [
+    "HANDLERS",
+    "add_parsers",
+    "check_in_background",
+    "format_margins",
+    "margin_warning",
+]
 
 MIN_DELAY_MARGIN_SAMPLES = 1.0
 
@@ -107,6 +114,35 @@ def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None
             "unmodelled sample of latency would destabilise it (rtctl margins)"
         )
     return None
+
+
+def check_in_background(
+    cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None, log: logging.Logger
+) -> None:
+    """Log :func:`margin_warning` from a forked, lowest-priority process, so that a daemon
+    starts ticking without waiting for the analysis (or its first compilation). Call it
+    before any thread starts; the process ends with its parent."""
+    import os
+    import threading
+
+    from rtctl.realtime import die_with_parent
+
+    pid = os.fork()
+    if pid == 0:  # the child: judge, log, leave without running the parent's cleanup
+        code = 0
+        try:
+            die_with_parent()
+            os.nice(19)
+            warning = margin_warning(cfg, traj, plant)
+            if warning:
+                log.warning("%s", warning)
+            for handler in log.handlers or logging.getLogger().handlers:
+                handler.flush()
+        except BaseException:  # a child must never return into the parent's code
+            code = 1
+        finally:
+            os._exit(code)
+    threading.Thread(target=os.waitpid, args=(pid, 0), daemon=True, name="margins").start()
 
 
 def _cmd_margins(args: argparse.Namespace) -> int:

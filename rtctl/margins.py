@@ -34,7 +34,7 @@ from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.controller import gain_array
 from rtctl.errors import SimulationError
 from rtctl.kernels.beam import sensor_value
-from rtctl.kernels.closedloop import closed_loop
+from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import (
     B_COUNT,
@@ -61,7 +61,8 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.tick import control_tick, push_output
 from rtctl.model import ModalModel, modal_model
 from rtctl.reference import Trajectory, reference_array, reference_pair
-from rtctl.sim import TRACE_COLUMNS, SimConfig
+from rtctl.schema import replace
+from rtctl.sim import SimConfig
 from rtctl.simenv import beam_array, beam_state, environment_array, expm
 
 __all__ = ["LoopMargins", "PointMargins", "loop_margins"]
@@ -122,7 +123,7 @@ def _controller_step(
     applied = obs[O_HIST + delay]  # what acted on the beam since the last sample
     u, _, _, _, _ = control_tick(t, dt, y, applied, obs[O_HIST], obs, refs, c, m)
     push_output(obs, u)
-    return u
+    return float(u)
 
 
 @kernel
@@ -131,7 +132,7 @@ def _sensor_weight(lag: int, latency: float, n_average: int) -> float:
     b = np.zeros(B_SIZE)
     b[B_COUNT] = B_RING_N
     b[B_RING + (B_RING_N - 1 - lag) % B_RING_N] = 1.0
-    return sensor_value(b, latency, n_average)
+    return float(sensor_value(b, latency, n_average))
 
 
 def _state_indices() -> list[int]:
@@ -340,7 +341,7 @@ def _margins_of(
             continue
         f = wrapped[i] / (wrapped[i] - wrapped[i + 1])
         g = mag[i] + f * (mag[i + 1] - mag[i])
-        if g < 1.0 and -20 * math.log10(g) < gm_db:
+        if 0.0 < g < 1.0 and -20 * math.log10(g) < gm_db:
             gm_db, wg = -20 * math.log10(g), (theta[i] + f * (theta[i + 1] - theta[i])) / dt
     sens = np.abs(1.0 / (1.0 + loop))
     k = int(np.argmax(sens))
@@ -370,6 +371,9 @@ def loop_margins(
     sim = sim or SimConfig()
     plant = modal_model(plant_cfg or cfg.model)
     model = modal_model(cfg.model)
+    # The operating point comes from the loop on mode 1 of its own model: defined even
+    # where the configured plant (or a model with higher modes) would not hold it.
+    nominal = modal_model(replace(cfg.model, {"modes": 1, "higher_modes": []}))
     c = gain_array(cfg, model)
     m = model.kernel_array()
     refs = reference_pair(reference_array(traj, cfg.loop.rate_hz, "trajectory"))
@@ -378,7 +382,7 @@ def loop_margins(
     ticks = [round((_SETTLE_S + traj.ramp_s + period_s * i / points) / dt) for i in range(points)]
     results = []
     for k in ticks:
-        obs, beam, y = _state_at(k, cfg, traj, model, c, refs)
+        obs, beam, y = _state_at(k, cfg, traj, nominal, c, refs)
         results.append(_point(k * dt, cfg, sim, plant, obs, beam, y, refs, c, m))
     return LoopMargins(
         trajectory={

@@ -40,6 +40,7 @@ __all__ = [
     "SetupResult",
     "apply_realtime",
     "configure_sched_fifo",
+    "die_with_parent",
     "hold_cpu_dma_latency",
     "lock_memory",
     "name_thread",
@@ -50,7 +51,8 @@ __all__ = [
 CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 _MCL_CURRENT = 1  # <sys/mman.h> on x86 and arm (not on powerpc, sparc, alpha)
 _MCL_FUTURE = 2
-_PR_SET_TIMERSLACK = 29  # <linux/prctl.h>
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+_PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
@@ -343,6 +345,14 @@ def apply_realtime(settings: RealtimeConfig) -> RealtimeSetup:
     return RealtimeSetup(
         tuple(results), threading.get_native_id(), dma, fifo is not None and fifo.ok
     )
+
+
+def die_with_parent() -> None:
+    """Have the kernel end this process (SIGTERM) when the thread that forked it exits:
+    a helper process must not outlive the daemon it serves."""
+    import signal
+
+    _libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 
 
 def name_thread(name: str) -> None:
