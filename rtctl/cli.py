@@ -141,7 +141,8 @@ def _cmd_model(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimConfig, Any]:
+def _overrides(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The scenario file's sections and the CLI options, as given (not yet validated)."""
     scenario = load_toml(args.scenario) if args.scenario else {}
     unknown = sorted(set(scenario) - {"trajectory", "sim", "plant"})
     if unknown:
@@ -153,6 +154,11 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
         value = getattr(args, opt)
         if value is not None:
             _set(over, path, value)
+    return scenario, over
+
+
+def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimConfig, Any]:
+    scenario, over = _overrides(args)
     cfg = apply_model_option(load_config(args.config), args.model)
     if "config" in over:
         cfg = replace(cfg, over["config"])
@@ -235,10 +241,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
     args.driver = args.driver or cfg.driver.backend
     faults = _run_faults(args, max(1, round(sim.seconds * cfg.loop.rate_hz)))
     if args.driver == "sim":
-        from drivers.sim import SimDriverConfig
 
-        env = {k: v for k, v in to_dict(sim).items() if k != "seconds"}
-        driver = create_driver("sim", cfg, build(SimDriverConfig, env, "sim"), plant)
+        # [driver.sim] of the config, then the scenario's [sim], then the options.
+        scenario, over = _overrides(args)
+        options = cfg.driver.sim
+        for layer in (scenario.get("sim", {}), over.get("sim", {})):
+            given = {k: v for k, v in layer.items() if k != "seconds"}
+            options = replace(options, given, "sim")
+        driver = create_driver("sim", cfg, options, plant)
     else:
         driver = create_driver(args.driver, cfg)
 

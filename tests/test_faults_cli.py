@@ -185,3 +185,32 @@ def test_paced_runs_report_faults_and_true_peaks(
     assert "trip: sensor fault at tick 1000" in text
     assert "faults      dropout at tick 1000 for 2, stall at tick 1500 for 1 (200 us each)" in text
     assert "peaks       true |x| " in text and "(limit 130 um), sampled |y| " in text
+
+
+def test_run_on_sim_takes_the_configs_driver_sim_section_then_the_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`rtctl run --driver sim` built the driver from [sim] and the options alone, so a
+    config's [driver.sim] (its plant file, start position, amplifier) was ignored
+    (failed before the fix: start_um 0, amplifier_bandwidth_hz 0)."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        "[driver.sim]\nstart_um = 12.0\namplifier_bandwidth_hz = 5000.0\n"
+        "[driver.sim.sensor]\nresolution_nm = 5.0\n"
+    )
+    seen: dict[str, Any] = {}
+
+    class Captured(Exception):
+        pass
+
+    def capture(name: str, *args: Any, **kwargs: Any) -> Any:
+        seen["name"], seen["options"] = name, args[1]
+        raise Captured
+
+    monkeypatch.setattr("drivers.registry.create_driver", capture)
+    with pytest.raises(Captured):
+        main(["run", "--driver", "sim", "--config", str(cfg), "--noise-nm", "3"])
+    opts = seen["options"]
+    assert seen["name"] == "sim"
+    assert (opts.start_um, opts.amplifier_bandwidth_hz) == (12.0, 5000.0)
+    assert (opts.sensor.resolution_nm, opts.sensor.noise_nm_rms) == (5.0, 3.0)
