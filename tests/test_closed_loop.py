@@ -218,6 +218,35 @@ def test_one_sample_delay_is_modelled_and_compensated() -> None:
     assert without > 1.5 * with_predictor
 
 
+@pytest.mark.parametrize(
+    ("latency", "delay"), [(2.0, 0), (1.5, 0), (0.0, 2), (0.0, 3), (2.0, 1), (2.5, 2)]
+)
+def test_sensor_latency_and_output_delay_are_compensated_by_the_predictor(
+    latency: float, delay: int
+) -> None:
+    """The plant reports each value `latency` samples late and applies each output `delay`
+    samples late; a controller whose model declares the latency (and whose loop declares
+    the delay) tracks as if neither were there. Told nothing about the latency, the same
+    loop is 10-30 % off: the phase lag w L dt alone is 0.125 L at 2500 rad/s."""
+    traj = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
+    told = replace(
+        RtctlConfig(),
+        {
+            "loop": {"computation_delay_samples": delay},
+            "model": {"sensor": {"latency_samples": latency}},
+        },
+    )
+    plant = replace(RtctlConfig().model, {"sensor": {"latency_samples": latency}})
+    r = simulate(told, traj, SIM, plant)
+    assert r.metrics.peak_error_pct < 0.15
+    applied, u = r.column("applied_v"), r.column("u_v")
+    if delay:
+        np.testing.assert_array_equal(applied[delay:], u[:-delay])
+    if latency >= 1.0:
+        untold = replace(told, {"model": {"sensor": {"latency_samples": 0.0}}})
+        assert simulate(untold, traj, SIM, plant).metrics.peak_error_pct > 10.0
+
+
 def test_multisine_step_and_hold_track() -> None:
     cfg = RtctlConfig()
     multi = Trajectory(
