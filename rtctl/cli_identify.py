@@ -47,9 +47,20 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--fit-k2", choices=("auto", "fit", "hold"))
     p.add_argument(
         "--fit-gain",
-        action="store_const",
-        const=True,
-        help="also fit the input gain b (amplifier gain x mpi), written as a scaled e31",
+        action=argparse.BooleanOptionalAction,
+        help="fit the input gain b (amplifier gain x mpi), written as a scaled e31 "
+        "(default); --no-fit-gain holds the [actuator]'s",
+    )
+    p.add_argument(
+        "--fit-latency",
+        action=argparse.BooleanOptionalAction,
+        help="fit the total sensor-plus-output latency (default); --no-fit-latency holds "
+        "it at the output delay plus --sensor-delay-us",
+    )
+    p.add_argument(
+        "--mode2",
+        action=argparse.BooleanOptionalAction,
+        help="sweep around the second mode and fit it (default); --no-mode2 skips it",
     )
     p.add_argument("--out-dir", type=Path, default=Path("identification"))
     p.add_argument("--fit-only", type=Path, metavar="POINTS_CSV", help="refit saved points")
@@ -78,7 +89,7 @@ def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
                 raise ConfigError(
                     f"identify.{name} (--{opt})", f"{raw!r}: numbers, comma-separated"
                 ) from None
-    for name in (*_NUMBERS, "fit_k2", "fit_gain"):
+    for name in (*_NUMBERS, "fit_k2", "fit_gain", "fit_latency", "mode2"):
         value = getattr(args, name)
         if value is not None:
             over[name] = value
@@ -207,6 +218,20 @@ def _format(doc: dict[str, Any]) -> str:
         f"linear model: amplitude mean {e['linear_amplitude_error_mean_pct']:.1f} %, max "
         f"{e['linear_amplitude_error_max_pct']:.1f} %"
     )
+    lat = doc.get("latency")
+    if lat:
+        how = "held" if lat["held"] else f"+- {lat['std_us']:.2g} us"
+        lines.append(
+            f"  latency {lat['total_us']:.1f} us total ({lat['total_samples']:.3f} samples, "
+            f"{how}); written [sensor] latency_samples = {lat['sensor_latency_samples']:.4g} "
+            f"(less the loop's output delay, {lat['output_delay_samples']} samples)"
+        )
+    m2 = doc.get("mode2")
+    if m2 and m2["fitted"]:
+        lines.append(
+            f"  mode 2  {m2['freq_rad_s']:.1f} rad/s, damping {m2['damping_ratio']:.4g}, "
+            f"static tip ratio {m2['static_tip_ratio']:+.4g} (modes = 2, [[higher_modes]])"
+        )
     lines += [f"note: {n}" for n in doc["notes"]]
     lines += [f"wrote {k}: {v}" for k, v in doc["files"].items()]
     lines.append(f"use it: rtctl sim --model {doc['files']['model']} (or run, serve)")

@@ -22,6 +22,7 @@ from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, equation_error_fit, response, response_branches
 from rtctl.ident.sweep import predicted_sweep
 from rtctl.model import modal_model
+from rtctl.schema import build
 
 PRIOR = modal_model(ModelConfig())
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -146,9 +147,13 @@ def test_a_grid_in_the_linear_range_cannot_separate_k1_and_mu1():
         fit_model(pts, PRIOR, IdentifyConfig())
 
 
-def test_k2_is_held_when_the_data_cannot_see_it():
-    pts = _points(PLANT, volts=(0.2, 0.4, 0.6, 0.8, 1.0), noise=0.003, seed=3)
-    fit = fit_model(pts, PRIOR, IdentifyConfig())
+def test_k2_is_fitted_by_default_and_auto_holds_it_only_when_the_data_cannot_see_it():
+    fit = fit_model(_points(PLANT, noise=0.003, seed=3), PRIOR, IdentifyConfig())
+    assert not fit.k2_held and "k2" in fit.rel_std
+    assert fit.params.k2_per_s2_m4 != PRIOR.k2_tip_per_s2_m4
+    # 0.2 and 0.4 V: under 15 um, where the A^4 term is 3e-4 of the stiffness: +-359 %.
+    pts = _points(PLANT, volts=(0.2, 0.4), noise=0.003, seed=3)
+    fit = fit_model(pts, PRIOR, build(IdentifyConfig, {"fit_k2": "auto", "max_rel_std": 10.0}))
     assert fit.k2_held
     assert fit.params.k2_per_s2_m4 == PRIOR.k2_tip_per_s2_m4
     assert "k2 held" in fit.notes[0]
@@ -175,13 +180,12 @@ def test_a_gain_error_is_refused_as_a_misfit_or_fitted_when_asked():
     from dataclasses import replace
 
     from rtctl.ident.files import fitted_model
-    from rtctl.schema import build
 
     weak = replace(PLANT, b_m_s2_per_v=0.9 * PLANT.b_m_s2_per_v)
     pts = _points(weak, noise=0.003, seed=3)
     with pytest.raises(IdentificationError, match="the amplifier's gain"):
-        fit_model(pts, PRIOR, IdentifyConfig())
-    fit = fit_model(pts, PRIOR, build(IdentifyConfig, {"fit_gain": True}))
+        fit_model(pts, PRIOR, build(IdentifyConfig, {"fit_gain": False}))
+    fit = fit_model(pts, PRIOR, IdentifyConfig())  # fit_gain is the default
     assert fit.gain_ratio == pytest.approx(0.9, rel=0.003)  # measured 0.9007
     assert fit.params.mu1_per_s_m2 == pytest.approx(weak.mu1_per_s_m2, rel=0.02)
     assert fit.params.xi == pytest.approx(weak.xi, rel=0.01)

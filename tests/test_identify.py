@@ -14,7 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -113,7 +113,7 @@ def test_a_response_that_never_settles_is_an_error_and_the_output_goes_to_zero(
     # keeps swinging, which is no steady state however long one waits.
     env = {"disturbance": {"amplitude_v": 0.2, "freq_rad_s": 2730.0}}
     grid = {"freqs_rad_s": [2700.0], "amplitudes_v": [0.4, 0.8], "settle_timeout_s": 0.6}
-    swept = _sweep(tmp_path, env, **grid)
+    swept = _sweep(tmp_path, env, mode2=False, **grid)
     assert "2700 rad/s, 0.4 V did not settle" in swept.result.stopped
     assert swept.result.points == []
     # Left off, disarmed, at 0 V (the sweep's own doing: the engine still runs).
@@ -127,19 +127,36 @@ def test_a_response_that_never_settles_is_an_error_and_the_output_goes_to_zero(
     cfg = load_config(_config(tmp_path))
     driver = SimDriver(cfg, build(SimDriverConfig, env), PLANT_CFG)
     with driver, pytest.raises(IdentificationError, match=r"0 point\(s\) kept in .*points"):
-        identify(cfg, driver, build(IdentifyConfig, grid), tmp_path / "ident", NO_RT)
+        identify(
+            cfg, driver, build(IdentifyConfig, {**grid, "mode2": False}), tmp_path / "ident", NO_RT
+        )
     with (tmp_path / "ident" / "points.csv").open() as fh:
         assert list(csv.DictReader(fh)) == []
 
 
-def test_a_response_over_the_limit_stops_the_sweep_with_the_output_at_zero(
+def test_a_response_over_the_limit_skips_the_rest_of_its_frequency_with_the_output_at_zero(
     tmp_path: Path,
 ) -> None:
-    # 0.6 V at the plant's resonance rises to about 20 um: the first window over 12 um
-    # ends the sweep.
-    swept = _sweep(tmp_path, {}, freqs_rad_s=[2700.0], amplitudes_v=[0.6], max_response_um=12.0)
-    assert "exceeds identify.max_response_um = 12 um" in swept.result.stopped
-    assert swept.result.safety_stop
+    # 0.6 V at the plant's resonance rises to about 20 um: the first row over 12 um (the
+    # ramp's too) ramps the voltage to 0 and ends that frequency; the next one is driven.
+    swept = _sweep(
+        tmp_path,
+        {},
+        freqs_rad_s=[2700.0, 2512.0],
+        amplitudes_v=[0.6, 0.8],
+        max_response_um=12.0,
+        mode2=False,
+    )
+    assert swept.result.stopped == "" and swept.result.guard_hits == 1
+    assert "exceeds identify.max_response_um = 12 um" in swept.result.notes[0]
+    assert (
+        "2700 rad/s" in swept.result.notes[0] and "skipped 2 amplitude(s)" in swept.result.notes[0]
+    )
+    assert [(p.freq_rad_s, p.voltage_v) for p in swept.result.points] == [
+        (2512.0, 0.6),
+        (2512.0, 0.8),
+    ]
+    assert all(p.peak_um < 12.0 for p in swept.result.points)
     assert (swept.status.mode, swept.status.armed) == ("off", False)
     assert swept.status.output_v == 0.0
     assert abs(swept.status.position_um) < 12.0
@@ -148,7 +165,12 @@ def test_a_response_over_the_limit_stops_the_sweep_with_the_output_at_zero(
 def test_an_amplitude_predicted_over_the_limit_is_skipped_not_driven(tmp_path: Path) -> None:
     """0.2 V gives ~7 um at 2700 rad/s; 3 V would be ~100 um linearly: skipped, noted."""
     swept = _sweep(
-        tmp_path, {}, freqs_rad_s=[2700.0], amplitudes_v=[0.2, 3.0], max_response_um=50.0
+        tmp_path,
+        {},
+        freqs_rad_s=[2700.0],
+        amplitudes_v=[0.2, 3.0],
+        max_response_um=50.0,
+        mode2=False,
     )
     assert swept.result.stopped == ""
     assert [p.voltage_v for p in swept.result.points] == [0.2]
@@ -197,7 +219,10 @@ def test_fit_only_refits_saved_points_and_writes_a_loadable_model(
     text = capsys.readouterr().out
     assert "model error: amplitude mean" in text and "paper: 5.5 %, 7.0 %" in text
     model = load_model(out / "model.toml")
-    assert model.actuator == PRIOR_ACTUATOR  # b comes from the [actuator] it was fitted with
+    # b comes from the [actuator] it was fitted with, its e31 scaled by the fitted gain
+    # (the points' b is the prior's: within their noise)
+    assert replace(model.actuator, e31_c_m2=PRIOR_ACTUATOR.e31_c_m2) == PRIOR_ACTUATOR
+    assert model.actuator.e31_c_m2 == pytest.approx(PRIOR_ACTUATOR.e31_c_m2, rel=0.005)
     assert model.dynamics.k1_modal == pytest.approx(PLANT_CFG.dynamics.k1_modal, rel=0.02)
     report = json.loads((out / "report.json").read_text())
     assert report["points"] == 45 and not report["k2_held"]
@@ -257,15 +282,15 @@ def test_points_out_of_range_and_a_spreadsheet_bom_are_handled(tmp_path: Path) -
 
 
 def test_a_model_that_does_not_fit_is_refused_as_such() -> None:
-    """Points with an unmodelled 50 us sensor delay (7.7 deg at 2700 rad/s): the fit must
-    say the model does not fit, not blame the grid."""
-    from dataclasses import replace
-
+    """Points with a 50 us sensor delay (7.7 deg at 2700 rad/s): fitted by default; with
+    the latency held at 0 the fit must say the model does not fit, not blame the grid."""
     from rtctl.ident.fit import fit_model
 
     pts = [replace(q, lag_rad=q.lag_rad + q.freq_rad_s * 50e-6) for q in _points(PLANT)]
+    fit = fit_model(pts, PRIOR, IdentifyConfig())
+    assert fit.latency_s == pytest.approx(50e-6, abs=0.5e-6)
     with pytest.raises(IdentificationError, match="the model does not fit the points"):
-        fit_model(pts, PRIOR, IdentifyConfig())
+        fit_model(pts, PRIOR, build(IdentifyConfig, {"fit_latency": False}))
 
 
 @pytest.mark.parametrize(
@@ -292,5 +317,6 @@ def test_dry_run_shows_the_grid_s_responses_and_skips_and_drives_nothing(
     text = capsys.readouterr().out
     # The default beam at 2512 rad/s, 3 V: 91.7 um after the jump (harmonic balance).
     assert "    2512      3    91.67" in text and "skipped: over identify.max_response_um" in text
-    assert "of 45 points driven" in text
+    assert "of 56 points driven" in text  # 45 and the 11 of the mode-2 sweep
+    assert text.count("(mode-2 sweep)") == 11
     assert not out.exists()  # nothing opened, nothing written

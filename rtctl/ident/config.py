@@ -63,21 +63,47 @@ class IdentifyConfig:
         le=5000,
         doc="a response beyond this stops the sweep (safe off); <= limits.position_limit_um",
     )
+    fit_latency: bool = flag(
+        True,
+        doc="fit the total sensor-plus-output latency from the phase (written as "
+        "[sensor] latency_samples); false: hold it at the output delay + sensor_delay_us",
+    )
     sensor_delay_us: float = num(
         0.0,
         unit="us",
         ge=0,
         le=1e5,
-        doc="known sensor and amplifier latency, removed from the measured phase",
+        doc="the sensor's latency when fit_latency = false (else only a start of the scan)",
+    )
+    mode2: bool = flag(
+        True, doc="sweep around the second mode first and fit its frequency, damping, ratio"
+    )
+    mode2_span: float = num(
+        0.05, gt=0, le=0.5, doc="mode-2 sweep: +- this fraction around the prior's mode 2"
+    )
+    mode2_points: int = num(11, integer=True, ge=4, le=101, doc="mode-2 sweep: frequencies")
+    mode2_amplitude_v: float = num(
+        1.0, unit="V", gt=0, le=1e4, doc="mode-2 sweep: voltage (small: the beam stays linear)"
+    )
+    mode2_window_periods: int = num(
+        40, integer=True, ge=2, le=10000, doc="mode-2 sweep: drive periods in one window"
+    )
+    ramp_time_constants: float = num(
+        4.0,
+        ge=0,
+        le=100,
+        doc="each new point ramps in over this many of the prior's 1/(xi wn) (at least blend_s)",
     )
     fit_k2: str = choice(
-        "auto",
+        "fit",
         ("auto", "fit", "hold"),
-        doc="auto: fit k2 when the data determines it, else hold the configured value",
+        doc="fit (default), hold the configured value, or auto: hold it when the data "
+        "cannot tell its sign (standard error over 100 %)",
     )
     fit_gain: bool = flag(
-        False,
-        doc="also fit the input gain b (amplifier gain x mpi); written as a scaled e31",
+        True,
+        doc="fit the input gain b (amplifier gain x mpi), written as a scaled e31; false: "
+        "hold the [actuator]'s",
     )
     max_rel_std: float = num(
         0.1, gt=0, le=10, doc="a fitted wn, xi, k1 or mu1 less certain than this fails"

@@ -26,7 +26,14 @@ from rtctl.ident.sweep import MeasuredPoint
 from rtctl.model import modal_model
 from rtctl.schema import replace, to_dict
 
-__all__ = ["fitted_model", "read_points", "write_model", "write_points", "write_report"]
+__all__ = [
+    "fitted_model",
+    "read_points",
+    "sensor_latency_samples",
+    "write_model",
+    "write_points",
+    "write_report",
+]
 
 _POINT_FIELDS = [f.name for f in dataclasses.fields(MeasuredPoint)]
 _REQUIRED_COLUMNS = ("freq_rad_s", "voltage_v", "applied_v", "amplitude_um", "lag_rad")
@@ -37,12 +44,16 @@ _RANGES = {
     "applied_v": (0.0, 1e4, False),
     "amplitude_um": (0.0, 5000.0, False),
     "lag_rad": (-math.pi, math.pi, True),
+    "mode": (1.0, 2.0, True),
 }
 
 
-def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
+def fitted_model(base: ModelConfig, fit: FitResult, delay_samples: int = 0) -> ModelConfig:
     """``base`` with the fitted dynamics, in the modal units of the configuration
-    (tip coefficients times phi1(l)^2 or ^4), and a fitted input gain as a scaled e31;
+    (tip coefficients times phi1(l)^2 or ^4), a fitted input gain as a scaled e31, the
+    fitted mode 2 as ``modes`` >= 2 and the first ``[[higher_modes]]`` entry, and the
+    sensor's latency: the fitted total minus the loop's own output delay
+    (``delay_samples``, loop.computation_delay_samples), which the controller adds itself;
     validated like any model file."""
     phi = modal_model(base).tip_mode_phi_l
     p = fit.params
@@ -58,7 +69,24 @@ def fitted_model(base: ModelConfig, fit: FitResult) -> ModelConfig:
         # b = phi1(l) Mp phi1'(l) with Mp = Y e31 (tp + tb): e31 enters nothing else (eps33
         # is reported only), so scaling it carries the fitted gain exactly.
         over["actuator"] = {"e31_c_m2": base.actuator.e31_c_m2 * fit.gain_ratio}
+    over["sensor"] = {"latency_samples": sensor_latency_samples(fit, delay_samples)}
+    if fit.mode2_fitted and fit.mode2 is not None:
+        m2 = {
+            "freq_rad_s": fit.mode2.freq_rad_s,
+            "damping_ratio": fit.mode2.damping_ratio,
+            "static_tip_ratio": fit.mode2.static_tip_ratio,
+        }
+        rest = [to_dict(h) for h in base.higher_modes[1:]]
+        over["modes"] = max(2, base.mode_count)
+        over["higher_modes"] = [m2, *rest]
     return replace(base, over, "identified")
+
+
+def sensor_latency_samples(fit: FitResult, delay_samples: int) -> float:
+    """What the model file's [sensor] latency_samples says: the fitted total latency in
+    samples less the loop's output delay, within the schema's [0, 8] (a slightly
+    negative figure, noise about 0, is written as 0)."""
+    return min(max(fit.latency_s / fit.dt_s - delay_samples, 0.0), 8.0)
 
 
 def _toml_value(v: Any) -> str:
@@ -74,9 +102,19 @@ def _toml_value(v: Any) -> str:
 def write_model(path: Path, model: ModelConfig, header: list[str]) -> None:
     """The model as TOML, with ``header`` as comment lines; read back to check it."""
     lines = [f"# {h}" if h else "#" for h in header]
-    for section, values in to_dict(model).items():
-        lines += ["", f"[{section}]"]
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    doc = to_dict(model)
+    scalars = {k: v for k, v in doc.items() if not isinstance(v, dict | list | tuple)}
+    if scalars:
+        lines.append("")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
+    for section, values in doc.items():
+        if isinstance(values, dict):
+            lines += ["", f"[{section}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        elif isinstance(values, list | tuple):
+            for entry in values:
+                lines += ["", f"[[{section}]]"]
+                lines += [f"{k} = {_toml_value(v)}" for k, v in entry.items()]
     path.write_text("\n".join(lines) + "\n")
     if load_model(path) != model:
         raise ConfigError(str(path), "the written model does not read back identically")

@@ -7,13 +7,25 @@ least time the sweep needs. Nothing is opened or driven.
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 
 from rtctl.config import RtctlConfig
 from rtctl.ident.config import IdentifyConfig
-from rtctl.ident.harmonic import TipParams
-from rtctl.ident.sweep import check_grid, least_periods, predicted_sweep
+from rtctl.ident.fit import LinearMode
+from rtctl.ident.harmonic import TipParams, response
+from rtctl.ident.sweep import (
+    MODE1,
+    MODE2,
+    check_grid,
+    least_periods,
+    least_periods_for,
+    mode2_freqs,
+    predicted_sweep,
+    prior_mode2,
+    ramp_time_s,
+)
 from rtctl.model import modal_model
 
 __all__ = ["PlannedPoint", "format_plan", "plan_sweep"]
@@ -26,6 +38,7 @@ class PlannedPoint:
     amplitude_um: float  # nan: no steady state below the prior's fold
     lag_deg: float
     skipped: bool  # over identify.max_response_um: the sweep would not drive it
+    mode: int = MODE1  # MODE2: the small sweep around the second mode (driven first)
 
 
 def plan_sweep(cfg: RtctlConfig, icfg: IdentifyConfig) -> tuple[list[PlannedPoint], float]:
@@ -39,6 +52,17 @@ def plan_sweep(cfg: RtctlConfig, icfg: IdentifyConfig) -> tuple[list[PlannedPoin
     }
     out = []
     least_s = 0.0
+    w2, xi2, r2 = prior_mode2(cfg.model)
+    static1 = prior.b_m_s2_per_v / prior.wn_rad_s**2
+    mode2 = LinearMode(w2, xi2, r2)
+    v2 = icfg.mode2_amplitude_v
+    for w in mode2_freqs(cfg, icfg):
+        amp1, lag1 = response(prior, w, v2)
+        x = amp1 * cmath.exp(-1j * lag1) + v2 * mode2.response(w, static1)
+        out.append(PlannedPoint(w, v2, abs(x) * 1e6, -math.degrees(cmath.phase(x)), False, MODE2))
+        periods = least_periods_for(icfg, icfg.mode2_window_periods) + icfg.measure_periods
+        least_s += icfg.blend_s + periods * 2.0 * math.pi / w
+    ramp_s = ramp_time_s(cfg, icfg)
     for w in icfg.freqs_rad_s:
         over = False
         for v in sorted(icfg.amplitudes_v):
@@ -48,7 +72,7 @@ def plan_sweep(cfg: RtctlConfig, icfg: IdentifyConfig) -> tuple[list[PlannedPoin
             out.append(PlannedPoint(w, v, amp, math.degrees(q.lag_rad) if q else math.nan, over))
             if not over:
                 periods = least_periods(icfg) + icfg.measure_periods
-                least_s += icfg.blend_s + periods * 2.0 * math.pi / w
+                least_s += ramp_s + periods * 2.0 * math.pi / w
     return out, least_s
 
 
@@ -59,6 +83,7 @@ def format_plan(points: list[PlannedPoint], least_s: float, icfg: IdentifyConfig
     ]
     for p in points:
         mark = "  skipped: over identify.max_response_um" if p.skipped else ""
+        mark += "  (mode-2 sweep)" if p.mode == MODE2 else ""
         lines.append(
             f"{p.freq_rad_s:8g} {p.voltage_v:6g} {p.amplitude_um:8.2f} {p.lag_deg:8.1f}{mark}"
         )

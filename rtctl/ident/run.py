@@ -21,9 +21,15 @@ from rtctl.config import RtctlConfig
 from rtctl.engine import Engine
 from rtctl.errors import IdentificationError, RtctlError
 from rtctl.ident.config import IdentifyConfig
-from rtctl.ident.files import fitted_model, write_model, write_points, write_report
-from rtctl.ident.fit import FitResult, fit_model
-from rtctl.ident.sweep import MeasuredPoint, SweepResult, check_grid, sweep
+from rtctl.ident.files import (
+    fitted_model,
+    sensor_latency_samples,
+    write_model,
+    write_points,
+    write_report,
+)
+from rtctl.ident.fit import FitResult, fit_model, mode1_points
+from rtctl.ident.sweep import MODE1, MODE2, MeasuredPoint, SweepResult, check_grid, sweep
 from rtctl.ident.target import SweepTarget
 from rtctl.model import modal_model
 from rtctl.realtime import RealtimeConfig
@@ -142,7 +148,13 @@ def _fit_sweep(
     ident = fit_points(cfg, icfg, result.points, out_dir, say, plots)
     ident.sweep = result
     ident.files["points"] = points_path
-    ident.report["sweep"] = {"elapsed_s": result.elapsed_s, "notes": result.notes, **loop}
+    ident.report["sweep"] = {
+        "elapsed_s": result.elapsed_s,
+        "notes": result.notes,
+        "guard_hits": result.guard_hits,
+        "phase_step_max_rad": result.phase_miss_max_rad,
+        **loop,
+    }
     write_report(ident.files["report"], ident.report)
     return ident
 
@@ -159,14 +171,15 @@ def fit_points(
     say = progress or (lambda _: None)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    fit = fit_model(points, modal_model(cfg.model), icfg)
+    delay = cfg.loop.computation_delay_samples
+    fit = fit_model(points, modal_model(cfg.model), icfg, cfg.loop.dt_s, delay)
     fit_s = time.perf_counter() - t0
     for note in fit.notes:
         say(note)
-    model = fitted_model(cfg.model, fit)
+    model = fitted_model(cfg.model, fit, delay)
     summary = fit.summary()
     files = {"model": out_dir / MODEL_FILE, "report": out_dir / REPORT_FILE}
-    write_model(files["model"], model, _header(fit, points, summary))
+    write_model(files["model"], model, _header(fit, points, summary, delay))
     report: dict[str, Any] = {
         "machine": platform.node(),
         "points": len(points),
@@ -181,11 +194,47 @@ def fit_points(
         "errors": summary,
         "paper_errors": {"mean_pct": PAPER_ERROR_MEAN_PCT, "max_pct": PAPER_ERROR_MAX_PCT},
         "tip_params": asdict(fit.params),
+        "latency": _latency_report(fit, delay),
+        "mode2": _mode2_report(fit),
+        "model_file": {
+            "modes": model.mode_count,
+            "higher_modes": [to_dict(h) for h in model.higher_modes],
+            "sensor": to_dict(model.sensor),
+        },
     }
     if plots:
         files.update(_plots(points, fit, out_dir, say))
     write_report(files["report"], report)
     return Identification(points=points, fit=fit, files=files, report=report)
+
+
+def _latency_report(fit: FitResult, delay: int) -> dict[str, Any]:
+    dt = fit.dt_s
+    return {
+        "total_us": fit.latency_s * 1e6,
+        "std_us": fit.latency_std_s * 1e6,
+        "total_samples": fit.latency_s / dt,
+        "held": fit.latency_held,
+        "output_delay_samples": delay,
+        "sensor_latency_samples": sensor_latency_samples(fit, delay),
+        "moving_average_values": fit.moving_average_values,
+    }
+
+
+def _mode2_report(fit: FitResult) -> dict[str, Any] | None:
+    m = fit.mode2
+    if m is None:
+        return None
+    std = fit.std
+    return {
+        "fitted": fit.mode2_fitted,
+        "freq_rad_s": m.freq_rad_s,
+        "damping_ratio": m.damping_ratio,
+        "static_tip_ratio": m.static_tip_ratio,
+        "std": {"freq_rad_s": std["w2"], "damping_ratio": std["xi2"], "static_tip_ratio": std["r2"]}
+        if fit.mode2_fitted
+        else None,
+    }
 
 
 def _plots(
@@ -194,17 +243,41 @@ def _plots(
     try:
         from rtctl.ident.plot import plot_identification
 
-        paths = plot_identification(points, fit, out_dir)
+        # The figures draw mode 1's harmonic balance: the points with the latency, the
+        # sensor's average and the higher modes' share taken out.
+        paths = plot_identification(mode1_points(points, fit), fit, out_dir)
     except RtctlError as exc:  # matplotlib missing: the fit stands, say what is absent
         say(f"no plots: {exc}")
         return {}
     return {p.stem: p for p in paths}
 
 
-def _header(fit: FitResult, points: list[MeasuredPoint], s: dict[str, float]) -> list[str]:
-    freqs = sorted({p.freq_rad_s for p in points})
-    volts = sorted({p.voltage_v for p in points})
+def _header(
+    fit: FitResult, points: list[MeasuredPoint], s: dict[str, float], delay: int
+) -> list[str]:
+    main = [p for p in points if p.mode == MODE1]
+    freqs = sorted({p.freq_rad_s for p in main})
+    volts = sorted({p.voltage_v for p in main})
     rel = fit.rel_std
+    lat = (
+        f"Latency: total {fit.latency_s * 1e6:.1f} us (+- {fit.latency_std_s * 1e6:.2g} us), "
+        f"{fit.latency_s / fit.dt_s:.3f} samples; [sensor] latency_samples = "
+        f"{sensor_latency_samples(fit, delay):.4g} is that less the loop's output delay "
+        f"({delay} samples)."
+        if not fit.latency_held
+        else f"Latency held at {fit.latency_s * 1e6:.1f} us (identify.fit_latency = false)."
+    )
+    m2 = fit.mode2
+    mode2 = (
+        [
+            f"Mode 2 fitted from {sum(p.mode == MODE2 for p in points)} points: "
+            f"{m2.freq_rad_s:.1f} rad/s (+- {_pct(rel['w2'])}), damping "
+            f"{m2.damping_ratio:.4g} (+- {_pct(rel['xi2'])}), static tip ratio "
+            f"{m2.static_tip_ratio:+.4g} (+- {_pct(rel['r2'])})."
+        ]
+        if m2 is not None and fit.mode2_fitted
+        else []
+    )
     return [
         "Identified by `rtctl identify` (PAPER.md section 4.2): amplitude and phase fit.",
         f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')} on {platform.node()}: {len(points)} points, "
@@ -221,6 +294,8 @@ def _header(fit: FitResult, points: list[MeasuredPoint], s: dict[str, float]) ->
             if fit.gain_ratio != 1.0
             else "The fitted damping belongs with this [actuator] (it sets the input gain b)."
         ),
+        lat,
+        *mode2,
     ]
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from rtctl.config import RtctlConfig
+from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
@@ -30,17 +30,26 @@ from rtctl.ident.target import EngineTarget, SweepTarget
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
 from rtctl.model import modal_model
 from rtctl.reference import VoltageWave
+from rtctl.schema import replace as schema_replace
 
 __all__ = [
+    "MODE1",
+    "MODE2",
     "MeasuredPoint",
     "SweepResult",
     "check_grid",
     "least_periods",
+    "least_periods_for",
+    "mode2_freqs",
     "predicted_sweep",
+    "prior_mode2",
+    "ramp_time_s",
     "sweep",
 ]
 
 _POLL_S = 0.005  # how often the sweep drains the ring (the ring holds seconds of rows)
+MODE1 = 1  # a point of the main grid (near the first resonance)
+MODE2 = 2  # a point of the small-amplitude sweep around the second mode
 
 
 @dataclass(frozen=True)
@@ -58,6 +67,7 @@ class MeasuredPoint:
     peak_um: float  # largest |tip| seen while measuring
     residual_um: float  # rms of what the fundamental does not explain
     skipped_slots: int = 0  # slots the loop skipped during this point (output held)
+    mode: int = MODE1  # MODE1: the main grid; MODE2: the sweep around the second mode
 
 
 @dataclass
@@ -67,6 +77,8 @@ class SweepResult:
     stopped: str = ""  # why the sweep ended early ("" when it ran through)
     safety_stop: bool = False  # it ended on identify.max_response_um
     elapsed_s: float = 0.0
+    phase_miss_max_rad: float = 0.0  # worst phase step at a change of amplitude
+    guard_hits: int = 0  # frequencies cut short by identify.max_response_um
 
 
 Progress = Callable[[str], None]
@@ -102,6 +114,27 @@ def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
                 f"identify.settle_timeout_s = {icfg.settle_timeout_s:g} s: allowed from "
                 f"{least_periods(icfg) * 2.0 * math.pi / icfg.settle_timeout_s:.4g} rad/s",
             )
+    if icfg.mode2:
+        for w in mode2_freqs(cfg, icfg):
+            if w > nyquist / 2.0:
+                raise ConfigError(
+                    "identify.mode2_span",
+                    f"the mode-2 sweep reaches {w:.0f} rad/s: allowed up to {nyquist / 2.0:g} "
+                    f"rad/s (4 samples a period at {cfg.loop.rate_hz:g} Hz); narrow it or set "
+                    "identify.mode2 = false",
+                )
+        for w in mode2_freqs(cfg, icfg):
+            if w * icfg.mode2_amplitude_v > lim.slew_v_per_s:
+                raise ConfigError(
+                    "identify.mode2_amplitude_v",
+                    f"{icfg.mode2_amplitude_v:g} V at {w:.0f} rad/s is over "
+                    f"limits.slew_v_per_s = {lim.slew_v_per_s:g} V/s",
+                )
+        if icfg.mode2_amplitude_v > vmax:
+            raise ConfigError(
+                "identify.mode2_amplitude_v",
+                f"{icfg.mode2_amplitude_v:g} V: allowed up to {vmax:g} V (the voltage limits)",
+            )
     peak_rate = max(icfg.freqs_rad_s) * max(icfg.amplitudes_v)
     if peak_rate > lim.slew_v_per_s:
         raise ConfigError(
@@ -118,28 +151,74 @@ def check_grid(cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
         )
 
 
+def prior_mode2(model: ModelConfig) -> tuple[float, float, float]:
+    """(frequency rad/s, damping ratio, static tip ratio) of the prior's second mode: its
+    [[higher_modes]] entry, else the one derived from its beam (also when it has 1 mode)."""
+    two = model if model.mode_count >= 2 else schema_replace(model, {"modes": 2}, "prior")
+    h = modal_model(two).higher_modes[0]
+    return h.freq_rad_s, h.damping_ratio, h.static_tip_ratio
+
+
+def mode2_freqs(cfg: RtctlConfig, icfg: IdentifyConfig) -> tuple[float, ...]:
+    """The mode-2 sweep's frequencies: ``mode2_points`` evenly over +- ``mode2_span``
+    around the prior's mode 2 (none with ``mode2 = false``)."""
+    if not icfg.mode2:
+        return ()
+    w2 = prior_mode2(cfg.model)[0]
+    span = icfg.mode2_span
+    return tuple(float(w2 * x) for x in np.linspace(1.0 - span, 1.0 + span, icfg.mode2_points))
+
+
 def least_periods(icfg: IdentifyConfig) -> int:
     """Drive periods a point needs at the least before it can count as settled (the
     measurement's periods come on top)."""
-    return SettleDetector.blocks * icfg.settle_windows * icfg.window_periods
+    return least_periods_for(icfg, icfg.window_periods)
+
+
+def least_periods_for(icfg: IdentifyConfig, window_periods: int) -> int:
+    return SettleDetector.blocks * icfg.settle_windows * window_periods
+
+
+def ramp_time_s(cfg: RtctlConfig, icfg: IdentifyConfig) -> float:
+    """How long each main-grid point ramps in: ``ramp_time_constants`` of the prior's
+    1/(xi wn), at least ``blend_s``."""
+    m = modal_model(cfg.model)
+    return max(icfg.blend_s, icfg.ramp_time_constants / (m.damping_ratio * m.wn_rad_s))
 
 
 class _Rows:
     """The loop's telemetry, drained by the sweep alone: rows of (slot, time s,
-    position m, voltage V)."""
+    position m, voltage V). It also keeps the largest |position| of every row drained
+    (the guard's), and the loop time of one watched tick (where the playing sine began)."""
 
     def __init__(self, target: SweepTarget) -> None:
         self._target = target
         self._buf = np.zeros((0, 4))
+        self.watch = -1
+        self.watched_t = math.nan
+        self.peak_m = 0.0  # the largest |position| in every row drained since reset_peak
+
+    def reset_peak(self) -> None:
+        self.peak_m = 0.0
+
+    def _look(self, rows: np.ndarray) -> None:
+        if not rows.shape[0]:
+            return
+        self.peak_m = max(self.peak_m, float(np.max(np.abs(rows[:, TEL_Y]))))
+        if self.watch >= 0 and math.isnan(self.watched_t):
+            hit = rows[rows[:, TEL_SEQ] == self.watch]
+            if hit.shape[0]:
+                self.watched_t = float(hit[0, TEL_T])
 
     def drain(self, from_tick: int) -> None:
         rows = self._target.drain()
+        self._look(rows)
         if rows.shape[0]:
             new = rows[rows[:, TEL_SEQ] >= from_tick][:, [TEL_SLOT, TEL_T, TEL_Y, TEL_U]]
             self._buf = np.concatenate([self._buf, new])
 
     def discard(self) -> None:
-        self._target.drain()
+        self._look(self._target.drain())
         self._buf = np.zeros((0, 4))
 
     def __len__(self) -> int:
@@ -150,17 +229,31 @@ class _Rows:
         return out
 
 
+@dataclass
+class _Playing:
+    """The sine the loop plays: sin(w (t - t0) + phase) from loop time t0."""
+
+    freq_rad_s: float = 0.0
+    phase_rad: float = 0.0
+    t0_s: float = math.nan
+
+
 class _Sweep:
     def __init__(self, target: SweepTarget, cfg: RtctlConfig, icfg: IdentifyConfig) -> None:
         self.target = target
         self.icfg = icfg
         self.dt = cfg.loop.dt_s
-        # The written voltage acts over [t_k + d dt, t_k + (d + 1) dt]: its fundamental
-        # lags the samples by (d + 1/2) dt; the sensor's latency delays the tip's.
-        self.delay_s = (cfg.loop.computation_delay_samples + 0.5) * self.dt
-        self.delay_s += icfg.sensor_delay_us * 1e-6
+        # The written voltage acts as a zero-order hold: its fundamental lags the samples
+        # by half a sample (and is scaled by sinc(w dt / 2)). Every other delay, the
+        # loop's output delay and the sensor's latency, is left in the lag: the fit
+        # measures it (the total latency).
+        self.delay_s = 0.5 * self.dt
+        self.ramp_s = ramp_time_s(cfg, icfg)
         self.rows = _Rows(target)
         self._from_tick = 0
+        self.playing = _Playing()
+        self.phase_steps_rad: list[float] = []  # the drive's phase change at new amplitudes
+        self._last_u: tuple[float, float] = (math.nan, math.nan)  # (w, phase) of the last
 
     def _check_loop(self, where: str) -> None:
         if self.target.tripped:
@@ -168,12 +261,37 @@ class _Sweep:
         if not self.target.running:
             raise IdentificationError(f"the loop stopped {where}")
 
-    def _apply(self, wave: VoltageWave) -> int:
+    def _apply(self, wave: VoltageWave, blend_s: float | None = None) -> int:
+        """Play ``wave``, blended from the one before over ``blend_s`` (default blend_s).
+
+        A sine at the frequency already playing is started from the old one's own start
+        time and phase (where the target can: the Engine here; the daemon's protocol
+        starts every wave where it takes it): the same sine, scaled, so the blend only
+        changes the amplitude. Two sines of unrelated phase would blend through a dip
+        and a turn of the drive: a kick."""
+        blend = self.icfg.blend_s if blend_s is None else blend_s
+        old = self.playing
+        start = math.nan
+        if wave.kind == "sine" and old.freq_rad_s == wave.freq_rad_s:
+            start = old.t0_s
+            wave = replace(wave, phase_rad=old.phase_rad)
         try:
-            return self.target.publish_voltage(replace(wave, ramp_s=self.icfg.blend_s))
+            tick = self.target.publish_voltage(wave, blend, start)
         except IdentificationError:
             self._check_loop("while applying a point")
             raise
+        self.rows.watch = tick
+        self.rows.watched_t = math.nan
+        if wave.kind == "sine":
+            self.playing = _Playing(wave.freq_rad_s, wave.phase_rad, start)
+        else:
+            self.playing = _Playing()
+        return tick
+
+    def _took(self) -> None:
+        """Once the applied tick's time is known: the playing sine's start."""
+        if math.isnan(self.playing.t0_s) and not math.isnan(self.rows.watched_t):
+            self.playing.t0_s = self.rows.watched_t
 
     def _windows(self, n_rows: int, what: str, limit_s: float) -> np.ndarray:
         """Wait for ``n_rows`` rows (loop time allows ``limit_s``); returns them."""
@@ -184,16 +302,22 @@ class _Sweep:
                 raise IdentificationError(f"no telemetry for {what} (the ring stalled)")
             time.sleep(_POLL_S)
             self.rows.drain(self._from_tick)
+            self._took()
+            # Every row counts for the guard, also those of the ramp (not measured).
+            self._guard_peak(self.rows.peak_m * 1e6, what)
         return self.rows.take(n_rows)
+
+    def _guard_peak(self, peak_um: float, where: str) -> None:
+        if peak_um > self.icfg.max_response_um:
+            self.safe_off()
+            raise _GuardError(
+                f"{peak_um:.1f} um {where} exceeds identify.max_response_um = "
+                f"{self.icfg.max_response_um:g} um: voltage ramped to 0"
+            )
 
     def _guard(self, rows: np.ndarray, where: str) -> float:
         peak_um = float(np.max(np.abs(rows[:, 2]))) * 1e6
-        if peak_um > self.icfg.max_response_um:
-            self.safe_off()
-            raise _SafetyStopError(
-                f"{peak_um:.1f} um at {where} exceeds identify.max_response_um = "
-                f"{self.icfg.max_response_um:g} um: voltage ramped to 0, sweep stopped"
-            )
+        self._guard_peak(peak_um, f"at {where}")
         return peak_um
 
     def safe_off(self) -> None:
@@ -201,22 +325,38 @@ class _Sweep:
         tick = self._apply(VoltageWave(kind="hold"))
         self.target.wait_tick(tick + math.ceil(self.icfg.blend_s / self.dt) + 1, 2.0)
 
+    def wait_quiet(self, seconds: float) -> None:
+        """Hold 0 V for ``seconds`` of loop time (a ringing beam decays)."""
+        tick = self._apply(VoltageWave(kind="hold"))
+        self.target.wait_tick(tick + math.ceil(seconds / self.dt), 3.0 * seconds + 2.0)
+
     @staticmethod
     def _skipped(rows: np.ndarray) -> int:
         """Slots the loop skipped within these rows: the output held its last value."""
         return int(np.sum(np.diff(rows[:, 0]) - 1.0))
 
-    def point(self, w: float, volts: float) -> MeasuredPoint:
-        """Blend into the sine, wait for the steady state, then measure."""
+    def point(
+        self, w: float, volts: float, mode: int = MODE1, window_periods: int | None = None
+    ) -> MeasuredPoint:
+        """Ramp into the sine, wait for the steady state, then measure."""
         icfg = self.icfg
         where = f"{w:g} rad/s, {volts:g} V"
-        tick = self._apply(
-            VoltageWave(kind="sine", amplitude_v=volts, freq_rad_s=w, ramp_s=icfg.blend_s)
-        )
-        self._from_tick = tick + math.ceil(icfg.blend_s / self.dt)
+        # A ramp over a few of the beam's time constants: the response follows its
+        # steady state instead of ringing past it (a step in amplitude, off resonance,
+        # beats up to twice the change; near the softening jump that can reach the
+        # position limit). The mode-2 points are far from mode 1: the base blend.
+        ramp = self.ramp_s if mode == MODE1 else icfg.blend_s
+        # The sine itself starts at once (a 2-sample ramp-in); the blend ramps it in.
+        wave = VoltageWave(kind="sine", amplitude_v=volts, freq_rad_s=w, ramp_s=2.0 * self.dt)
+        tick = self._apply(wave, ramp)
+        self._from_tick = tick + math.ceil(ramp / self.dt)
         self.rows.discard()
-        n_win = math.ceil(icfg.window_periods * 2.0 * math.pi / (w * self.dt))
+        self.rows.reset_peak()
+        periods = window_periods or icfg.window_periods
+        n_win = math.ceil(periods * 2.0 * math.pi / (w * self.dt))
         n_meas = max(math.ceil(icfg.measure_periods * 2.0 * math.pi / (w * self.dt)), n_win)
+        if mode == MODE2:
+            n_meas = max(n_meas, 2 * n_win)
         det = SettleDetector(icfg.settle_windows, icfg.settle_tol)
         t_start = math.nan
         skipped = 0
@@ -244,7 +384,9 @@ class _Sweep:
         meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
         peak_um = self._guard(meas, where)
         skipped += self._skipped(meas)
-        return self._reduce(w, volts, meas, n_win, settle_s, peak_um, skipped)
+        n_part = n_win if mode == MODE1 else max(n_win // 4, 8)
+        point = self._reduce(w, volts, meas, n_part, settle_s, peak_um, skipped)
+        return replace(point, mode=mode)
 
     def _reduce(
         self,
@@ -259,6 +401,10 @@ class _Sweep:
         t, y, u = rows[:, 1], rows[:, 2], rows[:, 3]
         fy = fundamental(t, y, w)
         fu = fundamental(t, u, w)
+        if self._last_u[0] == w:  # the drive's phase (from loop time 0) should not move
+            d = fu.phase_rad - self._last_u[1]
+            self.phase_steps_rad.append(abs(math.atan2(math.sin(d), math.cos(d))))
+        self._last_u = (w, fu.phase_rad)
         lag = fy.lag_behind(fu) - w * self.delay_s
         hold_gain = _sinc(0.5 * w * self.dt)  # the zero-order hold's gain at w
         parts = [
@@ -286,6 +432,12 @@ class _SafetyStopError(Exception):
     """A safety stop inside the sweep (caught there, reported as ``stopped``)."""
 
 
+class _GuardError(Exception):
+    """A response beyond identify.max_response_um: the voltage is at 0 already; the sweep
+    skips the rest of that frequency (a steady state there is beyond the limit: the
+    softening jump, which no prediction caught) and goes on."""
+
+
 def _predicted_um(
     last: MeasuredPoint, volts: float, prior_um: dict[tuple[float, float], float]
 ) -> float:
@@ -300,6 +452,18 @@ def _predicted_um(
     # No prediction for the next one: the prior cannot hold that drive below its fold.
     nxt = prior_um.get((last.freq_rad_s, volts), math.inf)
     return max(linear, nxt * last.amplitude_um / then)
+
+
+def _skip_rest(result: SweepResult, say: Progress, note: str) -> None:
+    result.notes.append(note)
+    result.guard_hits += 1
+    say(note)
+
+
+def _quiet_s(cfg: RtctlConfig) -> float:
+    """Long enough at 0 V for the prior's mode 1 to ring down by e^-5."""
+    m = modal_model(cfg.model)
+    return 5.0 / (m.damping_ratio * m.wn_rad_s)
 
 
 def _leave_safe(target: SweepTarget, sw: _Sweep) -> None:
@@ -351,6 +515,26 @@ def sweep(
     )
     prior_um = {(q.freq_rad_s, q.voltage_v): q.amplitude_um for q in prior}
     try:
+        freqs2 = mode2_freqs(cfg, icfg)
+        if freqs2:
+            # First, on a beam at rest: a small sine around the second mode, far above
+            # mode 1 (which it barely moves), so the beam stays linear.
+            n_total += len(freqs2)
+            for w in freqs2:
+                try:
+                    pt = sw.point(w, icfg.mode2_amplitude_v, MODE2, icfg.mode2_window_periods)
+                except _GuardError as hit:
+                    _skip_rest(result, say, f"mode 2 at {w:.0f} rad/s: {hit}, rest skipped")
+                    sw.wait_quiet(_quiet_s(cfg))
+                    break
+                result.points.append(pt)
+                done += 1
+                say(
+                    f"[{done}/{n_total}] mode 2: {w:.0f} rad/s {icfg.mode2_amplitude_v:g} V: "
+                    f"{pt.amplitude_um:.3f} um +-{pt.amplitude_spread * 100:.2f} %, lag "
+                    f"{math.degrees(pt.lag_rad):.1f} deg"
+                )
+            sw.safe_off()
         for w in icfg.freqs_rad_s:
             last: MeasuredPoint | None = None
             for k, volts in enumerate(sorted(icfg.amplitudes_v)):
@@ -366,7 +550,14 @@ def sweep(
                         say(note)
                         done += rest
                         break
-                last = sw.point(w, volts)
+                try:
+                    last = sw.point(w, volts)
+                except _GuardError as hit:
+                    rest = len(icfg.amplitudes_v) - k
+                    _skip_rest(result, say, f"{w:g} rad/s: {hit}; skipped {rest} amplitude(s)")
+                    done += rest
+                    sw.wait_quiet(_quiet_s(cfg))
+                    break
                 result.points.append(last)
                 done += 1
                 say(
@@ -381,6 +572,8 @@ def sweep(
         say(result.stopped)
     finally:
         result.elapsed_s = time.monotonic() - t0
+        if sw.phase_steps_rad:
+            result.phase_miss_max_rad = max(sw.phase_steps_rad)
         _leave_safe(target, sw)
     return result
 

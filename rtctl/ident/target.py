@@ -9,17 +9,19 @@ stopped. ``EngineTarget`` is an Engine in this process (``rtctl identify``);
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from rtctl.client import Client
-from rtctl.engine import Engine
-from rtctl.errors import CommandError, IdentificationError
-from rtctl.kernels.layout import TEL_FLAGS, TEL_SEQ, TEL_SIZE
-from rtctl.reference import VoltageWave
+from rtctl.engine import MIN_BLEND_S, Engine
+from rtctl.errors import CommandError, ConfigError, IdentificationError
+from rtctl.kernels.layout import R_T0, TEL_FLAGS, TEL_SEQ, TEL_SIZE
+from rtctl.reference import VoltageWave, voltage_reference_array
 from rtctl.schema import to_dict
 from rtctl.telemetry import Subscriber, TelemetryBatch, trip_name
 
@@ -32,9 +34,11 @@ _POLL_S = 0.002
 class SweepTarget(Protocol):
     """A running paced loop the sweep can drive (see the module docstring)."""
 
-    def publish_voltage(self, wave: VoltageWave) -> int:
-        """Play ``wave`` (its ``ramp_s`` is the blend from the one before); the tick at
-        which the loop took it. Raises IdentificationError if it did not."""
+    def publish_voltage(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
+        """Play ``wave``, blended from the one before over ``blend_s``; the tick at which
+        the loop took it. ``start_s``: the loop time its sine counts from (nan: the tick
+        that takes it; a target may ignore it). Raises IdentificationError if the loop
+        did not take it."""
         ...
 
     def set_mode(self, mode: str) -> None: ...
@@ -64,14 +68,38 @@ class EngineTarget:
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
 
-    def publish_voltage(self, wave: VoltageWave) -> int:
-        seq = self.engine.publish_voltage(wave, wave.ramp_s)
+    def publish_voltage(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
+        if math.isnan(start_s):
+            seq = self.engine.publish_voltage(wave, blend_s)
+        else:
+            seq = self._publish_from(wave, blend_s, start_s)
         tick = self.engine.applied_tick(seq, timeout_s=_APPLY_TIMEOUT_S)
         if tick is None:
             raise IdentificationError(
                 f"the loop did not take the new voltage within {_APPLY_TIMEOUT_S:g} s"
             )
         return tick
+
+    def _publish_from(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
+        """Engine.publish_voltage, but with the sine counted from ``start_s``: a new
+        amplitude at the frequency already playing, from the old sine's own start, is the
+        same sine scaled, so the blend changes only the amplitude (Engine's API starts
+        every wave at the tick that takes it; the loop keeps a start time it is given)."""
+        lim = self.engine.cfg.limits
+        if wave.peak_v() > min(abs(lim.voltage_min_v), lim.voltage_max_v):
+            raise ConfigError(
+                "voltage.amplitude_v",
+                f"peak {wave.peak_v():g} V: allowed up to the voltage limits "
+                f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
+            )
+        vref = voltage_reference_array(wave)
+        vref[R_T0] = start_s
+        params = self.engine.params
+        state = params.state
+        state.vref = vref
+        state.blend_s = max(MIN_BLEND_S, blend_s)
+        state.vref_seq += 1
+        return params.publish()
 
     def set_mode(self, mode: str) -> None:
         self.engine.set_mode(mode)
@@ -111,7 +139,11 @@ class DaemonTarget:
             raise IdentificationError(f"the daemon refused {what}: {exc}") from None
         return int(self.client.last_tick or 0)
 
-    def publish_voltage(self, wave: VoltageWave) -> int:
+    def publish_voltage(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
+        # start_s is not part of the protocol: each wave starts where the daemon takes it.
+        # The protocol's set_voltage has one duration for the sine's own ramp-in and the
+        # blend from the previous wave: the blend's.
+        wave = replace(wave, ramp_s=max(wave.ramp_s, blend_s))
         return self._call("the voltage", self.client.set_voltage, **to_dict(wave))
 
     def set_mode(self, mode: str) -> None:
