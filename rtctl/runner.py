@@ -132,16 +132,23 @@ def _scaled(value: float | None, factor: float) -> float | None:
 
 
 def _tracking(
-    rows: np.ndarray, traj: Trajectory, seconds: float, trip_tick: int
+    rows: np.ndarray, traj: Trajectory, seconds: float, trip_tick: int, age_s: float = 0.0
 ) -> ErrorFigures | None:
-    """The error over the steady-state window, up to a trip (after it, nothing is tracked)."""
+    """The error over the steady-state window, up to a trip (after it, nothing is tracked).
+
+    A sample ``age_s`` old (the sensor latency the model declares) is compared with the
+    reference at the time it was taken, not at the slot's time: otherwise a 2-sample
+    latency alone reads as a 25 % error at 2500 rad/s."""
     if trip_tick > 0:
         rows = rows[rows[:, TEL_SEQ] < trip_tick]
         seconds = float(rows[-1, TEL_T]) if rows.shape[0] else 0.0
     if rows.shape[0] == 0:
         return None
+    t, xd = rows[:, TEL_T], rows[:, TEL_XD]
+    if age_s > 0.0:
+        xd = np.interp(t - age_s, t, xd)
     try:
-        return error_figures(rows[:, TEL_T], rows[:, TEL_Y] - rows[:, TEL_XD], traj, seconds)
+        return error_figures(t, rows[:, TEL_Y] - xd, traj, seconds)
     except ValueError:  # no steady state before the trip
         return None
 
@@ -201,7 +208,11 @@ def run_paced(
         telemetry_rows=consumer.rows_received,
         telemetry_gaps=consumer.sequence_gaps,
         tracking=_tracking(
-            rows, traj, seconds, status.trip_tick if status.trip_reason != "none" else 0
+            rows,
+            traj,
+            seconds,
+            status.trip_tick if status.trip_reason != "none" else 0,
+            cfg.model.sensor.total_latency_samples * cfg.loop.dt_s,
         )
         if rows.size
         else None,

@@ -25,7 +25,7 @@ from rtctl.kernels.layout import (
 )
 from rtctl.kernels.plant import plant_step
 from rtctl.kernels.smc import limit_voltage
-from rtctl.kernels.tick import control_tick
+from rtctl.kernels.tick import control_tick, push_output
 from rtctl.mismatch import DECLARED, mismatched_plant
 from rtctl.model import modal_model
 from rtctl.reference import SineComponent, Trajectory, reference_array, reference_pair
@@ -245,6 +245,43 @@ def test_sensor_latency_and_output_delay_are_compensated_by_the_predictor(
     if latency >= 1.0:
         untold = replace(told, {"model": {"sensor": {"latency_samples": 0.0}}})
         assert simulate(untold, traj, SIM, plant).metrics.peak_error_pct > 10.0
+
+
+def _after_gap(latency: float, gap: int) -> tuple[float, int]:
+    """The tick's output after ``gap`` skipped slots, tracking 20 um at 2500 rad/s with a
+    sensor ``latency`` samples late that the controller compensates."""
+    cfg = replace(RtctlConfig(), {"model": {"sensor": {"latency_samples": latency}}})
+    model = modal_model(cfg.model)
+    m, c = model.kernel_array(), gain_array(cfg, model)
+    ref = reference_pair(reference_array(Trajectory(amplitude_um=20.0), 20000.0))
+    obs, state = np.zeros(O_SIZE), np.array([0.0, 0.0])
+    past = [0.0] * (int(latency) + 1)  # the sensor reports the oldest
+    u = 0.0
+    for k in range(600):
+        u, _, _, _, _ = control_tick(k * 5e-5, 5e-5, past[0], u, u, obs, ref, c, m)
+        push_output(obs, u)
+        plant_step(state, u, 5e-5, 4, m)
+        past = [*past[1:], state[0]]
+    for _ in range(gap):  # skipped slots: the output held, and recorded per slot
+        plant_step(state, u, 5e-5, 4, m)
+        past = [*past[1:], state[0]]
+        push_output(obs, u)
+    t = (600 + gap) * 5e-5
+    u_after, _, _, _, flags = control_tick(t, (gap + 1) * 5e-5, past[0], u, u, obs, ref, c, m)
+    return u_after, flags
+
+
+@pytest.mark.parametrize("gap", [1, 3, 7])
+def test_the_latency_predictor_steps_by_the_sample_period_after_a_gap(gap: int) -> None:
+    """After skipped slots the paced loop passes the elapsed time as dt; the predictor must
+    still propagate over L + D sample periods, not L + D elapsed gaps. It did, and RK4
+    steps of 0.4 ms on a 2.6 krad/s beam put the tick 9 V away from what the same loop
+    without latency outputs after the same gap (19.6 V against 10.7 V at gap 7; tripped
+    the paced loop as a non-finite state after longer gaps). Gap 7 failed before the fix."""
+    reference, _ = _after_gap(0.0, gap)
+    compensated, flags = _after_gap(2.0, gap)
+    assert flags & (F_BAD_STATE | F_BAD_SAMPLE) == 0
+    assert abs(compensated - reference) < 1.0  # 0.3 V, 0.9 V, 0.1 V measured
 
 
 def test_multisine_step_and_hold_track() -> None:

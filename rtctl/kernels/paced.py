@@ -106,6 +106,7 @@ from rtctl.kernels.layout import (
     MODE_OFF,
     MODE_OPEN_LOOP,
     O_COAST_MISS,
+    O_HIST_N,
     O_PEAK,
     O_READY,
     O_V,
@@ -497,6 +498,9 @@ def paced_loop(
             st[ST_SKIPPED] += skip
             st[ST_LATE_TICKS] += 1
             late -= skip * period
+            # The output record is per slot: the skipped slots held the last output.
+            for _ in range(min(skip, O_HIST_N)):
+                push_output(obs, u_prev)
         t = slot * dt
         seq = slot_try_read(slot_seq, slot_data, params, last_seq)
         if seq >= 0:

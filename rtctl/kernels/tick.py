@@ -85,7 +85,8 @@ def feedforward_voltage(t: float, hold_s: float, refs: np.ndarray, c: Params, m:
 
 @inline_kernel
 def push_output(obs: np.ndarray, volts: float) -> None:
-    """Record the output this tick issued (the latency predictor's history, newest first)."""
+    """Record the output of this slot (the latency predictor's history, newest first): once
+    per tick, and once more for each slot a late tick skipped (it held the last output)."""
     for i in range(O_HIST_N - 1, 0, -1):
         obs[O_HIST + i] = obs[O_HIST + i - 1]
     obs[O_HIST] = volts
@@ -101,9 +102,9 @@ def _issued(obs: np.ndarray, age: int) -> float:
 def _predicted_state(
     dt: float, y: float, obs: np.ndarray, c: Params, m: Params
 ) -> tuple[float, float, float]:
-    """The latency predictor: the observer on a sample L samples old, then the model over
-    the L + D samples to when this tick's output starts acting. Returns (x, v) predicted
-    then and the velocity estimate at the sample."""
+    """The latency predictor: the observer on a sample L samples old (``dt`` after the
+    previous one), then the model over the L + D sample periods to when this tick's output
+    starts acting. Returns (x, v) predicted then and the velocity estimate at the sample."""
     latency = c[C_LATENCY]
     delay = int(c[C_DELAY])
     n = int(latency)
@@ -112,12 +113,14 @@ def _predicted_state(
     # issued n + 1 + D ticks ago, and for a fractional L the one before it for the part f.
     held = (1.0 - f) * _issued(obs, n + 1 + delay) + f * _issued(obs, n + 2 + delay)
     v_hat = observe(obs, y, held, dt, c, m)
+    # The horizon is L + D sample periods whatever the gap since the last sample was.
+    period = c[C_DT]
     x = y
     v = v_hat
     if f > 0.0:
-        x, v = rk4_step(x, v, _issued(obs, n + 1 + delay), f * dt, m)
+        x, v = rk4_step(x, v, _issued(obs, n + 1 + delay), f * period, m)
     for age in range(n + delay, 0, -1):
-        x, v = rk4_step(x, v, _issued(obs, age), dt, m)
+        x, v = rk4_step(x, v, _issued(obs, age), period, m)
     return x, v, v_hat
 
 
@@ -147,7 +150,7 @@ def control_tick(
         return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
     if c[C_LATENCY] != 0.0 or c[C_DELAY] > 1.0:
         x_ahead, v_ahead, v_hat = _predicted_state(dt, y, obs, c, m)
-        xd1, vd1, ad1 = reference_at(t + c[C_DELAY] * dt, refs)
+        xd1, vd1, ad1 = reference_at(t + c[C_DELAY] * c[C_DT], refs)
         u, s = smc_voltage(x_ahead, v_ahead, xd1, vd1, ad1, c, m)
         xd = reference_at(t, refs)[0]
         if not (math.isfinite(u) and math.isfinite(v_hat)):
