@@ -39,7 +39,7 @@ from rtctl.kernels.layout import (
     X_N,
     Params,
 )
-from rtctl.kernels.plant import acceleration, rk4_step
+from rtctl.kernels.plant import rk4_step, rk4_step_inputs
 
 __all__ = [
     "beam_period",
@@ -67,28 +67,6 @@ def beam_tip_velocity(b: np.ndarray, xm: Params) -> float:
     for j in range(int(xm[X_N])):
         v += b[B_HIGH + 2 * j + 1]
     return v
-
-
-@inline_kernel
-def _rk4_pole(
-    x: float, v: float, u0: float, u_mid: float, u1: float, h: float, m: Params
-) -> tuple[float, float]:
-    """One RK4 step of mode 1 with the voltage u0, u_mid, u1 at the step's start, middle
-    and end (the amplifier's output relaxing toward its input)."""
-    a1 = acceleration(x, v, u0, m)
-    x2 = x + 0.5 * h * v
-    v2 = v + 0.5 * h * a1
-    a2 = acceleration(x2, v2, u_mid, m)
-    x3 = x + 0.5 * h * v2
-    v3 = v + 0.5 * h * a2
-    a3 = acceleration(x3, v3, u_mid, m)
-    x4 = x + h * v3
-    v4 = v + h * a3
-    a4 = acceleration(x4, v4, u1, m)
-    return (
-        x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4),
-        v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-    )
 
 
 @inline_kernel
@@ -126,7 +104,7 @@ def beam_period(
     for _ in range(substeps):
         gap = va - target_v if e_full > 0.0 else 0.0  # an ideal amplifier follows at once
         u0 = target_v + gap + disturbance_v
-        x, v = _rk4_pole(
+        x, v = rk4_step_inputs(
             x, v, u0, target_v + gap * e_half + disturbance_v, target_v + gap * e_full, h, m
         )
         tip = x

@@ -11,7 +11,7 @@ import numpy as np
 from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2, Params
 
-__all__ = ["acceleration", "drift", "plant_step", "rk4_step"]
+__all__ = ["acceleration", "drift", "plant_step", "rk4_step", "rk4_step_inputs"]
 
 
 @inline_kernel
@@ -28,22 +28,31 @@ def acceleration(x: float, v: float, volts: float, m: Params) -> float:
 
 
 @inline_kernel
-def rk4_step(x: float, v: float, volts: float, h: float, m: Params) -> tuple[float, float]:
-    """One classical Runge-Kutta step of length ``h`` with the voltage held."""
-    a1 = acceleration(x, v, volts, m)
+def rk4_step_inputs(
+    x: float, v: float, u0: float, u_mid: float, u1: float, h: float, m: Params
+) -> tuple[float, float]:
+    """One classical Runge-Kutta step of length ``h`` with the voltage u0, u_mid, u1 at the
+    step's start, middle and end (an amplifier's output relaxing toward its input)."""
+    a1 = acceleration(x, v, u0, m)
     x2 = x + 0.5 * h * v
     v2 = v + 0.5 * h * a1
-    a2 = acceleration(x2, v2, volts, m)
+    a2 = acceleration(x2, v2, u_mid, m)
     x3 = x + 0.5 * h * v2
     v3 = v + 0.5 * h * a2
-    a3 = acceleration(x3, v3, volts, m)
+    a3 = acceleration(x3, v3, u_mid, m)
     x4 = x + h * v3
     v4 = v + h * a3
-    a4 = acceleration(x4, v4, volts, m)
+    a4 = acceleration(x4, v4, u1, m)
     return (
         x + h / 6.0 * (v + 2.0 * v2 + 2.0 * v3 + v4),
         v + h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
     )
+
+
+@inline_kernel
+def rk4_step(x: float, v: float, volts: float, h: float, m: Params) -> tuple[float, float]:
+    """One classical Runge-Kutta step of length ``h`` with the voltage held."""
+    return rk4_step_inputs(x, v, volts, volts, volts, h, m)
 
 
 @kernel
