@@ -558,3 +558,35 @@ def test_event_log_trips_once_and_bursts_at_most_once_a_second(
             "from tick 400, max 450 us late",
         )
     ]
+
+
+def test_serve_logs_a_margin_warning_without_delaying_the_first_tick(tmp_path: Path) -> None:
+    """A model that declares the real beam's mode 2: the default gains cannot hold it, and
+    the daemon says so in its log (from a forked, nice-19 check) after it is READY."""
+    config = (
+        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
+        "max_late_fraction = 1.0\n[model]\nmodes = 2\n"
+    )
+    proc, notify = _serve(tmp_path, config)
+    svc = Service(proc, notify, "", "")
+    warned = threading.Event()
+    lines: list[str] = []
+
+    def read_stderr() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if "predicted unstable" in line:
+                warned.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
+    try:
+        assert any(m.get("READY") == "1" for m in svc.notifications(120.0))
+        assert warned.wait(180.0), "".join(lines[-20:])
+        warning = next(line for line in lines if "predicted unstable" in line)
+        assert warning.startswith("WARNING rtctl.margins:") and "spectral radius" in warning
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        notify.close()
