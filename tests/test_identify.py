@@ -75,9 +75,11 @@ def test_identify_recovers_a_plant_unlike_the_prior_and_sim_takes_its_file(
     assert dyn.mu1_modal == pytest.approx(truth.mu1_modal, rel=0.06)
     assert doc["errors"]["amplitude_error_mean_pct"] < 1.0
     assert doc["errors"]["amplitude_error_max_pct"] < 7.0
-    assert doc["points"] == 45
+    # The paper's 45 and the mode-2 sweep's 11: this beam has no mode 2 (a note says so).
+    assert doc["points"] == 56
+    assert any("no resonance in the mode-2 sweep" in n for n in doc["notes"])
     with (out / "points.csv").open() as fh:
-        assert len(list(csv.DictReader(fh))) == 45
+        assert len(list(csv.DictReader(fh))) == 56
     # The parameter file is a model: the offline simulation and the paced run take it.
     assert main(["sim", "--model", str(out / "model.toml"), "--seconds", "0.05"]) == 0
 
@@ -137,25 +139,22 @@ def test_a_response_that_never_settles_is_an_error_and_the_output_goes_to_zero(
 def test_a_response_over_the_limit_skips_the_rest_of_its_frequency_with_the_output_at_zero(
     tmp_path: Path,
 ) -> None:
-    # 0.6 V at the plant's resonance rises to about 20 um: the first row over 12 um (the
-    # ramp's too) ramps the voltage to 0 and ends that frequency; the next one is driven.
+    # At the plant's resonance 0.6 V rises to about 20 um (a first point: nothing to
+    # predict it from): the first row over 12 um (the ramp's too) ramps the voltage to 0
+    # and ends that frequency; the next one (2512 rad/s: 5 um) is driven.
     swept = _sweep(
         tmp_path,
         {},
         freqs_rad_s=[2700.0, 2512.0],
-        amplitudes_v=[0.6, 0.8],
+        amplitudes_v=[0.6],
         max_response_um=12.0,
         mode2=False,
     )
     assert swept.result.stopped == "" and swept.result.guard_hits == 1
-    assert "exceeds identify.max_response_um = 12 um" in swept.result.notes[0]
-    assert (
-        "2700 rad/s" in swept.result.notes[0] and "skipped 2 amplitude(s)" in swept.result.notes[0]
-    )
-    assert [(p.freq_rad_s, p.voltage_v) for p in swept.result.points] == [
-        (2512.0, 0.6),
-        (2512.0, 0.8),
-    ]
+    note = swept.result.notes[0]
+    assert "exceeds identify.max_response_um = 12 um" in note
+    assert "2700 rad/s" in note and "skipped 1 amplitude(s)" in note
+    assert [(p.freq_rad_s, p.voltage_v) for p in swept.result.points] == [(2512.0, 0.6)]
     assert all(p.peak_um < 12.0 for p in swept.result.points)
     assert (swept.status.mode, swept.status.armed) == ("off", False)
     assert swept.status.output_v == 0.0

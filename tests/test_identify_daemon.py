@@ -35,9 +35,10 @@ def test_identify_through_the_daemon_recovers_its_plant_and_leaves_it_safe(
         while b"READY=1" not in notify.recv(4096):
             pass
         out = tmp_path / "ident"
-        # 12 points (the test's time): both sides of resonance, up to 60-100 um.
+        # 12 points (the test's time): both sides of resonance, up to 60-100 um; no mode-2
+        # sweep (the beam has one mode).
         args = ["identify", "--connect", "--endpoint", cmd, "--telemetry-endpoint", tel]
-        args += ["--freqs", "2580,2700,2780", "--amplitudes", "0.4,1,2,3"]
+        args += ["--freqs", "2580,2700,2780", "--amplitudes", "0.4,1,2,3", "--no-mode2"]
         args += ["--max-response-um", "120", "--out-dir", str(out), "--no-plots", "--json"]
         assert main(args) == 0, capsys.readouterr().err
         doc = json.loads(capsys.readouterr().out)

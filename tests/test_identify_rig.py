@@ -3,8 +3,10 @@ tick (io = "single", so the written voltage acts one sample late), the laser's a
 scaling, and a beam the emulator integrates on the card's slots (``clock = slots``).
 
 This is where the phase bookkeeping is tested: with one sample of delay and the hold,
-the voltage's fundamental lags its samples by 1.5 samples (11 deg at 2637 rad/s); a sweep
-that forgot either would fit a visibly wrong damping.
+the voltage's fundamental lags its samples by 1.5 samples (11 deg at 2637 rad/s). The
+sweep takes out the hold's half sample; the fit measures the rest as the total latency,
+which must come out as the loop's one sample of output delay and no sensor latency (the
+emulated laser has none).
 """
 
 from __future__ import annotations
@@ -36,15 +38,23 @@ def test_identify_on_the_emulated_pci1716_recovers_its_beam(
     )
     cfg = rig_config(emu, dev, PCI1716)
     # A smaller grid than the paper's (12 points: the test's time), still both sides of
-    # the resonance and up to 60 um.
+    # the resonance and up to 60 um; no mode-2 sweep (the emulated beam has one mode).
     icfg = build(
         IdentifyConfig,
-        {"freqs_rad_s": [2580.0, 2700.0, 2780.0], "amplitudes_v": [0.4, 1.0, 2.0, 3.0]},
+        {
+            "freqs_rad_s": [2580.0, 2700.0, 2780.0],
+            "amplitudes_v": [0.4, 1.0, 2.0, 3.0],
+            "mode2": False,
+        },
     )
     drv = RigDriver(cfg)
     with drv:
         ident = identify(cfg, drv, icfg, tmp_path / "ident", NO_RT, plots=False)
     p = ident.fit.params
+    dt = cfg.loop.dt_s
+    assert cfg.loop.computation_delay_samples == 1
+    assert ident.fit.latency_s / dt == pytest.approx(1.0, abs=0.1)
+    assert ident.report["latency"]["sensor_latency_samples"] == pytest.approx(0.0, abs=0.1)
     truth = PLANT_CFG.dynamics
     assert p.wn_rad_s == pytest.approx(truth.natural_freq_rad_s, rel=0.005)
     assert p.xi == pytest.approx(truth.damping_ratio, rel=0.1)

@@ -56,6 +56,16 @@ class IdentifyConfig:
         80, integer=True, ge=4, le=100000, doc="periods averaged once settled"
     )
     blend_s: float = num(0.02, unit="s", gt=0, le=10, doc="voltage blend between points")
+    remeasure_spread: float = num(
+        0.005,
+        gt=0,
+        le=1,
+        doc="a measurement whose windows scatter more (relative amplitude s.e., or rad of "
+        "phase) is taken again (stalls during it), up to remeasure_times",
+    )
+    remeasure_times: int = num(
+        3, integer=True, ge=0, le=100, doc="extra measurements of a scattered point at most"
+    )
     max_response_um: float = num(
         100.0,
         unit="um",

@@ -63,6 +63,7 @@ _MISFIT_RMS = 0.02  # a point's rms of ln(A ratio) and phase (rad): the median's
 _SCAN_SAMPLES = 8.0  # the latency scan covers the output delay plus this many samples
 _SCAN_STEP = 0.25  # samples
 _MAX_LATENCY_STD_SAMPLES = 0.25  # a latency less certain than this is refused
+_MODE2_SIGNIFICANCE = 10.0  # mode 2's peak over its point's standard error, at least
 _DERIVED_RATIO = 0.088  # mode 2's static tip ratio for a tip-moment drive (docs/plant.md)
 
 
@@ -420,12 +421,16 @@ def _direct_start(
 def _resonance_seen(extra: list[MeasuredPoint], theta: np.ndarray, prob: _Problem) -> bool:
     """Whether the mode-2 points show a mode of their own: what is left of them once mode
     1's share is taken out peaks above half of mode 1's share (a mode with a static tip
-    ratio of 0.01 and damping 0.05 still shows 4 times it; noise alone is a 1000th)."""
+    ratio of 0.01 and damping 0.05 still shows 4 times it; noise alone is a 1000th) ..."""
     b = prob.prior.b_m_s2_per_v
     alone = _Model(extra, prob.timing, b, (), False)
     x1 = alone.evaluate(theta)
     rest = np.abs(alone.meas - np.nan_to_num(x1))
-    return bool(np.max(rest) > 0.5 * float(np.median(np.abs(np.nan_to_num(x1)))))
+    # ... and stands out of the points' own scatter: a sensor whose resolution or noise
+    # swamps mode 1's share leaves a remainder as large, but no larger than its scatter.
+    noise = np.array([max(q.amplitude_spread, _RESIDUAL_FLOOR) for q in extra]) * alone.a
+    big = bool(np.max(rest) > 0.5 * float(np.median(np.abs(np.nan_to_num(x1)))))
+    return big and float(np.max(rest / noise)) > _MODE2_SIGNIFICANCE
 
 
 def _mode2_start(extra: list[MeasuredPoint], theta: np.ndarray, prob: _Problem) -> np.ndarray:

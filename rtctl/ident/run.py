@@ -152,7 +152,7 @@ def _fit_sweep(
         "elapsed_s": result.elapsed_s,
         "notes": result.notes,
         "guard_hits": result.guard_hits,
-        "phase_step_max_rad": result.phase_miss_max_rad,
+        "phase_step_max_rad": result.phase_step_max_rad,
         **loop,
     }
     write_report(ident.files["report"], ident.report)

@@ -1,14 +1,18 @@
 """The identification sweep: sine voltages through the paced loop in open-loop mode.
 
-At each frequency the amplitudes go upwards (the path matters near a softening jump, as
-on the rig). Each point: blend into the new sine, wait until consecutive windows agree
-(``SettleDetector``), then average ``measure_periods`` periods. The loop does the driving
-and the limiting; this module only publishes voltage references and reads telemetry.
+First, on a beam at rest, a small sine at a few frequencies around the prior's second
+mode (``mode2``); then the main grid near the first resonance. At each frequency the
+amplitudes go upwards (the path matters near a softening jump, as on the rig). Each
+point: ramp into the new sine (over a few of the beam's time constants, continuing the
+old sine's phase at the same frequency), wait until consecutive windows agree
+(``SettleDetector``), then average ``measure_periods`` periods (again, if stalls
+scattered them). The loop does the driving and the limiting; this module only publishes
+voltage references and reads telemetry.
 
-Safety: before a point whose linear extrapolation from the last one at that frequency
-exceeds ``max_response_um``, the rest of that frequency is skipped; a sample beyond it
-ramps the voltage to 0 and ends the sweep. The loop's own position limit trips beyond
-``limits.position_limit_um`` whatever this module does.
+Safety: before a point predicted to exceed ``max_response_um`` the rest of that
+frequency is skipped; a sample beyond it (the ramp's too) ramps the voltage to 0 and
+skips the rest of that frequency. The loop's own position limit trips beyond
+``limits.position_limit_um`` whatever this module does, and ends the sweep.
 """
 
 from __future__ import annotations
@@ -75,9 +79,8 @@ class SweepResult:
     points: list[MeasuredPoint]
     notes: list[str] = field(default_factory=list)  # skipped points and why
     stopped: str = ""  # why the sweep ended early ("" when it ran through)
-    safety_stop: bool = False  # it ended on identify.max_response_um
     elapsed_s: float = 0.0
-    phase_miss_max_rad: float = 0.0  # worst phase step at a change of amplitude
+    phase_step_max_rad: float = 0.0  # worst phase step at a change of amplitude
     guard_hits: int = 0  # frequencies cut short by identify.max_response_um
 
 
@@ -330,6 +333,16 @@ class _Sweep:
         tick = self._apply(VoltageWave(kind="hold"))
         self.target.wait_tick(tick + math.ceil(seconds / self.dt), 3.0 * seconds + 2.0)
 
+    def _held_voltage(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(times, volts) of the voltage the beam saw, slot by slot: through a skipped
+        slot the output held the value written last, which no telemetry row records. A
+        busy machine skips hundreds of slots a second, and the recorded rows alone then
+        misstate the drive's fundamental by percents."""
+        slots = rows[:, 0].astype(np.int64)
+        every = np.arange(slots[0], slots[-1] + 1)
+        last = np.searchsorted(slots, every, side="right") - 1
+        return rows[0, 1] + (every - slots[0]) * self.dt, rows[last, 3]
+
     @staticmethod
     def _skipped(rows: np.ndarray) -> int:
         """Slots the loop skipped within these rows: the output held its last value."""
@@ -381,12 +394,22 @@ class _Sweep:
                     "nearby frequency"
                 )
         settle_s = float(rows[-1, 1]) - t_start
-        meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
-        peak_um = self._guard(meas, where)
-        skipped += self._skipped(meas)
         n_part = n_win if mode == MODE1 else max(n_win // 4, 8)
-        point = self._reduce(w, volts, meas, n_part, settle_s, peak_um, skipped)
-        return replace(point, mode=mode)
+        best: MeasuredPoint | None = None
+        for _ in range(1 + icfg.remeasure_times):
+            # A measurement the loop's stalls scattered (each holds the output, which
+            # kicks the beam) is taken again, and the steadiest one kept: on a busy
+            # machine one point in tens is 5-15 % off otherwise.
+            meas = self._windows(n_meas, f"measuring at {where}", 10.0 * n_meas * self.dt)
+            peak_um = self._guard(meas, where)
+            skipped += self._skipped(meas)
+            point = self._reduce(w, volts, meas, n_part, settle_s, peak_um, skipped)
+            if best is None or _scatter(point) < _scatter(best):
+                best = point
+            if _scatter(best) <= icfg.remeasure_spread:
+                break
+        assert best is not None
+        return replace(best, mode=mode, skipped_slots=skipped)
 
     def _reduce(
         self,
@@ -398,9 +421,9 @@ class _Sweep:
         peak: float,
         skipped: int,
     ) -> MeasuredPoint:
-        t, y, u = rows[:, 1], rows[:, 2], rows[:, 3]
+        t, y = rows[:, 1], rows[:, 2]
         fy = fundamental(t, y, w)
-        fu = fundamental(t, u, w)
+        fu = fundamental(*self._held_voltage(rows), w)
         if self._last_u[0] == w:  # the drive's phase (from loop time 0) should not move
             d = fu.phase_rad - self._last_u[1]
             self.phase_steps_rad.append(abs(math.atan2(math.sin(d), math.cos(d))))
@@ -426,10 +449,6 @@ class _Sweep:
             residual_um=fy.residual_rms * 1e6,
             skipped_slots=skipped,
         )
-
-
-class _SafetyStopError(Exception):
-    """A safety stop inside the sweep (caught there, reported as ``stopped``)."""
 
 
 class _GuardError(Exception):
@@ -477,6 +496,10 @@ def _leave_safe(target: SweepTarget, sw: _Sweep) -> None:
     finally:
         target.set_mode("off")
         target.set_armed(False)
+
+
+def _scatter(p: MeasuredPoint) -> float:
+    return max(p.amplitude_spread, p.lag_spread_rad)
 
 
 def _standard_error(x: np.ndarray) -> float:
@@ -566,14 +589,13 @@ def sweep(
                     f"{math.degrees(last.lag_rad):.1f} deg (settled in "
                     f"{last.settle_s * 1e3:.0f} ms)"
                 )
-    except (_SafetyStopError, IdentificationError) as stop:
+    except IdentificationError as stop:
         result.stopped = str(stop)
-        result.safety_stop = isinstance(stop, _SafetyStopError)
         say(result.stopped)
     finally:
         result.elapsed_s = time.monotonic() - t0
         if sw.phase_steps_rad:
-            result.phase_miss_max_rad = max(sw.phase_steps_rad)
+            result.phase_step_max_rad = max(sw.phase_steps_rad)
         _leave_safe(target, sw)
     return result
 
