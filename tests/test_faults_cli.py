@@ -200,15 +200,15 @@ def test_run_on_sim_takes_the_configs_driver_sim_section_then_the_options(
     )
     seen: dict[str, Any] = {}
 
-    class Captured(Exception):
+    class CapturedError(Exception):
         pass
 
     def capture(name: str, *args: Any, **kwargs: Any) -> Any:
         seen["name"], seen["options"] = name, args[1]
-        raise Captured
+        raise CapturedError
 
     monkeypatch.setattr("drivers.registry.create_driver", capture)
-    with pytest.raises(Captured):
+    with pytest.raises(CapturedError):
         main(["run", "--driver", "sim", "--config", str(cfg), "--noise-nm", "3"])
     opts = seen["options"]
     assert seen["name"] == "sim"
