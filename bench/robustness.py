@@ -1,7 +1,11 @@
 """Table 3 on a real beam: the five trajectories over a grid of higher-mode, latency and
-mismatch variations, for rtctl's default gains and the paper's.
+mismatch variations, for rtctl's default gains, the paper's, and the real_beam design.
 
-    python bench/robustness.py [--seconds 0.06] [--quick] [--json] [--no-margins]
+    python bench/robustness.py [--seconds 0.3] [--quick] [--json] [--no-margins] [--set NAME]
+
+The real_beam rows' controller model declares modes 3 (so ``design = "auto"`` picks
+real_beam, docs/controller.md); its stiffness identification needs 20-50 ms, hence runs of
+0.3 s. ``--set`` runs only the gain sets whose name contains NAME (e.g. ``real_beam``).
 
 The plant R is what a real bimorph on the paper's rig has: modes 2 and 3 as derived from
 the beam (xi 0.01), the laser's 2 samples of latency, no output delay. Around it, one
@@ -40,7 +44,7 @@ from tracking import DISTURBANCE, GAIN_SETS, TABLE3
 
 from rtctl.config import ModelConfig, RtctlConfig, load_config
 from rtctl.errors import SimulationError
-from rtctl.mismatch import Mismatch, mismatched_plant
+from rtctl.mismatch import DECLARED, Mismatch, mismatched_plant
 from rtctl.model import modal_model
 from rtctl.reference import Trajectory
 from rtctl.schema import replace
@@ -68,6 +72,7 @@ def cases(quick: bool) -> Iterator[Case]:
     """R, then the grid around it (fewer points with ``quick``)."""
     yield Case("R (exact mode 1)", "R")
     yield Case("R + declared-style mismatch", "R", mismatch=_DECLARED_R, disturbance=True)
+    yield Case("R + DECLARED mismatch", "R", mismatch=DECLARED, disturbance=True)
     dampings = (0.005, 0.05) if quick else (0.005, 0.01, 0.02, 0.05)
     ratios = (0.5, 2.0) if quick else (0.5, 1.0, 2.0)
     for xi, ratio in itertools.product(dampings, ratios):
@@ -97,6 +102,13 @@ def _corner_label(mm: Mismatch) -> str:
         f"k1 {mm.k1 * 100:+.0f} k2 {mm.k2 * 100:+.0f} mu1 {mm.mu1 * 100:+.0f} "
         f"wn {mm.wn * 100:+.0f} b {mm.mpi * 100:+.0f} %"
     )
+
+
+# The sets: each a base configuration (the controller's gains, and for real_beam its model).
+SETS: dict[str, dict[str, Any]] = {
+    **{name: {"controller": gains} for name, gains in GAIN_SETS.items()},
+    "real_beam (design C3: the controller's model declares modes 3)": {"model": {"modes": 3}},
+}
 
 
 def controller_config(base: dict[str, Any], case: Case) -> RtctlConfig:
@@ -154,7 +166,8 @@ def _cell(pct: float, paper: float) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=0.06)
+    p.add_argument("--seconds", type=float, default=0.3)
+    p.add_argument("--set", default="", help="only the sets whose name contains this")
     p.add_argument("--quick", action="store_true", help="a coarser grid")
     p.add_argument("--no-margins", action="store_true", help="skip the margins of R's rows")
     p.add_argument("--json", action="store_true")
@@ -169,8 +182,9 @@ def main() -> int:
         )
     t0 = time.perf_counter()
     runs = 0
-    for set_name, gains in GAIN_SETS.items():
-        base = {"controller": gains}
+    for set_name, base in SETS.items():
+        if args.set not in set_name:
+            continue
         rows_out = []
         if not args.json:
             heads = " ".join(f"{a:>4g}@{w:<4g}" for a, w, _ in TABLE3)

@@ -241,7 +241,6 @@ def _cmd_run(args: argparse.Namespace) -> int:
     args.driver = args.driver or cfg.driver.backend
     faults = _run_faults(args, max(1, round(sim.seconds * cfg.loop.rate_hz)))
     if args.driver == "sim":
-
         # [driver.sim] of the config, then the scenario's [sim], then the options.
         scenario, over = _overrides(args)
         options = cfg.driver.sim

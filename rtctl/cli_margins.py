@@ -99,6 +99,9 @@ def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None
 
     if traj.kind != "sine":
         return None
+    if plant is None and cfg.model.mode_count >= 2:
+        # A beam known to have mode 2 has mode 3 too: judge the loop with it (derived).
+        plant = replace(cfg.model, {"modes": max(3, cfg.model.mode_count)})
     try:
         m = loop_margins(cfg, traj, plant, points=2)
     except RtctlError:

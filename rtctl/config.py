@@ -32,6 +32,7 @@ __all__ = [
     "LimitsConfig",
     "LoopConfig",
     "ModelConfig",
+    "RealBeamGains",
     "RealtimeConfig",
     "RtctlConfig",
     "SensorTiming",
@@ -164,6 +165,41 @@ class ModelConfig:
 
 
 @dataclass(frozen=True)
+class RealBeamGains:
+    """Gains of the real_beam design (``[controller.real_beam]``, docs/controller.md):
+    the slower loop that keeps its crossover below mode 2, the integral term of its sliding
+    surface and the online stiffness identification. K is the controller's
+    ``switching_gain_mm_s2``; the defaults give K/Phi = 5,000 1/s."""
+
+    observer_gain_rad_s: float = num(5000.0, unit="rad/s", gt=0, le=1e6, doc="h of eq. (38)")
+    lambda_rad_s: float = num(2000.0, unit="rad/s", gt=0, le=1e5, doc="sliding surface slope")
+    boundary_layer_mm_s: float = num(
+        15.0, unit="mm/s (tip)", gt=0, le=1e6, doc="Phi: width of the saturation in s"
+    )
+    integral_gain_per_s2: float = num(
+        8e6, unit="1/s^2", ge=0, le=1e9, doc="integral term of the sliding surface (0: none)"
+    )
+    stiffness_time_constant_s: float = num(
+        0.01, unit="s", ge=0, le=10, doc="online stiffness identification's time constant (0: off)"
+    )
+    stiffness_bound: float = num(
+        0.15, ge=0, le=0.5, doc="largest stiffness correction, fraction of wn^2"
+    )
+    identification_damping: float = num(
+        0.3, gt=0, le=2, doc="damping ratio of the identification observer"
+    )
+    sensitivity_time_constant_s: float = num(
+        0.001, unit="s", gt=0, le=1, doc="averaging of the identification's sensitivity power"
+    )
+    identification_start_s: float = num(
+        0.01, unit="s", ge=0, le=10, doc="the stiffness adapts from this long after a (re)start"
+    )
+
+
+DESIGNS = ("auto", "single_mode", "real_beam")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Gains of the boundary-layer sliding-mode law (31) and the observer (38)-(39).
 
@@ -190,6 +226,25 @@ class ControllerConfig:
     b_max_ratio: float = num(
         1.0, ge=1, le=100, doc="upper bound of b as a multiple of the model's; b_hat=sqrt(min*max)"
     )
+    design: str = choice(
+        "auto",
+        DESIGNS,
+        doc="auto: real_beam when the model has 2 or more modes, else single_mode",
+    )
+    real_beam: RealBeamGains = field(default_factory=RealBeamGains)
+
+    def design_for(self, model: ModelConfig) -> str:
+        """The design in use with this model: ``design``, or for auto the model's choice."""
+        if self.design != "auto":
+            return self.design
+        return "real_beam" if model.mode_count >= 2 else "single_mode"
+
+    def law_gains(self, model: ModelConfig) -> tuple[float, float, float]:
+        """(lambda rad/s, Phi mm/s, h rad/s) of the design in use."""
+        if self.design_for(model) == "real_beam":
+            rb = self.real_beam
+            return rb.lambda_rad_s, rb.boundary_layer_mm_s, rb.observer_gain_rad_s
+        return self.lambda_rad_s, self.boundary_layer_mm_s, self.observer_gain_rad_s
 
 
 @dataclass(frozen=True)
@@ -389,9 +444,13 @@ class RtctlConfig:
                 f"allowed rate_hz >= {2.0 * wn:g} (wn*dt <= 0.5)",
             )
         # Discrete-time stability: each continuous rate must stay well below the sample rate.
+        lam, phi, h = c.law_gains(self.model)
+        prefix = (
+            "controller.real_beam." if c.design_for(self.model) == "real_beam" else "controller."
+        )
         for name, rate in (
-            ("controller.lambda_rad_s", c.lambda_rad_s),
-            ("controller.observer_gain_rad_s", c.observer_gain_rad_s),
+            (prefix + "lambda_rad_s", lam),
+            (prefix + "observer_gain_rad_s", h),
         ):
             if rate * dt > 0.5:
                 raise ConfigError(
@@ -404,10 +463,10 @@ class RtctlConfig:
         # Inside the layer s decays by (1 - (b/b_hat) K dt/Phi) per sample, and b/b_hat can
         # reach beta = sqrt(b_max/b_min) (the paper's eq. (32)).
         beta = math.sqrt(c.b_max_ratio / c.b_min_ratio)
-        layer_rate = beta * c.switching_gain_mm_s2 / c.boundary_layer_mm_s
+        layer_rate = beta * c.switching_gain_mm_s2 / phi
         if layer_rate * dt > 1.0:
             raise ConfigError(
-                "controller.boundary_layer_mm_s",
+                prefix + "boundary_layer_mm_s",
                 f"beta*K/Phi = {layer_rate:g} 1/s would chatter at {self.loop.rate_hz:g} Hz "
                 f"(beta = {beta:g} from b_min_ratio, b_max_ratio): allowed Phi >= "
                 f"{beta * c.switching_gain_mm_s2 * dt:g} mm/s (beta*K*dt/Phi <= 1)",

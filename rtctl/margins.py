@@ -44,6 +44,7 @@ from rtctl.kernels.layout import (
     B_V,
     B_X,
     C_DELAY,
+    C_DESIGN,
     M_B,
     M_K1,
     M_K2,
@@ -53,10 +54,12 @@ from rtctl.kernels.layout import (
     O_COAST_MISS,
     O_HIST,
     O_PEAK,
+    O_RB,
+    O_RB_KHAT,
+    O_RB_READY,
+    O_RB_TICKS,
     O_READY,
     O_SIZE,
-    O_Y,
-    O_Y2,
 )
 from rtctl.kernels.tick import control_tick, push_output
 from rtctl.model import ModalModel, modal_model
@@ -135,22 +138,27 @@ def _sensor_weight(lag: int, latency: float, n_average: int) -> float:
     return float(sensor_value(b, latency, n_average))
 
 
-def _state_indices() -> list[int]:
-    """Every observer slot but the ready flag and the coast's records (never read by a
-    tick on time; a slot that is only written adds a zero mode, which changes nothing)."""
-    return [i for i in range(O_SIZE) if i not in (O_READY, O_PEAK, O_COAST_MISS)]
+def _state_indices(c: np.ndarray) -> list[int]:
+    """The observer slots that are loop states: not the ready flags, counters and the
+    coast's records (never read by a tick on time), not the real-beam design's identified
+    stiffness (a parameter estimate adapting over 10 ms, frozen like the beam's own
+    coefficients), and none of that design's slots when the tick does not use them."""
+    skip = {O_READY, O_PEAK, O_COAST_MISS, O_RB_KHAT, O_RB_READY, O_RB_TICKS}
+    if c[C_DESIGN] == 0.0:
+        skip.update(range(O_RB, O_HIST))
+    return [i for i in range(O_SIZE) if i not in skip]
 
 
 def _controller_jacobian(
     t: float, dt: float, y: float, obs: np.ndarray, refs: np.ndarray, c: np.ndarray, m: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """(Ac, Bc, Cc, Dc) of z' = Ac z + Bc y, u = Cc z + Dc y about (obs, y)."""
-    idx = _state_indices()
+    idx = _state_indices(c)
     n = len(idx)
-    steps = np.array([1e-10 if i in (O_Y, O_Y2) else 1e-7 for i in idx])
-    for j, i in enumerate(idx):
-        if i >= O_HIST:
-            steps[j] = 1e-5  # volts
+    # Central differences, each slot by a millionth of its value or a floor in its unit
+    # (volts for the output record, metres or m/s elsewhere).
+    floors = np.array([1e-5 if i >= O_HIST else 1e-10 for i in idx])
+    steps = np.maximum(1e-6 * np.abs(obs[idx]), floors)
     ac = np.zeros((n, n))
     cc = np.zeros(n)
 
@@ -335,7 +343,7 @@ def _margins_of(
         )
     # Phase crossovers: the phase crosses -180 degrees (mod 360) with |L| < 1.
     gm_db, wg = math.inf, math.nan
-    wrapped = np.remainder(phase + math.pi, 2 * math.pi) - math.pi  # 0 at -180 degrees
+    wrapped = np.angle(-loop)  # 0 where L crosses the negative real axis
     for i in np.nonzero(np.sign(wrapped[:-1]) != np.sign(wrapped[1:]))[0]:
         if abs(wrapped[i] - wrapped[i + 1]) > math.pi:  # a wrap, not a crossing
             continue

@@ -561,11 +561,12 @@ def test_event_log_trips_once_and_bursts_at_most_once_a_second(
 
 
 def test_serve_logs_a_margin_warning_without_delaying_the_first_tick(tmp_path: Path) -> None:
-    """A model that declares the real beam's mode 2: the default gains cannot hold it, and
-    the daemon says so in its log (from a forked, nice-19 check) after it is READY."""
+    """A model that declares the real beam's mode 2 with the single-mode design forced: its
+    gains cannot hold it, and the daemon says so in its log (from a forked, nice-19 check)
+    after it is READY."""
     config = (
         "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
-        "max_late_fraction = 1.0\n[model]\nmodes = 2\n"
+        'max_late_fraction = 1.0\n[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
     )
     proc, notify = _serve(tmp_path, config)
     svc = Service(proc, notify, "", "")

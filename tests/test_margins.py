@@ -88,13 +88,14 @@ def test_the_cli_prints_json_and_exits_1_on_an_unstable_loop(
 
 def test_loading_a_thin_margin_configuration_warns() -> None:
     """What rtctl sim prints and rtctl serve logs at load: nothing on the default loop;
-    a warning naming the instability for a model that declares the real beam's mode 2, and
+    a warning naming the instability for the single-mode design on a model that declares
+    the real beam's mode 2, and
     the sub-sample delay margin for an unmodelled 1.2-sample latency."""
     from rtctl.cli_margins import margin_warning
 
     cfg = RtctlConfig()
     assert margin_warning(cfg, TRAJ, None) is None
-    real = replace(cfg, {"model": {"modes": 2}})
+    real = replace(cfg, {"model": {"modes": 2}, "controller": {"design": "single_mode"}})
     assert "predicted unstable" in (margin_warning(real, TRAJ, None) or "")
     late = replace(cfg.model, {"sensor": {"latency_samples": 1.2}})
     assert "delay margin is 0.3" in (margin_warning(cfg, TRAJ, late) or "")

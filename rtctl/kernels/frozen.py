@@ -18,7 +18,7 @@ __all__ = ["freeze_gains", "freeze_model"]
 
 # The literal tuples below must list every index: a new layout entry must be added here.
 assert M_SIZE == 6, "freeze_model lists M_SIZE entries"
-assert C_SIZE == 11, "freeze_gains lists C_SIZE entries"
+assert C_SIZE == 44, "freeze_gains lists C_SIZE entries"
 
 
 @kernel
@@ -30,4 +30,49 @@ def freeze_model(m: np.ndarray) -> tuple[float, float, float, float, float, floa
 @kernel
 def freeze_gains(c: np.ndarray) -> tuple[float, ...]:
     """The gain array (layout C_*) as a tuple."""
-    return (c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10])
+    return (
+        c[0],
+        c[1],
+        c[2],
+        c[3],
+        c[4],
+        c[5],
+        c[6],
+        c[7],
+        c[8],
+        c[9],
+        c[10],
+        c[11],
+        c[12],
+        c[13],
+        c[14],
+        c[15],
+        c[16],
+        c[17],
+        c[18],
+        c[19],
+        c[20],
+        c[21],
+        c[22],
+        c[23],
+        c[24],
+        c[25],
+        c[26],
+        c[27],
+        c[28],
+        c[29],
+        c[30],
+        c[31],
+        c[32],
+        c[33],
+        c[34],
+        c[35],
+        c[36],
+        c[37],
+        c[38],
+        c[39],
+        c[40],
+        c[41],
+        c[42],
+        c[43],
+    )

@@ -34,7 +34,27 @@ C_DV = 7  # largest voltage change per sample, V
 C_DT = 8  # sample period, s
 C_DELAY = 9  # output delay the law compensates, samples (0..3)
 C_LATENCY = 10  # the sensor value's age the law compensates, samples (fractional)
-C_SIZE = 11
+# The controller design (docs/controller.md): 0 single_mode (the law above alone), 1
+# real_beam (design C3: higher modes from the model, a measurement notch, the online
+# stiffness, an integral term). The entries after it are real_beam's only.
+C_DESIGN = 11
+DESIGN_SINGLE_MODE = 0.0
+DESIGN_REAL_BEAM = 1.0
+C_LI = 12  # integral gain of the sliding surface, 1/s^2
+C_ID_RATE = 13  # dt / the stiffness identification's time constant
+C_ID_KMAX = 14  # bound of the stiffness correction, fraction of wn^2
+C_ID_EMA = 15  # dt / the sensitivity power's averaging time constant
+C_ID_L1 = 16  # the identification observer's output gain, 1/s
+C_ID_GATE = 17  # ticks after a (re)start before the stiffness adapts
+C_NHM = 18  # higher modes modelled (0..2)
+C_HM = 19  # per mode (C_HM_STRIDE): A00 A01 A10 A11 B0 B1 (exact per-sample map), 2 xi w,
+C_HM_STRIDE = 9  # w^2, b
+C_HM_MAX = 2
+C_NFIR = C_HM + C_HM_STRIDE * C_HM_MAX  # notch taps (1: none)
+C_GDELAY = C_NFIR + 1  # the notch's group delay, samples (integer)
+C_FIR = C_GDELAY + 1  # the taps (C_FIR_MAX)
+C_FIR_MAX = 5
+C_SIZE = C_FIR + C_FIR_MAX
 
 # Observer state.
 O_W = 0  # observer internal state w, m/s
@@ -44,8 +64,31 @@ O_READY = 3  # 0 until the first sample initialised it
 O_Y2 = 4  # position two samples back, m
 O_PEAK = 5  # largest |position| along the last coast through skipped slots, m
 O_COAST_MISS = 6  # |where that coast ended - the sample found there|, m
-O_HIST = 7  # the outputs issued by the last O_HIST_N ticks, newest first, V
-O_HIST_N = 12  # covers the longest compensated latency (3 + 8 samples) plus one
+# The real_beam design's state (rtctl.kernels.tick.real_beam_tick), before the output
+# record (rtctl.margins perturbs the slots from O_HIST on as volts, the others by 1e-7).
+# Positions are in m, the identifier's sensitivities scaled to micrometres per unit of
+# the wn^2 fraction and the integral kept as its share of s (m/s), so that every slot is
+# of the order of its own signal.
+O_RB = 7
+O_RB_KHAT = O_RB  # the identified stiffness correction, fraction of wn^2 (kept on reset)
+O_RB_READY = O_RB + 1  # 0: the next tick (re)starts the sample history and identifier
+O_RB_ZS = O_RB + 2  # higher-mode model (x m, v m/s) per mode, driven by the issued output
+O_RB_ZF = O_RB_ZS + 2 * C_HM_MAX  # the same modes driven by the reference's model inverse
+O_RB_INT = O_RB_ZF + 2 * C_HM_MAX  # the integral term lambda_i * int(e), m/s
+O_RB_XM = O_RB_INT + 1  # identification observer: position m
+O_RB_VM = O_RB_XM + 1  # ... velocity m/s
+O_RB_SK = O_RB_VM + 1  # ... position's sensitivity to the stiffness fraction, um
+O_RB_SKV = O_RB_SK + 1  # ... velocity's, um/s
+O_RB_PSK = O_RB_SKV + 1  # ... the sensitivity's mean square, um^2
+O_RB_EPS = O_RB_PSK + 1  # ... its last output error, m
+O_RB_YPREV = O_RB_EPS + 1  # ... the previous corrected sample, m
+O_RB_TICKS = O_RB_YPREV + 1  # ticks since the restart (saturates at C_ID_GATE + 1)
+O_RB_RING_N = 16  # covers latency + group delay + output delay + 1
+O_RB_ZH = O_RB_TICKS + 1  # the modelled higher-mode tip at the last samples, newest first, m
+O_RB_ZFH = O_RB_ZH + O_RB_RING_N  # the reference shaping's higher-mode tip, newest first, m
+O_RB_YH = O_RB_ZFH + O_RB_RING_N  # the corrected samples, newest first, m
+O_HIST = O_RB_YH + O_RB_RING_N  # the outputs issued by the last O_HIST_N ticks, newest
+O_HIST_N = 12  # first, V; covers the longest compensated latency (3 + 8 samples) plus one
 O_SIZE = O_HIST + O_HIST_N
 
 # Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform

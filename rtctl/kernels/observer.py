@@ -22,6 +22,7 @@ from rtctl.kernels.layout import (
     O_COAST_MISS,
     O_HIST,
     O_PEAK,
+    O_RB,
     O_READY,
     O_V,
     O_W,
@@ -37,8 +38,12 @@ __all__ = ["observer_coast", "observer_reset", "observer_step", "observer_step_e
 @inline_kernel
 def observer_reset(o: np.ndarray) -> None:
     """Forget the past: the next sample re-initialises the observer at zero velocity. The
-    record of issued outputs (O_HIST) stays: those outputs still act on the beam."""
-    o[:O_HIST] = 0.0
+    record of issued outputs (O_HIST) stays: those outputs still act on the beam. Of the
+    real_beam design's state only the identified stiffness (a property of the beam, not
+    of the samples) stays; its sample history, identifier, integral and model states
+    restart with the next sample."""
+    o[:O_RB] = 0.0
+    o[O_RB + 1 : O_HIST] = 0.0
 
 
 @inline_kernel

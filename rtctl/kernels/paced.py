@@ -57,6 +57,7 @@ from rtctl.kernels.guard import (
 from rtctl.kernels.jit import driver_kernel, kernel
 from rtctl.kernels.layout import (
     C_DELAY,
+    C_DESIGN,
     C_H,
     C_SIZE,
     CTL_ARMED,
@@ -188,7 +189,7 @@ from rtctl.kernels.observer import observer_reset
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
 from rtctl.kernels.smc import limit_voltage
-from rtctl.kernels.tick import degraded_tick, observe, push_output
+from rtctl.kernels.tick import degraded_tick, observe, push_output, real_beam_pause
 
 __all__ = ["control_load", "control_store", "paced_loop"]
 
@@ -575,6 +576,8 @@ def paced_loop(
                 )
             else:
                 v_hat = observe(obs, y, applied, elapsed, cc, mm)
+                if cc[C_DESIGN] != 0.0:
+                    real_beam_pause(obs)  # the next closed-loop tick starts it afresh
                 xd = reference_at(t, refs)[0]
                 target = safe_v
                 if mode == MODE_OPEN_LOOP and armed:

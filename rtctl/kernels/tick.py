@@ -27,20 +27,62 @@ import numpy as np
 
 from rtctl.kernels.jit import inline_kernel
 from rtctl.kernels.layout import (
+    C_BHAT,
     C_DELAY,
+    C_DESIGN,
     C_DT,
+    C_FIR,
+    C_FIR_MAX,
+    C_GDELAY,
     C_H,
+    C_HM,
+    C_HM_MAX,
+    C_HM_STRIDE,
+    C_ID_EMA,
+    C_ID_GATE,
+    C_ID_KMAX,
+    C_ID_L1,
+    C_ID_RATE,
+    C_K,
+    C_LAMBDA,
     C_LATENCY,
+    C_LI,
+    C_NFIR,
+    C_PHI,
     F_BAD_SAMPLE,
     F_BAD_STATE,
     F_CLAMPED,
     F_SLEWED,
+    M_B,
+    M_K1,
+    M_K2,
+    M_MU,
+    M_MU1,
+    M_WN2,
     O_HIST,
     O_HIST_N,
+    O_RB,
+    O_RB_EPS,
+    O_RB_INT,
+    O_RB_KHAT,
+    O_RB_PSK,
+    O_RB_READY,
+    O_RB_RING_N,
+    O_RB_SK,
+    O_RB_SKV,
+    O_RB_TICKS,
+    O_RB_VM,
+    O_RB_XM,
+    O_RB_YH,
+    O_RB_YPREV,
+    O_RB_ZF,
+    O_RB_ZFH,
+    O_RB_ZH,
+    O_RB_ZS,
     Params,
 )
 from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
-from rtctl.kernels.plant import rk4_step
+from rtctl.kernels.plant import drift, rk4_step
 from rtctl.kernels.reference import reference_at
 from rtctl.kernels.smc import limit_voltage, smc_voltage
 
@@ -50,6 +92,8 @@ __all__ = [
     "feedforward_voltage",
     "observe",
     "push_output",
+    "real_beam_pause",
+    "real_beam_tick",
 ]
 
 
@@ -144,7 +188,15 @@ def control_tick(
     limit's anchor).
     ``refs`` is a reference pair (rtctl.kernels.reference.reference_at).
     Returns (volts, s, xd, x2_hat, flags), xd being the reference at ``t``, flags F_*.
+
+    The gain array's C_DESIGN chooses the design: single_mode is the law below,
+    real_beam is :func:`real_beam_tick` (its x2_hat is the velocity at the sample's time).
     """
+    if c[C_DESIGN] != 0.0:
+        return real_beam_tick(t, dt, y, u_prev, obs, refs, c, m)
+    # The real_beam slots are unused here; kept at 0 so that rtctl.margins, which perturbs
+    # every slot, does not find them as modes at 1 (a few ns: one short memset).
+    obs[O_RB:O_HIST] = 0.0
     if not math.isfinite(y):
         observer_reset(obs)
         return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
@@ -197,3 +249,263 @@ def degraded_tick(
     u_ff = feedforward_voltage(t, dt, refs, c, m)
     volts, lim_flags = limit_voltage(u_ff + trust * (u - u_ff), u_prev, c)
     return volts, s, xd, v_hat, (flags & ~(F_CLAMPED | F_SLEWED)) | lim_flags
+
+
+# --- The real_beam design (design C3 of docs/controller.md) ----------------------------
+
+
+@inline_kernel
+def _ring_push(obs: np.ndarray, base: int, value: float) -> None:
+    """Push ``value`` into the ring at ``base`` (O_RB_RING_N entries, newest first)."""
+    for i in range(O_RB_RING_N - 1, 0, -1):
+        obs[base + i] = obs[base + i - 1]
+    obs[base] = value
+
+
+@inline_kernel
+def _ring_at(obs: np.ndarray, base: int, n: int, f: float) -> float:
+    """The ring's value ``n + f`` entries back, linear between entries."""
+    a = obs[base + n]
+    if f > 0.0:
+        return (1.0 - f) * a + f * obs[base + n + 1]
+    return a
+
+
+@inline_kernel
+def real_beam_pause(obs: np.ndarray) -> None:
+    """The loop is not controlling (off, open loop): the real_beam state but the identified
+    stiffness is forgotten, so the next closed-loop tick starts it afresh."""
+    obs[O_RB + 1 : O_HIST] = 0.0
+
+
+@inline_kernel
+def _shape_step(
+    obs: np.ndarray, ts: float, refs: np.ndarray, c: Params, m: Params
+) -> tuple[float, float, float]:
+    """Reference shaping for the output acting from ``ts``: the model inverse of the
+    reference drives the higher-mode model (held over the interval, taken at its
+    midpoint), and mode 1 is asked for the reference less what those modes add. Returns
+    mode 1's (x, v, a) reference; pushes the higher modes' share into the O_RB_ZFH ring."""
+    period = c[C_DT]
+    xd, vd, ad = reference_at(ts, refs)
+    xm, vm, am = reference_at(ts - 0.5 * period, refs)
+    b1 = m[M_B]
+    u_mid = (-drift(xm, vm, m) + am) / b1
+    u_ff = (-drift(xd, vd, m) + ad) / b1
+    sx = 0.0
+    sv = 0.0
+    sa = 0.0
+    for j in range(C_HM_MAX):
+        q = C_HM + C_HM_STRIDE * j
+        k = O_RB_ZF + 2 * j
+        z0 = obs[k]
+        z1 = obs[k + 1]
+        z0n = c[q] * z0 + c[q + 1] * z1 + c[q + 4] * u_mid
+        z1n = c[q + 2] * z0 + c[q + 3] * z1 + c[q + 5] * u_mid
+        obs[k] = z0n
+        obs[k + 1] = z1n
+        sx += z0n
+        sv += z1n
+        sa += -c[q + 6] * z1n - c[q + 7] * z0n + c[q + 8] * u_ff
+    _ring_push(obs, O_RB_ZFH, sx)
+    return xd - sx, vd - sv, ad - sa
+
+
+@inline_kernel
+def _higher_modes_step(obs: np.ndarray, volts: float, c: Params) -> None:
+    """The higher-mode model over one sample with ``volts`` acting; its tip into O_RB_ZH."""
+    tip = 0.0
+    for j in range(C_HM_MAX):
+        q = C_HM + C_HM_STRIDE * j
+        k = O_RB_ZS + 2 * j
+        z0 = obs[k]
+        z1 = obs[k + 1]
+        z0n = c[q] * z0 + c[q + 1] * z1 + c[q + 4] * volts
+        obs[k + 1] = c[q + 2] * z0 + c[q + 3] * z1 + c[q + 5] * volts
+        obs[k] = z0n
+        tip += z0n
+    _ring_push(obs, O_RB_ZH, tip)
+
+
+@inline_kernel
+def _identify_stiffness(obs: np.ndarray, yc: float, volts: float, c: Params, m: Params) -> None:
+    """One step of the output-error stiffness identification: a low-gain observer of mode
+    1 on the corrected sample ``yc`` (``volts`` acting over the interval), the sensitivity
+    of its position to the stiffness, and a normalised gradient step on the wn^2 fraction
+    O_RB_KHAT, bounded by C_ID_KMAX, once C_ID_GATE ticks have passed since the restart."""
+    period = c[C_DT]
+    wn2 = m[M_WN2]
+    scale = wn2 * 1e6  # sensitivities in um per unit of the wn^2 fraction
+    kh = obs[O_RB_KHAT]
+    mq = (m[M_MU], m[M_MU1], wn2 + kh * wn2, m[M_K1], m[M_K2], m[M_B])
+    l1 = c[C_ID_L1]
+    xm = obs[O_RB_XM]
+    vm = obs[O_RB_VM]
+    sk = obs[O_RB_SK]
+    skv = obs[O_RB_SKV]
+    x2 = xm * xm
+    dfx = -(mq[2] + 3.0 * mq[3] * x2 + 5.0 * mq[4] * x2 * x2 + 2.0 * mq[1] * xm * vm)
+    dfv = -(mq[0] + mq[1] * x2)
+    bu = mq[5] * volts
+    d_sk = skv - l1 * sk
+    d_skv = dfx * sk + dfv * skv - xm * scale
+    xm1 = xm + period * (vm + l1 * obs[O_RB_EPS])
+    # RK4 of the identification observer, the sample interpolated linearly over the step.
+    y0 = obs[O_RB_YPREV]
+    ymid = 0.5 * (y0 + yc)
+    k1x = vm + l1 * (y0 - xm)
+    k1v = drift(xm, vm, mq) + bu
+    x_ = xm + 0.5 * period * k1x
+    v_ = vm + 0.5 * period * k1v
+    k2x = v_ + l1 * (ymid - x_)
+    k2v = drift(x_, v_, mq) + bu
+    x_ = xm + 0.5 * period * k2x
+    v_ = vm + 0.5 * period * k2v
+    k3x = v_ + l1 * (ymid - x_)
+    k3v = drift(x_, v_, mq) + bu
+    x_ = xm + period * k3x
+    v_ = vm + period * k3v
+    k4x = v_ + l1 * (yc - x_)
+    k4v = drift(x_, v_, mq) + bu
+    xm = xm + period / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
+    vm = vm + period / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    # Heun step of the sensitivities.
+    sk1 = sk + period * d_sk
+    skv1 = skv + period * d_skv
+    sk = sk + 0.5 * period * (d_sk + skv1 - l1 * sk1)
+    skv = skv + 0.5 * period * (d_skv + dfx * sk1 + dfv * skv1 - xm1 * scale)
+    eps = yc - xm
+    psk = obs[O_RB_PSK] + c[C_ID_EMA] * (sk * sk - obs[O_RB_PSK])
+    ticks = min(obs[O_RB_TICKS] + 1.0, c[C_ID_GATE] + 2.0)
+    if ticks > c[C_ID_GATE] + 1.0:
+        kh += c[C_ID_RATE] * eps * 1e6 * sk / (psk + 1e-26 * scale * scale)
+        kmax = c[C_ID_KMAX]
+        kh = min(max(kh, -kmax), kmax)
+    obs[O_RB_KHAT] = kh
+    obs[O_RB_XM] = xm
+    obs[O_RB_VM] = vm
+    obs[O_RB_SK] = sk
+    obs[O_RB_SKV] = skv
+    obs[O_RB_PSK] = psk
+    obs[O_RB_EPS] = eps
+    obs[O_RB_YPREV] = yc
+    obs[O_RB_TICKS] = ticks
+
+
+@inline_kernel
+def real_beam_tick(
+    t: float,
+    dt: float,
+    y: float,
+    u_prev: float,
+    obs: np.ndarray,
+    refs: np.ndarray,
+    c: Params,
+    m: Params,
+) -> tuple[float, float, float, float, int]:
+    """The real_beam design's tick (docs/controller.md): :func:`control_tick`'s arguments
+    and returns, x2_hat being mode 1's velocity at the sample's time.
+
+    1. The higher-mode model (modes 2, 3 of the controller's model, exact per-sample maps)
+       runs on the issued outputs; its tip at the sample's time is subtracted from it.
+    2. The model inverse of the reference drives the same modes; mode 1 tracks the
+       reference less what they add.
+    3. A linear-phase notch FIR with zeros at those modes filters the corrected sample;
+       only the tracking error passes it (the shaped reference's own filtered history is
+       subtracted and its value G samples back added), so its droop cancels. Its group
+       delay G is added to the predictor's horizon.
+    4. A low-gain output-error observer identifies the wn^2 error online; the observer,
+       predictor and law use the corrected model.
+    5. The law has an integral term in its sliding surface.
+    """
+    if not math.isfinite(y):
+        observer_reset(obs)
+        return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
+    period = c[C_DT]
+    delay = int(c[C_DELAY])
+    latency = c[C_LATENCY]
+    n = int(latency)
+    f = latency - n
+    g = int(c[C_GDELAY])
+    a = n + g  # the filtered sample's age, whole samples
+    steps = max(1, min(O_RB_RING_N, int(dt / period + 0.5)))
+    restart = obs[O_RB_READY] == 0.0 or steps > 1
+    # 1, 2: the higher modes and the shaped reference, one entry per slot since the last.
+    xd = 0.0
+    vd = 0.0
+    ad = 0.0
+    for back in range(steps - 1, -1, -1):
+        _higher_modes_step(obs, _issued(obs, delay + 1 + back), c)
+        xd, vd, ad = _shape_step(obs, t + (delay - back) * period, refs, c, m)
+    yc = y - _ring_at(obs, O_RB_ZH, n, f)
+    # What acted over the interval the sample closes.
+    held = (1.0 - f) * _issued(obs, n + 1 + delay) + f * _issued(obs, n + 2 + delay)
+    if restart:
+        # The sample history and the identifier start again here (the identified
+        # stiffness, the integral and the model states are kept).
+        for i in range(O_RB_RING_N):
+            obs[O_RB_YH + i] = yc
+        obs[O_RB_XM] = yc
+        obs[O_RB_VM] = 0.0
+        obs[O_RB_SK] = 0.0
+        obs[O_RB_SKV] = 0.0
+        obs[O_RB_PSK] = 0.0
+        obs[O_RB_EPS] = 0.0
+        obs[O_RB_YPREV] = yc
+        obs[O_RB_TICKS] = 0.0
+    else:
+        _ring_push(obs, O_RB_YH, yc)
+    obs[O_RB_READY] = 1.0
+    # 4: the stiffness, before the observer uses it.
+    if c[C_ID_RATE] > 0.0:
+        _identify_stiffness(obs, yc, held, c, m)
+    wn2 = m[M_WN2]
+    ma = (m[M_MU], m[M_MU1], wn2 + obs[O_RB_KHAT] * wn2, m[M_K1], m[M_K2], m[M_B])
+    # 3: the notch on the tracking error only.
+    yf = yc
+    if c[C_NFIR] > 1.0:
+        yf = 0.0
+        ref_f = 0.0
+        ref_g = 0.0
+        for i in range(C_FIR_MAX):
+            tap = c[C_FIR + i]
+            xr = reference_at(t - (latency + i) * period, refs)[0]
+            xr -= _ring_at(obs, O_RB_ZFH, n + i + delay, f)
+            if i == g:
+                ref_g = xr
+            yf += tap * obs[O_RB_YH + i]
+            ref_f += tap * xr
+        yf += ref_g - ref_f
+    # The observer on the filtered sample (a + f old), then the model to when the output
+    # acts; the velocity G samples into it is the one at the sample's time.
+    held_f = (1.0 - f) * _issued(obs, a + 1 + delay) + f * _issued(obs, a + 2 + delay)
+    v_hat = observe(obs, yf, held_f, dt, c, ma)
+    x = yf
+    v = v_hat
+    if f > 0.0:
+        x, v = rk4_step(x, v, _issued(obs, a + 1 + delay), f * period, ma)
+    v_sample = v
+    for age in range(a + delay, 0, -1):
+        x, v = rk4_step(x, v, _issued(obs, age), period, ma)
+        if age == a + delay - g + 1:
+            v_sample = v
+    # 5: the law with an integral term.
+    lam = c[C_LAMBDA]
+    e = x - xd
+    e_dot = v - vd
+    integral = obs[O_RB_INT] + c[C_LI] * period * e
+    s = e_dot + lam * e + integral
+    sat = s / c[C_PHI]
+    if sat > 1.0:
+        sat = 1.0
+    elif sat < -1.0:
+        sat = -1.0
+    u = (-drift(x, v, ma) + ad - lam * e_dot - c[C_LI] * e - c[C_K] * sat) / c[C_BHAT]
+    xd0 = reference_at(t, refs)[0]
+    if not (math.isfinite(u) and math.isfinite(v_hat)):
+        observer_reset(obs)
+        return 0.0, s, xd0, v_sample, F_BAD_STATE
+    volts, flags = limit_voltage(u, u_prev, c)
+    if not flags & F_CLAMPED:  # no wind-up against the voltage range
+        obs[O_RB_INT] = integral
+    return volts, s, xd0, v_sample, flags
