@@ -568,6 +568,13 @@ def test_serve_logs_a_margin_warning_without_delaying_the_first_tick(tmp_path: P
         "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
         'max_late_fraction = 1.0\n[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
     )
+    # The check's kernels compile once into the on-disk cache here, so the daemon's nice-19
+    # child loads them instead of compiling beside a spinning loop (minutes on a cold CI).
+    from rtctl.cli_margins import margin_warning
+    from rtctl.config import load_config
+
+    cfg = load_config({"model": {"modes": 2}, "controller": {"design": "single_mode"}})
+    assert margin_warning(cfg, cfg.trajectory, None) is not None
     proc, notify = _serve(tmp_path, config)
     svc = Service(proc, notify, "", "")
     warned = threading.Event()
