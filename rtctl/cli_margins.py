@@ -1,12 +1,13 @@
 """``rtctl margins``: the sampled loop's stability margins (rtctl.margins), and the
-load-time warning ``rtctl sim`` and ``rtctl serve`` print when the delay margin is thin."""
+load-time warning ``rtctl sim`` prints when the delay margin is thin (``--warn-only``
+prints just that warning)."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import logging
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,6 @@ from rtctl.schema import build, replace, to_dict
 __all__ = [
     "HANDLERS",
     "add_parsers",
-    "check_in_background",
     "format_margins",
     "margin_warning",
 ]
@@ -39,6 +39,11 @@ def add_parsers(sub: Any) -> None:
     p.add_argument("--delay-samples", type=int, help="config.loop.computation_delay_samples")
     p.add_argument("--points", type=int, default=8, help="points per period (default 8)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument(
+        "--warn-only",
+        action="store_true",
+        help="print only the load-time warning, if any, to stderr",
+    )
 
 
 def _inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, ModelConfig]:
@@ -119,39 +124,15 @@ def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None
     return None
 
 
-def check_in_background(
-    cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None, log: logging.Logger
-) -> None:
-    """Log :func:`margin_warning` from a forked, lowest-priority process, so that a daemon
-    starts ticking without waiting for the analysis (or its first compilation). Call it
-    before any thread starts; the process ends with its parent."""
-    import os
-    import threading
-
-    from rtctl.realtime import die_with_parent
-
-    pid = os.fork()
-    if pid == 0:  # the child: judge, log, leave without running the parent's cleanup
-        code = 0
-        try:
-            die_with_parent()
-            os.nice(19)
-            warning = margin_warning(cfg, traj, plant)
-            if warning:
-                log.warning("%s", warning)
-            for handler in log.handlers or logging.getLogger().handlers:
-                handler.flush()
-        except BaseException:  # a child must never return into the parent's code
-            code = 1
-        finally:
-            os._exit(code)
-    threading.Thread(target=os.waitpid, args=(pid, 0), daemon=True, name="margins").start()
-
-
 def _cmd_margins(args: argparse.Namespace) -> int:
     from rtctl.margins import loop_margins
 
     cfg, traj, plant = _inputs(args)
+    if args.warn_only:  # the load-time check alone: one line or nothing
+        warning = margin_warning(cfg, traj, plant if args.plant or args.modes else None)
+        if warning:
+            print(f"WARNING rtctl.margins: {warning}", file=sys.stderr, flush=True)
+        return 0
     if not 1 <= args.points <= 64:
         from rtctl.errors import ConfigError
 

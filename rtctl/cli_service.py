@@ -236,7 +236,6 @@ def _format_status(r: dict[str, Any]) -> str:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from drivers.registry import create_driver
     from rtctl.cli_common import apply_model_option
-    from rtctl.cli_margins import check_in_background
     from rtctl.daemon import Daemon
     from rtctl.schema import replace
 
@@ -247,7 +246,6 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.driver:
         cfg = replace(cfg, {"driver": {"backend": args.driver}})
     driver = create_driver(cfg.driver.backend, cfg)
-    check_in_background(cfg, cfg.trajectory, None, logging.getLogger("rtctl.margins"))
     return Daemon(cfg, driver).run()
 
 
