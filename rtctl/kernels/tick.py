@@ -194,9 +194,6 @@ def control_tick(
     """
     if c[C_DESIGN] != 0.0:
         return real_beam_tick(t, dt, y, u_prev, obs, refs, c, m)
-    # The real_beam slots are unused here; kept at 0 so that rtctl.margins, which perturbs
-    # every slot, does not find them as modes at 1 (a few ns: one short memset).
-    obs[O_RB:O_HIST] = 0.0
     if not math.isfinite(y):
         observer_reset(obs)
         return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
@@ -297,13 +294,7 @@ def _shape_step(
     sa = 0.0
     for j in range(C_HM_MAX):
         q = C_HM + C_HM_STRIDE * j
-        k = O_RB_ZF + 2 * j
-        z0 = obs[k]
-        z1 = obs[k + 1]
-        z0n = c[q] * z0 + c[q + 1] * z1 + c[q + 4] * u_mid
-        z1n = c[q + 2] * z0 + c[q + 3] * z1 + c[q + 5] * u_mid
-        obs[k] = z0n
-        obs[k + 1] = z1n
+        z0n, z1n = _mode_step(obs, O_RB_ZF + 2 * j, q, u_mid, c)
         sx += z0n
         sv += z1n
         sa += -c[q + 6] * z1n - c[q + 7] * z0n + c[q + 8] * u_ff
@@ -312,18 +303,25 @@ def _shape_step(
 
 
 @inline_kernel
+def _mode_step(obs: np.ndarray, k: int, q: int, volts: float, c: Params) -> tuple[float, float]:
+    """One higher mode's (x, v) at obs[k], obs[k + 1] over one sample, by its exact map at
+    c[q:]; returns the new (x, v)."""
+    z0 = obs[k]
+    z1 = obs[k + 1]
+    z0n = c[q] * z0 + c[q + 1] * z1 + c[q + 4] * volts
+    z1n = c[q + 2] * z0 + c[q + 3] * z1 + c[q + 5] * volts
+    obs[k] = z0n
+    obs[k + 1] = z1n
+    return z0n, z1n
+
+
+@inline_kernel
 def _higher_modes_step(obs: np.ndarray, volts: float, c: Params) -> None:
     """The higher-mode model over one sample with ``volts`` acting; its tip into O_RB_ZH."""
     tip = 0.0
     for j in range(C_HM_MAX):
         q = C_HM + C_HM_STRIDE * j
-        k = O_RB_ZS + 2 * j
-        z0 = obs[k]
-        z1 = obs[k + 1]
-        z0n = c[q] * z0 + c[q + 1] * z1 + c[q + 4] * volts
-        obs[k + 1] = c[q + 2] * z0 + c[q + 3] * z1 + c[q + 5] * volts
-        obs[k] = z0n
-        tip += z0n
+        tip += _mode_step(obs, O_RB_ZS + 2 * j, q, volts, c)[0]
     _ring_push(obs, O_RB_ZH, tip)
 
 
