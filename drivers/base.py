@@ -107,6 +107,12 @@ class Driver(ABC):
         marks its copy so that the tick touches no device."""
         return self.fstate.copy(), self.istate.copy()
 
+    def simulated_plant(self) -> Any:
+        """The plant (a ``rtctl.config.ModelConfig``) this backend simulates, so that the
+        daemon judges the loop's margins on it; None for real hardware, whose plant is
+        the controller's model as far as rtctl knows."""
+        return None
+
     @property
     def armed(self) -> bool:
         return self._armed

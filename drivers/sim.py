@@ -315,6 +315,9 @@ class SimDriver(Driver):
             plant = load_model(options.plant_file)
         return cls(cfg, options, plant)
 
+    def simulated_plant(self) -> ModelConfig:
+        return self._plant
+
     def open(self) -> None:
         plant = modal_model(self._plant)
         dt = self._cfg.loop.dt_s

@@ -179,7 +179,9 @@ def _sim_inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, SimC
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     cfg, traj, sim, plant = _sim_inputs(args)
-    warning = cli_margins.margin_warning(cfg, traj, plant)
+    from rtctl.margins import margin_warning
+
+    warning = margin_warning(cfg, traj, plant)
     if warning:
         print(f"rtctl: warning: {warning}", file=sys.stderr)
     result = simulate(cfg, traj, sim, plant)

@@ -1,6 +1,6 @@
-"""``rtctl margins``: the sampled loop's stability margins (rtctl.margins), and the
-load-time warning ``rtctl sim`` prints when the delay margin is thin (``--warn-only``
-prints just that warning)."""
+"""``rtctl margins``: the sampled loop's stability margins (rtctl.margins); ``--warn-only``
+prints just the load-time warning that ``rtctl sim`` and ``rtctl serve`` give when the
+delay margin is thin (rtctl.margins.margin_warning)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from typing import Any
 
 from rtctl.cli_common import apply_model_option
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
-from rtctl.errors import RtctlError
 from rtctl.reference import Trajectory
 from rtctl.schema import build, replace, to_dict
 
@@ -21,10 +20,7 @@ __all__ = [
     "HANDLERS",
     "add_parsers",
     "format_margins",
-    "margin_warning",
 ]
-
-MIN_DELAY_MARGIN_SAMPLES = 1.0
 
 
 def add_parsers(sub: Any) -> None:
@@ -72,6 +68,8 @@ def _fmt(value: float, unit: str, digits: int = 2) -> str:
 
 def format_margins(m: Any) -> str:
     """One screen: the worst margins, then each point."""
+    from rtctl.margins import MIN_DELAY_MARGIN_SAMPLES
+
     t = m.trajectory
     verdict = "stable" if m.stable else f"UNSTABLE (spectral radius {m.spectral_radius:.4f} >= 1)"
     rows = [
@@ -97,35 +95,8 @@ def format_margins(m: Any) -> str:
     return "\n".join(rows)
 
 
-def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None) -> str | None:
-    """A warning when the loop's delay margin on ``traj`` is under one sample (or it is
-    unstable there); None when it is fine or cannot be judged (not a sine)."""
-    from rtctl.margins import loop_margins
-
-    if traj.kind != "sine":
-        return None
-    if plant is None and cfg.model.mode_count >= 2:
-        # A beam known to have mode 2 has mode 3 too: judge the loop with it (derived).
-        plant = replace(cfg.model, {"modes": max(3, cfg.model.mode_count)})
-    try:
-        m = loop_margins(cfg, traj, plant, points=2)
-    except RtctlError:
-        return None
-    if not m.stable:
-        return (
-            f"the loop is predicted unstable on this plant (spectral radius "
-            f"{m.spectral_radius:.3f}); see rtctl margins"
-        )
-    if m.delay_margin_samples < MIN_DELAY_MARGIN_SAMPLES:
-        return (
-            f"the loop's delay margin is {m.delay_margin_samples:.2f} samples, under one: an "
-            "unmodelled sample of latency would destabilise it (rtctl margins)"
-        )
-    return None
-
-
 def _cmd_margins(args: argparse.Namespace) -> int:
-    from rtctl.margins import loop_margins
+    from rtctl.margins import loop_margins, margin_warning
 
     cfg, traj, plant = _inputs(args)
     if args.warn_only:  # the load-time check alone: one line or nothing

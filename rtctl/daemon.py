@@ -6,6 +6,11 @@ publisher, systemd notification, and the shutdown that leaves the actuator safe.
   service whose loop is stuck even though its Python threads still answer.
 * SIGTERM/SIGINT: mode off (the loop ramps the output to its safe value at the slew
   limit), wait until it is there, stop the loop, make the driver safe, close it, exit 0.
+* Before the loop starts, the loop's margins on the configured trajectory are judged
+  (rtctl.margins.margin_warning: on the sim backend's plant, else on the controller's
+  model) and a delay margin under one sample, or a loop predicted unstable, is logged as a
+  WARNING. It runs in this process before any thread, so nothing competes with the loop
+  and no child outlives the daemon (about 0.2 s with the kernels cached).
 * A trip leaves the output safe and the process serving status, so an operator can see
   why and clear it.
 * One daemon per runtime directory. Before anything is bound, the directory of the IPC
@@ -43,6 +48,7 @@ from rtctl.server import CommandServer, TelemetryPublisher, resolve_endpoints, s
 __all__ = ["AlreadyRunningError", "Daemon", "InstanceLock"]
 
 _log = logging.getLogger("rtctl.daemon")
+_margin_log = logging.getLogger("rtctl.margins")
 _STATUS_PERIOD_S = 1.0
 LOCK_NAME = "rtctl.lock"
 
@@ -149,6 +155,7 @@ class Daemon:
             self._claim_runtime_dirs()
             if not self.driver.is_open:
                 self.driver.open()  # before any socket: a daemon that cannot drive, binds nothing
+            self._check_margins()
             return self._serve()
         except (AlreadyRunningError, DriverError, EngineError) as exc:
             _log.error("%s", exc)
@@ -156,6 +163,19 @@ class Daemon:
         finally:
             for lock in self._locks:
                 lock.release()
+
+    def _check_margins(self) -> None:
+        """Log the load-time margin warning. Advisory: an analysis that fails is logged
+        and the daemon serves anyway (the loop's own trips still guard the beam)."""
+        from rtctl.margins import margin_warning
+
+        try:
+            warning = margin_warning(self.cfg, self.cfg.trajectory, self.driver.simulated_plant())
+        except Exception as exc:  # a failed analysis must not stop the service
+            _margin_log.warning("the margin check failed (%s: %s)", type(exc).__name__, exc)
+            return
+        if warning:
+            _margin_log.warning("%s", warning)
 
     def _claim_runtime_dirs(self) -> None:
         """Check and lock every directory the daemon's sockets live in, then remove the

@@ -32,7 +32,7 @@ import numpy as np
 
 from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.controller import gain_array
-from rtctl.errors import SimulationError
+from rtctl.errors import RtctlError, SimulationError
 from rtctl.kernels.beam import sensor_value
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.jit import kernel
@@ -68,7 +68,15 @@ from rtctl.schema import replace
 from rtctl.sim import SimConfig
 from rtctl.simenv import beam_array, beam_state, environment_array, expm
 
-__all__ = ["LoopMargins", "PointMargins", "loop_margins"]
+__all__ = [
+    "MIN_DELAY_MARGIN_SAMPLES",
+    "LoopMargins",
+    "PointMargins",
+    "loop_margins",
+    "margin_warning",
+]
+
+MIN_DELAY_MARGIN_SAMPLES = 1.0  # under this, one unmodelled sample of latency destabilises
 
 _FREQ_POINTS = 6000
 _SETTLE_S = 0.02  # the steady state the loop is linearised on starts after this
@@ -431,3 +439,28 @@ def _state_at(
             "the controller does not hold its own model's trajectory: no operating point"
         )
     return obs, beam, float(probe[k, TRACE_COLUMNS.index("y_m")])
+
+
+def margin_warning(cfg: RtctlConfig, traj: Trajectory, plant: ModelConfig | None) -> str | None:
+    """A warning when the loop's delay margin on ``traj`` is under one sample (or it is
+    unstable there); None when it is fine or cannot be judged (not a sine)."""
+    if traj.kind != "sine":
+        return None
+    if plant is None and cfg.model.mode_count >= 2:
+        # A beam known to have mode 2 has mode 3 too: judge the loop with it (derived).
+        plant = replace(cfg.model, {"modes": max(3, cfg.model.mode_count)})
+    try:
+        m = loop_margins(cfg, traj, plant, points=2)
+    except RtctlError:
+        return None
+    if not m.stable:
+        return (
+            f"the loop is predicted unstable on this plant (spectral radius "
+            f"{m.spectral_radius:.3f}); see rtctl margins"
+        )
+    if m.delay_margin_samples < MIN_DELAY_MARGIN_SAMPLES:
+        return (
+            f"the loop's delay margin is {m.delay_margin_samples:.2f} samples, under one: an "
+            "unmodelled sample of latency would destabilise it (rtctl margins)"
+        )
+    return None

@@ -558,3 +558,28 @@ def test_event_log_trips_once_and_bursts_at_most_once_a_second(
             "from tick 400, max 450 us late",
         )
     ]
+
+
+def test_serve_warns_at_load_when_the_loop_cannot_hold_the_plant(tmp_path: Path) -> None:
+    """A model that declares the real beam's mode 2, with the single-mode design forced: its
+    gains cannot hold that beam (rtctl margins: spectral radius about 1.5). The daemon says
+    so at load, before it serves, then serves and stops on SIGTERM like any other."""
+    config = (
+        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
+        'max_late_fraction = 1.0\n[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
+    )
+    proc, notify = _serve(tmp_path, config)
+    svc = Service(proc, notify, "", "")
+    try:
+        assert any(m.get("READY") == "1" for m in svc.notifications(120.0))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+        notify.close()
+    assert proc.returncode == 0, err
+    lines = err.splitlines()
+    warned = [i for i, line in enumerate(lines) if "predicted unstable" in line]
+    serving = [i for i, line in enumerate(lines) if "serving:" in line]
+    assert warned and serving and warned[0] < serving[0], err
+    assert lines[warned[0]].startswith("WARNING rtctl.margins:")
+    assert "spectral radius 1." in lines[warned[0]]

@@ -91,7 +91,7 @@ def test_loading_a_thin_margin_configuration_warns() -> None:
     a warning naming the instability for the single-mode design on a model that declares
     the real beam's mode 2, and
     the sub-sample delay margin for an unmodelled 1.2-sample latency."""
-    from rtctl.cli_margins import margin_warning
+    from rtctl.margins import margin_warning
 
     cfg = RtctlConfig()
     assert margin_warning(cfg, TRAJ, None) is None
