@@ -52,16 +52,14 @@ from drivers.emulators.ild2300 import Ild2300Emulator
 from drivers.rig import RigDriver
 from drivers.rig_kernels import I_DEV
 from drivers.sim import SimDriver, SimDriverConfig
-from rtctl.config import RtctlConfig, load_config
+from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
 from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
+from rtctl.realtime import NO_REALTIME
 from rtctl.reference import Trajectory
 from rtctl.runner import run_paced
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 PCI1716 = {"board": "pci1716", "ao_range_v": [-10.0, 10.0], "ao_bias_v": 0.0}
 
@@ -69,7 +67,7 @@ Case = Callable[[], Any]  # a context manager yielding (cfg, driver)
 
 
 def _config(rig: dict[str, Any] | None, delay: int) -> RtctlConfig:
-    data: dict[str, Any] = {"loop": {"computation_delay_samples": delay, **LENIENT}}
+    data: dict[str, Any] = {"loop": {"computation_delay_samples": delay, **NO_TIMING_TRIPS}}
     if rig is not None:
         data["driver"] = {"backend": "rig", "rig": rig}
     return load_config(data)
@@ -149,7 +147,7 @@ def _run(case: Case, seconds: float) -> dict[str, Any]:
         if not drv.is_open:
             drv.open()
         try:
-            report, rows = run_paced(cfg, drv, TRAJ, seconds, NO_RT)
+            report, rows = run_paced(cfg, drv, TRAJ, seconds, NO_REALTIME)
             io = drv.io_stats() if isinstance(drv, RigDriver) else {}
         finally:
             drv.close()

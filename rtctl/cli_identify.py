@@ -12,12 +12,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtctl.cli_common import apply_model_option, realtime_option
-from rtctl.config import RtctlConfig, load_config, load_model
 from rtctl.errors import ConfigError
 from rtctl.schema import build, replace, to_dict
+
+if TYPE_CHECKING:
+    from rtctl.config import RtctlConfig
 
 __all__ = ["HANDLERS", "add_parsers"]
 
@@ -98,6 +100,7 @@ def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def _driver(args: argparse.Namespace, cfg: RtctlConfig) -> Any:
     from drivers.registry import create_driver
+    from rtctl.config import load_model
 
     backend = args.driver or cfg.driver.backend
     sim_opts = {"noise_nm": args.noise_nm, "seed": args.seed, "plant": args.plant}
@@ -118,6 +121,7 @@ def _driver(args: argparse.Namespace, cfg: RtctlConfig) -> Any:
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:
+    from rtctl.config import load_config
     from rtctl.ident.files import read_points
     from rtctl.ident.run import fit_points, identify
 
@@ -159,6 +163,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
 def _daemon_config(args: argparse.Namespace) -> RtctlConfig:
     from rtctl.client import Client
+    from rtctl.config import RtctlConfig
 
     with Client(args.endpoint) as client:
         return build(RtctlConfig, client.config(), "daemon config")

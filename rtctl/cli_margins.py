@@ -9,12 +9,14 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtctl.cli_common import apply_model_option
-from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
-from rtctl.reference import Trajectory
 from rtctl.schema import build, replace, to_dict
+
+if TYPE_CHECKING:
+    from rtctl.config import ModelConfig, RtctlConfig
+    from rtctl.reference import Trajectory
 
 __all__ = [
     "HANDLERS",
@@ -43,6 +45,9 @@ def add_parsers(sub: Any) -> None:
 
 
 def _inputs(args: argparse.Namespace) -> tuple[RtctlConfig, Trajectory, ModelConfig]:
+    from rtctl.config import load_config, load_model
+    from rtctl.reference import Trajectory
+
     cfg = apply_model_option(load_config(args.config), args.model)
     if args.delay_samples is not None:
         cfg = replace(cfg, {"loop": {"computation_delay_samples": args.delay_samples}})

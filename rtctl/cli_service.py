@@ -9,12 +9,14 @@ import logging
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtctl.client import Client
-from rtctl.config import RtctlConfig, load_config
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import R_WAVE_MAX
+
+if TYPE_CHECKING:
+    from rtctl.config import RtctlConfig
 
 __all__ = ["HANDLERS", "add_parsers", "read_samples_file"]
 
@@ -236,6 +238,7 @@ def _format_status(r: dict[str, Any]) -> str:
 def _cmd_serve(args: argparse.Namespace) -> int:
     from drivers.registry import create_driver
     from rtctl.cli_common import apply_model_option
+    from rtctl.config import load_config
     from rtctl.daemon import Daemon
     from rtctl.schema import replace
 
@@ -253,6 +256,7 @@ def _cmd_safe_off(args: argparse.Namespace) -> int:
     if not args.direct:
         return _call(args, "safe_off")
     from drivers.registry import create_driver
+    from rtctl.config import load_config
 
     cfg: RtctlConfig = load_config(args.config)
     driver = create_driver(cfg.driver.backend, cfg)

@@ -23,6 +23,7 @@ from rtctl.schema import build, choice, flag, num, text
 from rtctl.simenv import SimDriverConfig
 
 __all__ = [
+    "NO_TIMING_TRIPS",
     "Actuator",
     "AmplifierConfig",
     "ControllerConfig",
@@ -42,6 +43,14 @@ __all__ = [
     "load_toml",
 ]
 
+
+# [loop] overrides under which timing never trips the loop (misses and lateness are still
+# counted and reported): for tests and benchmarks on a shared VM, never for a rig.
+NO_TIMING_TRIPS: Mapping[str, Any] = {
+    "trip_consecutive_misses": 0,
+    "max_miss_fraction": 1.0,
+    "max_late_fraction": 1.0,
+}
 
 @dataclass(frozen=True)
 class Actuator:

@@ -19,6 +19,7 @@ from pathlib import Path
 from rtctl.errors import ConfigError
 
 __all__ = [
+    "TELEMETRY_ENV",
     "check_runtime_dir",
     "default_endpoint",
     "ipc_path",
@@ -28,6 +29,7 @@ __all__ = [
 ]
 
 _NAMES = {"cmd": "cmd.sock", "telemetry": "telemetry.sock"}
+TELEMETRY_ENV = "RTCTL_TELEMETRY"  # overrides the default telemetry endpoint of clients
 
 
 def runtime_dir() -> Path:

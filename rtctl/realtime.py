@@ -34,6 +34,7 @@ _PR_SET_NAME = 15
 
 __all__ = [
     "CPU_DMA_LATENCY_PATH",
+    "NO_REALTIME",
     "CpuDmaLatency",
     "RealtimeConfig",
     "RealtimeSetup",
@@ -104,6 +105,10 @@ def _cpu_list(cpus: set[int] | frozenset[int]) -> str:
 def _require_priority(priority: object) -> None:
     if isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99:
         raise ConfigError("realtime.priority", f"expected an integer in [1, 99], got {priority!r}")
+
+
+# No RT privileges asked for: what tests, benches and unprivileged runs on a shared VM use.
+NO_REALTIME = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 
 
 def _require_slack(ns: object) -> None:

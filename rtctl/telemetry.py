@@ -24,7 +24,7 @@ import msgpack
 import numpy as np
 import zmq
 
-from rtctl.endpoints import default_endpoint, runtime_dir
+from rtctl.endpoints import TELEMETRY_ENV, default_endpoint, runtime_dir
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import (
     DS_HELD,
@@ -81,7 +81,7 @@ __all__ = [
 PROTOCOL_VERSION = 1
 TOPICS = ("samples", "decimated", "stats", "event")
 BATCH_TOPICS = ("samples", "decimated")
-ENDPOINT_ENV = "RTCTL_TELEMETRY"  # overrides the default telemetry endpoint of clients
+ENDPOINT_ENV = TELEMETRY_ENV  # overrides the default telemetry endpoint of clients
 
 # Wire name of every TEL_* column of a ring row; COLUMNS is in ring order.
 _COLUMN_INDEX = {

@@ -170,3 +170,47 @@ def test_run_reports_timing_setup_and_tracking(
 def test_run_refuses_an_unknown_driver(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--driver", "warp", "--seconds", "0.1"]) == 2
     assert "driver.backend: unknown backend 'warp'; allowed: rig, sim" in capsys.readouterr().err
+
+
+_NO_HEAVY = """
+import sys
+from rtctl.cli import main
+code = main(sys.argv[1:])
+heavy = sorted(m for m in ("numba", "numpy", "llvmlite") if m in sys.modules)
+print("heavy:", ",".join(heavy) or "none")
+sys.exit(code)
+"""
+
+
+def test_status_loads_no_numba_or_numpy() -> None:
+    """rtctl status must answer in a fraction of a second: numba alone costs ~1 s of CPU to
+    import, so neither it nor numpy may be loaded on that path (``import rtctl`` is lazy)."""
+    argv = ["status", "--endpoint", "ipc:///nonexistent/cmd.sock", "--timeout-s", "0.05"]
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_HEAVY, *argv, "--retries", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 4, done.stderr  # no daemon there: unavailable, exit 4
+    assert "heavy: none" in done.stdout, done.stdout
+
+
+def test_version_comes_from_the_package_metadata() -> None:
+    from importlib import metadata
+
+    done = subprocess.run(
+        [sys.executable, "-m", "rtctl.cli", "--version"], capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"rtctl {metadata.version('rtctl')}"
+
+
+def test_importing_rtctl_or_its_client_loads_no_numba() -> None:
+    code = (
+        "import sys, rtctl, rtctl.client\n"
+        "assert 'numba' not in sys.modules and 'numpy' not in sys.modules, sorted(sys.modules)\n"
+        "assert rtctl.Trajectory.__name__ == 'Trajectory'  # the public API, imported on use\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr

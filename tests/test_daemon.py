@@ -22,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from support import LENIENT_TOML
 
 from rtctl.client import Client
 from rtctl.errors import CommandError, ServiceUnavailableError
@@ -392,12 +393,6 @@ def test_sigterm_ramps_to_safe_and_exits_zero(service: Service) -> None:
 
 
 POSITION_TRIPS = ("position limit", "predicted position")
-LENIENT = """
-[loop]
-trip_consecutive_misses = 0
-max_miss_fraction = 1.0
-max_late_fraction = 1.0
-"""
 
 
 def _wait_ready(notify: socket.socket) -> None:
@@ -409,7 +404,7 @@ def test_a_trip_leaves_the_output_safe_and_the_daemon_serving(tmp_path: Path) ->
     """An amplifier with 4x the configured gain destabilises the loop: the position limit
     trips it. The daemon keeps answering, says why, and clear_trip re-trips at once."""
     config = (
-        LENIENT
+        LENIENT_TOML
         + """
 [limits]
 position_limit_um = 30.0
@@ -467,7 +462,7 @@ start_um = 10.0
 
 
 def test_a_network_endpoint_without_curve_keys_is_refused(tmp_path: Path) -> None:
-    config = LENIENT + '[service]\ncommand_endpoint = "tcp://0.0.0.0:5599"\n'
+    config = LENIENT_TOML + '[service]\ncommand_endpoint = "tcp://0.0.0.0:5599"\n'
     proc, notify = _serve(tmp_path, config)
     _, err = proc.communicate(timeout=120)
     notify.close()
@@ -488,7 +483,7 @@ def test_curve_keys_let_an_authorised_client_in(tmp_path: Path) -> None:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     config = (
-        LENIENT
+        LENIENT_TOML
         + f"""[service]
 command_endpoint = "tcp://0.0.0.0:{port}"
 curve_secret_key_file = "{server_sec}"

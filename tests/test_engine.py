@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support import LENIENT, LENIENT_LOOP, NO_RT
 
 from drivers.sim import (
     FAULT_KINDS,
@@ -32,11 +33,6 @@ from rtctl.sim import SimConfig, simulate
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
 HOLD = Trajectory(kind="hold", offset_um=20.0)  # holding 20 um takes ~15 V
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-# Tests never trip on this VM's timing unless they mean to.
-LENIENT = {
-    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
-}
 
 
 def _cfg(**sections: dict[str, object]) -> RtctlConfig:
@@ -95,7 +91,7 @@ def test_position_limit_trip() -> None:
 
 
 def test_sensor_dropouts_are_tolerated_up_to_the_configured_count() -> None:
-    cfg = _cfg(loop={**LENIENT["loop"], "sensor_fault_ticks": 3})  # type: ignore[dict-item]
+    cfg = _cfg(loop={**LENIENT_LOOP, "sensor_fault_ticks": 3})  # type: ignore[dict-item]
     report, rows, _ = _run(cfg, HOLD, 600, (("dropout", 200, 2, 0.0),))
     assert report.status.trip_reason == "none"
     assert report.stats.sensor_faults == 2
@@ -108,7 +104,7 @@ def test_sensor_dropouts_are_tolerated_up_to_the_configured_count() -> None:
 def test_a_stuck_sensor_never_drives_the_output_beyond_its_limits() -> None:
     """Even with the frozen-sample and innovation checks off (tests/test_safety.py has
     them on), the law driving against a stuck sensor stays within range and slew."""
-    guards_off = {**LENIENT["loop"], "frozen_min_ticks": 0, "innovation_limit_um": 0.0}
+    guards_off = {**LENIENT_LOOP, "frozen_min_ticks": 0, "innovation_limit_um": 0.0}
     cfg = _cfg(limits={"voltage_min_v": -40.0, "voltage_max_v": 40.0}, loop=guards_off)
     _, rows, _ = _run(cfg, TRAJ, 2000, (("stuck", 500, 1500, 0.0),))
     u = rows[:, TEL_U]

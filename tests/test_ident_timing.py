@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import LENIENT_TOML
 
 from rtctl.cli import main
 from rtctl.config import ModelConfig, load_config, load_model
@@ -30,7 +31,6 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 HIDDEN_CFG = load_model(EXAMPLES / "plant-hidden.toml")
 HIDDEN = modal_model(HIDDEN_CFG)
 DT = 5e-5
-LENIENT = "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
 
 
 def _synthetic(
@@ -156,7 +156,7 @@ def test_the_hidden_plant_is_identified_with_the_default_grid(
     within 10 us of the true 100 us; mode 2 within 1 % (bench/identify.py --plant
     examples/plant-hidden.toml gives the measured figures)."""
     cfg = tmp_path / "rtctl.toml"
-    cfg.write_text(LENIENT)
+    cfg.write_text(LENIENT_TOML)
     out = tmp_path / "ident"
     args = ["identify", "--config", str(cfg), "--plant", str(EXAMPLES / "plant-hidden.toml")]
     args += ["--noise-nm", "20", "--out-dir", str(out), "--no-plots", "--json", "--no-realtime"]

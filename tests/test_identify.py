@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+from support import LENIENT_TOML, NO_RT
 from test_ident_fit import PLANT, PLANT_CFG, PRIOR, _points
 
 from drivers.sim import SimDriver, SimDriverConfig
@@ -30,12 +31,8 @@ from rtctl.ident.files import read_points, write_model, write_points
 from rtctl.ident.run import identify
 from rtctl.ident.sweep import SweepResult, sweep
 from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 from rtctl.schema import build
-
-LENIENT = "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\nmax_late_fraction = 1.0\n"
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 
 
 def _plant_file(tmp_path: Path) -> Path:
@@ -46,7 +43,7 @@ def _plant_file(tmp_path: Path) -> Path:
 
 def _config(tmp_path: Path, extra: str = "") -> Path:
     path = tmp_path / "rtctl.toml"
-    path.write_text(LENIENT + extra)
+    path.write_text(LENIENT_TOML + extra)
     return path
 
 

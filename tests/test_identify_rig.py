@@ -14,8 +14,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from support import NO_RT
 from test_ident_fit import PLANT_CFG
-from test_identify import NO_RT
 from test_rig import LASER, PCI1716, emu, rig_config  # noqa: F401  (emu is a fixture)
 
 from drivers.comedi import ComediLibrary

@@ -33,6 +33,7 @@ from typing import TypeVar
 
 import numpy as np
 import pytest
+from support import LENIENT_LOOP, NO_RT
 
 from drivers.sim import SimDriver, SimDriverConfig, sim_read_position, sim_write_voltage
 from rtctl.config import RtctlConfig
@@ -68,16 +69,11 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.reference import reference_at, reference_eval
 from rtctl.kernels.tick import degraded_tick
 from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory, VoltageWave, reference_pair, voltage_reference_array
 from rtctl.schema import build, replace
 
 T = TypeVar("T")
 
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {
-    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
-}
 DT = 1.0 / 20000.0
 SLEW_V = 20.0  # default limits.slew_v_per_s = 4e5 V/s, at 20 kHz
 HOLD50 = Trajectory(kind="hold", offset_um=50.0)  # holding 50 um takes well over 20 V
@@ -94,7 +90,7 @@ SMOOTH = {"sensor": {"resolution_nm": 0.0}}
 
 
 def _cfg(**sections: dict[str, object]) -> RtctlConfig:
-    loop = {**LENIENT["loop"], **sections.pop("loop", {})}
+    loop = {**LENIENT_LOOP, **sections.pop("loop", {})}
     return replace(RtctlConfig(), {"loop": loop, **sections})
 
 

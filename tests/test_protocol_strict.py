@@ -11,22 +11,18 @@ from typing import Any
 
 import msgpack
 import pytest
+from support import LENIENT, NO_RT
 
 from drivers.sim import SimDriver
 from rtctl.commands import CommandHandler
 from rtctl.config import RtctlConfig
 from rtctl.engine import MIN_BLEND_S, Engine
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
-from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 from rtctl.schema import replace
 
 MAX_BYTES = 1 << 20
 HOLD = Trajectory(kind="hold", offset_um=0.0)
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {
-    "loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
-}
 
 
 @pytest.fixture(scope="module")

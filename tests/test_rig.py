@@ -14,6 +14,7 @@ from typing import Any
 import numba
 import numpy as np
 import pytest
+from support import LENIENT_LOOP, NO_RT
 
 from drivers.comedi import ComediLibrary, load_library
 from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
@@ -30,13 +31,10 @@ from rtctl.errors import DriverError
 from rtctl.kernels.layout import O_SIZE, TEL_T, TEL_XD, TEL_Y
 from rtctl.kernels.tick import control_tick
 from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory, reference_array, reference_pair
 from rtctl.runner import run_paced
 from rtctl.schema import to_dict
 
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
-LENIENT = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 
@@ -72,7 +70,7 @@ def rig_config(
     frozen = {"frozen_min_ticks": 0}
     return load_config(
         {
-            "loop": {"computation_delay_samples": 1 if single else 0, **LENIENT, **frozen},
+            "loop": {"computation_delay_samples": 1 if single else 0, **LENIENT_LOOP, **frozen},
             "driver": {
                 "backend": "rig",
                 "rig": {

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from support import NO_RT
 
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import RtctlConfig
@@ -32,12 +33,10 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.observer import observer_coast
 from rtctl.kernels.plant import rk4_step
 from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
 from rtctl.runner import RunReport, TelemetryConsumer, run_paced
 from rtctl.schema import build, replace
 
-NO_RT = RealtimeConfig(sched_fifo=False, lock_memory=False, cpu_dma_latency=False)
 RATE_HZ = 20000.0
 SETTLED = 4000  # 0.2 s: the 10 ms ramp-in is long over
 TABLE3 = ((20.0, 2500.0), (30.0, 2630.0), (40.0, 2700.0), (60.0, 2800.0), (95.0, 2500.0))

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import zmq
 
-from rtctl.cli_telemetry import HANDLERS, add_parsers, cmd_monitor, cmd_plot, cmd_record, monitor
+from rtctl.cli_telemetry import HANDLERS, add_parsers, cmd_monitor, cmd_plot, cmd_record
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import (
     DS_NO_DATA,
@@ -42,6 +42,7 @@ from rtctl.kernels.layout import (
     TEL_Y,
     TRIP_POSITION,
 )
+from rtctl.monitor import monitor
 from rtctl.record import RecordError, load_record, record, write_record
 from rtctl.telemetry import (
     COLUMNS,
