@@ -45,7 +45,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import format_machine, machine_info
 
-from drivers.base import Driver
 from drivers.comedi import load_library
 from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
 from drivers.emulators.ild2300 import Ild2300Emulator
@@ -53,6 +52,7 @@ from drivers.rig import RigDriver
 from drivers.rig_kernels import I_DEV
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
+from rtctl.driver.base import Driver
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
 from rtctl.model import modal_model
 from rtctl.realtime import NO_REALTIME

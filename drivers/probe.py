@@ -93,7 +93,7 @@ def _measure(
 
 
 def _devices(report: ProbeReport, cfg: RtctlConfig) -> None:
-    daq = cfg.driver.rig.daq
+    daq = cfg.driver.options("rig").daq
     try:
         lib = load_library(daq.library)
     except DriverError as exc:
@@ -154,7 +154,7 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
             **{f"io_{k}_us": v for k, v in _percentiles(io_ns, 1e-3).items()},
         }
         report.io.update(driver.io_stats())
-        report.laser["source"] = cfg.driver.rig.laser.source
+        report.laser["source"] = cfg.driver.options("rig").laser.source
         report.laser["good_reads"] = int(good.sum())
         if good.any():
             report.laser["position_mean_um"] = float(y_m[good].mean() * 1e6)
@@ -166,7 +166,7 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
             f" us, p99 {report.io.get('io_p99_us', 0):.1f} us",
             "" if good.all() else "see the laser's findings: error values or out of range",
         )
-        if cfg.driver.rig.laser.source == "ethernet":
+        if cfg.driver.options("rig").laser.source == "ethernet":
             _stream_figures(report, driver, frames0, elapsed_s, age_ns[good])
         driver.safe()
     finally:
@@ -198,7 +198,7 @@ def _stream_figures(
 
 
 def _laser_info(report: ProbeReport, cfg: RtctlConfig) -> None:
-    laser = cfg.driver.rig.laser
+    laser = cfg.driver.options("rig").laser
     try:
         with IldCommandClient(laser.host, laser.command_port, laser.connect_timeout_s) as c:
             report.laser["info"] = c.get_info()
@@ -211,7 +211,7 @@ def probe(cfg: RtctlConfig, ticks: int = 2000) -> ProbeReport:
     """Run every check on the rig ``cfg`` describes (its backend need not be "rig")."""
     report = ProbeReport()
     _devices(report, cfg)
-    if cfg.driver.rig.laser.source == "ethernet":
+    if cfg.driver.options("rig").laser.source == "ethernet":
         _laser_info(report, cfg)
     if report.ok:
         _tick_io(report, cfg, ticks)

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver, DriverInfo
 from drivers.comedi import (
     AREF,
     SUBD_AI,
@@ -57,8 +56,7 @@ from drivers.ild_stream import (
     parse_state,
     stream_poll,
 )
-from drivers.registry import register_backend
-from drivers.rig_config import actuator_range_v, check_rig_config
+from drivers.rig_config import RigDriverConfig, actuator_range_v, check_rig_config
 from drivers.rig_kernels import (
     F_AI_MAXDATA,
     F_AI_MIN,
@@ -113,6 +111,8 @@ from drivers.rig_kernels import (
     rig_kernels,
 )
 from rtctl.config import RtctlConfig
+from rtctl.driver.base import Driver, DriverInfo
+from rtctl.driver.registry import register_backend
 from rtctl.errors import DriverError
 
 __all__ = ["RigDriver"]
@@ -134,14 +134,20 @@ class RigDriver(Driver):
     backend = "rig"
     read_position = None  # per comedi library: see kernels()
     write_voltage = None
+    config_type = RigDriverConfig
+
+    @classmethod
+    def check_config(cls, cfg: Any) -> None:
+        check_rig_config(cfg)
 
     def __init__(self, cfg: RtctlConfig) -> None:
         super().__init__()
         if cfg.driver.backend != "rig":  # checked at load otherwise (rtctl run --driver rig)
             check_rig_config(cfg)
         self._cfg = cfg
-        self._daq = cfg.driver.rig.daq
-        self._laser = cfg.driver.rig.laser
+        rig: RigDriverConfig = cfg.driver.options("rig")
+        self._daq = rig.daq
+        self._laser = rig.laser
         self._dev: ComediDevice | None = None
         self._lists: list[InsnList] = []
         self._sock: socket.socket | None = None

@@ -92,7 +92,7 @@ class RigDriverConfig:
 
 def actuator_range_v(cfg: Any) -> tuple[float, float]:
     """The actuator voltages DAC range, bias and amplifier can produce together."""
-    daq, amp = cfg.driver.rig.daq, cfg.amplifier
+    daq, amp = cfg.driver.options("rig").daq, cfg.amplifier
     lo_in = max(daq.ao_range_v[0] - daq.ao_bias_v, amp.input_min_v)
     hi_in = min(daq.ao_range_v[1] - daq.ao_bias_v, amp.input_max_v)
     lim = amp.output_limit_v
@@ -100,7 +100,7 @@ def actuator_range_v(cfg: Any) -> tuple[float, float]:
 
 
 def _check_output(cfg: Any) -> None:
-    daq = cfg.driver.rig.daq
+    daq = cfg.driver.options("rig").daq
     p = "driver.rig.daq"
     lo, hi = daq.ao_range_v
     if lo >= hi:
@@ -129,7 +129,7 @@ def _check_output(cfg: Any) -> None:
 
 
 def _check_laser(cfg: Any) -> None:
-    laser, daq = cfg.driver.rig.laser, cfg.driver.rig.daq
+    laser, daq = cfg.driver.options("rig").laser, cfg.driver.options("rig").daq
     p = "driver.rig.laser"
     if laser.sign == 0:
         raise ConfigError(f"{p}.sign", "0: allowed -1 or 1")
@@ -192,7 +192,7 @@ def _check_baud(laser: RigLaserConfig) -> None:
 def check_rig_config(cfg: Any) -> None:
     """Every check of the rig that needs more than its own section (``cfg`` is a whole
     RtctlConfig); raises ConfigError naming the field to change."""
-    rig = cfg.driver.rig
+    rig = cfg.driver.options("rig")
     board = board_profile(rig.daq.board)
     check_ao(board, rig.daq.ao_channel, tuple(rig.daq.ao_range_v), "driver.rig.daq")
     if rig.laser.source == "analog":

@@ -33,9 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import Driver, DriverInfo
-from drivers.registry import register_backend
 from rtctl.config import ModelConfig, RtctlConfig, load_model
+from rtctl.driver.base import Driver, DriverInfo
+from rtctl.driver.registry import register_backend
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.beam import beam_period, beam_tip, output_delay, sensor_push, sensor_value
 from rtctl.kernels.clock import now_ns, spin_until_ns
@@ -289,6 +289,7 @@ class SimDriver(Driver):
     backend = "sim"
     read_position = sim_read_position
     write_voltage = sim_write_voltage
+    config_type = SimDriverConfig
 
     def __init__(
         self,
@@ -310,7 +311,7 @@ class SimDriver(Driver):
     ) -> SimDriver:
         """The ``[driver.sim]`` section of ``cfg`` unless ``options`` is given; the plant
         from ``plant``, else ``[driver.sim] plant_file``, else the controller's model."""
-        options = options or cfg.driver.sim
+        options = options or cfg.driver.options("sim")
         if plant is None and options.plant_file:
             plant = load_model(options.plant_file)
         return cls(cfg, options, plant)

@@ -99,8 +99,8 @@ def _identify_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _driver(args: argparse.Namespace, cfg: RtctlConfig) -> Any:
-    from drivers.registry import create_driver
     from rtctl.config import load_model
+    from rtctl.driver.registry import create_driver
 
     backend = args.driver or cfg.driver.backend
     sim_opts = {"noise_nm": args.noise_nm, "seed": args.seed, "plant": args.plant}
@@ -108,16 +108,16 @@ def _driver(args: argparse.Namespace, cfg: RtctlConfig) -> Any:
         given = [k for k, v in sim_opts.items() if v is not None]
         if given:
             raise ConfigError(f"--{given[0].replace('_', '-')}", "only the sim driver takes it")
-        return create_driver(backend, cfg)
-    from drivers.sim import SimDriverConfig
+        return create_driver(cfg, backend)
+    from drivers.sim import SimDriver, SimDriverConfig
 
-    env = to_dict(cfg.driver.sim)
+    env = to_dict(cfg.driver.options("sim"))
     if args.noise_nm is not None:
         env["sensor"]["noise_nm_rms"] = args.noise_nm
     if args.seed is not None:
         env["seed"] = args.seed
     plant = load_model(args.plant) if args.plant else None
-    return create_driver("sim", cfg, build(SimDriverConfig, env, "driver.sim"), plant)
+    return SimDriver.from_config(cfg, build(SimDriverConfig, env, "driver.sim"), plant)
 
 
 def _cmd_identify(args: argparse.Namespace) -> int:

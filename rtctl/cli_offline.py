@@ -142,7 +142,7 @@ def _run_faults(args: argparse.Namespace, ticks: int) -> list[Any]:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from drivers.registry import create_driver
+    from rtctl.driver.registry import create_driver
     from rtctl.runner import run_paced
     from rtctl.sim import json_safe
 
@@ -153,13 +153,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.driver == "sim":
         # [driver.sim] of the config, then the scenario's [sim], then the options.
         scenario, over = _overrides(args)
-        options = cfg.driver.sim
+        options = cfg.driver.options("sim")
         for layer in (scenario.get("sim", {}), over.get("sim", {})):
             given = {k: v for k, v in layer.items() if k != "seconds"}
             options = replace(options, given, "sim")
-        driver = create_driver("sim", cfg, options, plant)
+        driver = create_driver(cfg, "sim", options=options, plant=plant)
     else:
-        driver = create_driver(args.driver, cfg)
+        driver = create_driver(cfg, args.driver)
 
     def inject(drv: Any) -> None:  # after open, before the loop's first read
         drv.inject_all(faults)

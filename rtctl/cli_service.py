@@ -236,10 +236,10 @@ def _format_status(r: dict[str, Any]) -> str:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from drivers.registry import create_driver
     from rtctl.cli_common import apply_model_option
     from rtctl.config import load_config
     from rtctl.daemon import Daemon
+    from rtctl.driver.registry import create_driver
     from rtctl.schema import replace
 
     logging.basicConfig(
@@ -248,18 +248,18 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     cfg = apply_model_option(load_config(args.config), args.model)
     if args.driver:
         cfg = replace(cfg, {"driver": {"backend": args.driver}})
-    driver = create_driver(cfg.driver.backend, cfg)
+    driver = create_driver(cfg)
     return Daemon(cfg, driver).run()
 
 
 def _cmd_safe_off(args: argparse.Namespace) -> int:
     if not args.direct:
         return _call(args, "safe_off")
-    from drivers.registry import create_driver
     from rtctl.config import load_config
+    from rtctl.driver.registry import create_driver
 
     cfg: RtctlConfig = load_config(args.config)
-    driver = create_driver(cfg.driver.backend, cfg)
+    driver = create_driver(cfg)
     try:
         driver.open_output()  # the output only: a dead sensor must not stop this
         driver.safe()

@@ -14,13 +14,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.rig_config import RigDriverConfig, check_rig_config
 from rtctl.errors import ConfigError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.realtime import RealtimeConfig
 from rtctl.reference import Trajectory
-from rtctl.schema import build, choice, flag, num, text
-from rtctl.simenv import SimDriverConfig
+from rtctl.schema import build, choice, flag, num, sections, text
 
 __all__ = [
     "NO_TIMING_TRIPS",
@@ -51,6 +49,7 @@ NO_TIMING_TRIPS: Mapping[str, Any] = {
     "max_miss_fraction": 1.0,
     "max_late_fraction": 1.0,
 }
+
 
 @dataclass(frozen=True)
 class Actuator:
@@ -397,13 +396,37 @@ class ServiceConfig:
     )
 
 
+def _backend_section_type(name: str, path: str) -> type:
+    from rtctl.driver.registry import backend_config_type
+
+    return backend_config_type(name, path or "driver")
+
+
+def _backend_section_types() -> list[tuple[str, type]]:
+    from rtctl.driver.registry import backend_class, backend_names
+
+    found = ((name, backend_class(name).config_type) for name in backend_names())
+    return [(name, cls) for name, cls in found if cls is not None]
+
+
 @dataclass(frozen=True)
 class DriverConfig:
-    """The ``[driver]`` section: which backend, and each backend's own options."""
+    """The ``[driver]`` section: which backend, and each backend's own ``[driver.<name>]``
+    table, validated by the record type that backend declares (rtctl.driver: no core
+    module names a backend)."""
 
     backend: str = text("sim", max_len=64, doc="a registered backend (rtctl run --driver)")
-    sim: SimDriverConfig = field(default_factory=SimDriverConfig)
-    rig: RigDriverConfig = field(default_factory=RigDriverConfig)
+    tables: Mapping[str, Any] = sections(
+        _backend_section_type, _backend_section_types, what="backend"
+    )
+
+    def options(self, backend: str | None = None) -> Any:
+        """The ``[driver.<backend>]`` record (default: the chosen backend's); its defaults
+        when the file has no such table."""
+        name = backend or self.backend
+        if name in self.tables:
+            return self.tables[name]
+        return build(_backend_section_type(name, "driver"), {}, f"driver.{name}")
 
 
 @dataclass(frozen=True)
@@ -467,8 +490,9 @@ class RtctlConfig:
                     f"{rate:g} rad/s is too fast for {self.loop.rate_hz:g} Hz: "
                     f"allowed (0, {0.5 / dt:g}] rad/s (rate*dt <= 0.5)",
                 )
-        if self.driver.backend == "rig":
-            check_rig_config(self)
+        from rtctl.driver.registry import check_backend_config
+
+        check_backend_config(self)  # the backend's own checks (e.g. the DAQ's ranges)
         # Inside the layer s decays by (1 - (b/b_hat) K dt/Phi) per sample, and b/b_hat can
         # reach beta = sqrt(b_max/b_min) (the paper's eq. (32)).
         beta = math.sqrt(c.b_max_ratio / c.b_min_ratio)

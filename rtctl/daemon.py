@@ -36,8 +36,8 @@ from typing import Any
 
 import zmq
 
-from drivers.base import Driver
 from rtctl.config import RtctlConfig
+from rtctl.driver.base import Driver
 from rtctl.endpoints import check_runtime_dir, ipc_path, remove_stale_sockets, runtime_dir
 from rtctl.engine import Engine
 from rtctl.errors import ConfigError, DriverError, EngineError, RtctlError

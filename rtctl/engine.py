@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver
 from rtctl.config import ControllerConfig, RtctlConfig
 from rtctl.controller import gain_array
+from rtctl.driver.base import Driver
 from rtctl.errors import ConfigError, EngineError
 from rtctl.kernels.layout import (
     CTL_ARMED,

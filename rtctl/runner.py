@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver
 from rtctl.config import RtctlConfig
+from rtctl.driver.base import Driver
 from rtctl.engine import Engine, EngineStatus
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_XD, TEL_Y
 from rtctl.loopstats import LoopStats

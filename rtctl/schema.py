@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
@@ -31,6 +32,7 @@ __all__ = [
     "int_list",
     "num",
     "replace",
+    "sections",
     "text",
     "to_dict",
 ]
@@ -145,6 +147,38 @@ class _TextSpec:
 def text(default: str, *, max_len: int = 4096, doc: str = "") -> Any:
     """A free string field (a path, an endpoint), bounded in length."""
     return dataclasses.field(default=default, metadata={_META: _TextSpec(max_len, doc)})
+
+
+@dataclasses.dataclass(frozen=True)
+class _SectionsSpec:
+    """Every key of the table that is not another field: a named sub-table each, whose
+    record type ``resolve(name, path)`` gives (raising ConfigError for an unknown name)."""
+
+    resolve: Any  # Callable[[str, str], type]: the record type of section name (at path)
+    known: Any  # Callable[[], list[tuple[str, type]]]: every section there can be
+    what: str
+    doc: str
+
+    def allowed(self) -> str:
+        return f"[{{table}}.<{self.what}>] tables, each in its {self.what}'s own schema"
+
+    def check(self, path: str, value: Mapping[str, Any]) -> Mapping[str, Any]:
+        out = {}
+        for name, table in value.items():
+            cls = self.resolve(name, path)
+            out[name] = build(cls, table, f"{path}.{name}" if path else name)
+        return types.MappingProxyType(out)
+
+
+def sections(resolve: Any, known: Any, *, what: str, doc: str = "") -> Any:
+    """A record's open part: the sub-tables its table has beyond its declared fields (a
+    ``[driver.sim]`` beside ``[driver] backend``), each validated by the record type that
+    ``resolve(name, path)`` returns (``known()`` lists them all, for :func:`describe`).
+    Read-only mapping name -> record; empty by default."""
+    spec = _SectionsSpec(resolve, known, what, doc)
+    return dataclasses.field(
+        default_factory=lambda: types.MappingProxyType({}), metadata={_META: spec}
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -283,8 +317,9 @@ def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -
     if not isinstance(data, Mapping):
         raise ConfigError(path or "<root>", f"expected a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
+    rest = _sections_field(cls)
+    unknown = sorted(set(data) - set(fields) - ({rest} if rest else set()))
+    if unknown and rest is None:
         where = f"{path}.{unknown[0]}" if path else unknown[0]
         raise ConfigError(where, f"unknown key; allowed keys: {', '.join(sorted(fields))}")
     hints = _hints(cls)
@@ -292,7 +327,10 @@ def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -
     for name, f in fields.items():
         sub = f"{path}.{name}" if path else name
         spec = f.metadata.get(_META)
-        if spec is not None:
+        if spec is not None and name == rest:
+            if unknown:
+                values[name] = spec.check(path, {k: data[k] for k in unknown})
+        elif spec is not None:
             if name in data:
                 values[name] = spec.check(sub, data[name])
         elif dataclasses.is_dataclass(hints[name]):
@@ -311,6 +349,13 @@ def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -
         if path and not exc.field.startswith(path):
             raise ConfigError(f"{path}.{exc.field}", exc.reason) from None
         raise
+
+
+def _sections_field(cls: Any) -> str | None:
+    for f in dataclasses.fields(cls):
+        if isinstance(f.metadata.get(_META), _SectionsSpec):
+            return f.name
+    return None
 
 
 def replace(record: T, overrides: Mapping[str, Any], path: str = "") -> T:
@@ -334,7 +379,9 @@ def to_dict(record: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(record):
         value = getattr(record, f.name)
-        if dataclasses.is_dataclass(value):
+        if isinstance(f.metadata.get(_META), _SectionsSpec):  # flat, as in the TOML
+            out.update({name: to_dict(sub) for name, sub in value.items()})
+        elif dataclasses.is_dataclass(value):
             out[f.name] = to_dict(value)
         elif isinstance(value, tuple):
             out[f.name] = [to_dict(v) if dataclasses.is_dataclass(v) else v for v in value]
@@ -350,7 +397,10 @@ def describe(cls: type, path: str = "") -> list[tuple[str, str, str]]:
     for f in dataclasses.fields(cls):
         sub = f"{path}.{f.name}" if path else f.name
         spec = f.metadata.get(_META)
-        if spec is not None:
+        if isinstance(spec, _SectionsSpec):
+            for name, sub_cls in spec.known():  # every section's own schema
+                rows.extend(describe(sub_cls, f"{path}.{name}" if path else name))
+        elif spec is not None:
             rows.append((sub, spec.allowed(), spec.doc))
         elif dataclasses.is_dataclass(hints[f.name]):
             rows.extend(describe(hints[f.name], sub))

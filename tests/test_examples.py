@@ -42,8 +42,11 @@ def test_service_example_starts_tracking_armed() -> None:
 
 def test_rig_examples_load_and_pass_the_rig_checks() -> None:
     single = load_config(EXAMPLES / "rig-pci1710.toml")
-    assert (single.driver.rig.daq.board, single.driver.rig.daq.io) == ("pci1710", "single")
+    assert (single.driver.options("rig").daq.board, single.driver.options("rig").daq.io) == (
+        "pci1710",
+        "single",
+    )
     assert single.loop.computation_delay_samples == 1
     ether = load_config(EXAMPLES / "rig-ethernet.toml")
-    assert ether.driver.rig.laser.source == "ethernet"
-    assert ether.driver.rig.daq.ao_range_v == (-10.0, 10.0)
+    assert ether.driver.options("rig").laser.source == "ethernet"
+    assert ether.driver.options("rig").daq.ao_range_v == (-10.0, 10.0)

@@ -207,7 +207,7 @@ def test_run_on_sim_takes_the_configs_driver_sim_section_then_the_options(
         seen["name"], seen["options"] = name, args[1]
         raise CapturedError
 
-    monkeypatch.setattr("drivers.registry.create_driver", capture)
+    monkeypatch.setattr("rtctl.driver.registry.create_driver", capture)
     with pytest.raises(CapturedError):
         main(["run", "--driver", "sim", "--config", str(cfg), "--noise-nm", "3"])
     opts = seen["options"]

@@ -49,7 +49,7 @@ def test_profiles_resolution_channels_ranges() -> None:
 
 def test_default_rig_is_the_papers_pci1710_with_a_bias() -> None:
     cfg = rig()
-    assert cfg.driver.rig.daq.board == "pci1710"
+    assert cfg.driver.options("rig").daq.board == "pci1710"
     assert actuator_range_v(cfg) == (-100.0, 100.0)  # 0..10 V - 5 V bias, x20
 
 
@@ -116,7 +116,7 @@ def test_io_mode_must_match_the_delay_compensation() -> None:
     assert info.value.field == "driver.rig.daq.io"
     assert "computation_delay_samples = 1" in info.value.reason
     cfg = load_config({"driver": {"backend": "rig", "rig": {"daq": {"io": "split"}}}})
-    assert cfg.driver.rig.daq.io == "split"
+    assert cfg.driver.options("rig").daq.io == "split"
 
 
 def test_laser_scaling_checks() -> None:
@@ -131,7 +131,7 @@ def test_laser_scaling_checks() -> None:
 
 def test_ethernet_fields_are_checked_at_load() -> None:
     cfg = rig(laser={"source": "ethernet", "stream_fields": "counter,distance"})
-    assert cfg.driver.rig.laser.stream_fields == "counter,distance"
+    assert cfg.driver.options("rig").laser.stream_fields == "counter,distance"
     with pytest.raises(ConfigError) as info:
         rig(laser={"source": "ethernet", "stream_fields": "counter"})
     assert info.value.field == "driver.rig.laser.stream_fields"
@@ -144,7 +144,10 @@ def test_sim_backend_does_not_check_the_rig() -> None:
 
 def test_rs422_baud_must_carry_the_measuring_rate() -> None:
     cfg = rig(laser={"source": "rs422", "serial_device": "/dev/ttyUSB1"})
-    assert (cfg.driver.rig.laser.baud, cfg.driver.rig.laser.source) == (921600, "rs422")
+    assert (cfg.driver.options("rig").laser.baud, cfg.driver.options("rig").laser.source) == (
+        921600,
+        "rs422",
+    )
     reason = refused(
         "driver.rig.laser.baud", "more than 660000 baud", laser={"source": "rs422", "baud": 460800}
     )

@@ -16,8 +16,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.base import Driver
 from rtctl.config import RtctlConfig
+from rtctl.driver.base import Driver
 from rtctl.engine import Engine
 from rtctl.errors import IdentificationError, RtctlError
 from rtctl.ident.config import IdentifyConfig

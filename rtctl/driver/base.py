@@ -53,6 +53,25 @@ class Driver(ABC):
     backend: ClassVar[str]
     read_position: ClassVar[Any]  # numba dispatcher, see the module docstring
     write_voltage: ClassVar[Any]
+    # The record type (rtctl.schema: a frozen dataclass of num()/choice()/... fields) of
+    # the backend's ``[driver.<backend>]`` table, or None if it takes no options. The
+    # configuration is validated through it at load; ``cfg.driver.options(backend)``
+    # gives the built record.
+    config_type: ClassVar[type | None] = None
+
+    @classmethod
+    def check_config(cls, cfg: Any) -> None:
+        """Checks of ``cfg`` (an ``RtctlConfig`` whose backend is this one) that need more
+        than the backend's own table (e.g. the DAQ's range against the amplifier's); raise
+        ConfigError naming the field and its allowed range. Run when the config is built.
+        Default: nothing beyond the table's own bounds."""
+        return None
+
+    @classmethod
+    def from_config(cls, cfg: Any, *args: Any, **kwargs: Any) -> Driver:
+        """An unopened driver for ``cfg`` (an ``RtctlConfig``, with its ``[driver.<backend>]``
+        table); backends override this, with their own optional extras."""
+        raise NotImplementedError(f"backend {cls.backend!r} does not build from a config")
 
     def __init__(self) -> None:
         self.fstate: np.ndarray = np.zeros(0)
