@@ -35,6 +35,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check rtctl drivers tests bench
 	$(BIN)/ruff format --check rtctl drivers tests bench
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 bench: $(STAMP)
 	$(BIN)/python bench/tracking.py

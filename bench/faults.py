@@ -47,14 +47,14 @@ from machine import format_machine, machine_info
 
 from drivers.sim import FAULT_KINDS, FaultSpec, SimDriver
 from rtctl.config import RtctlConfig
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
+from rtctl.engine.runner import run_paced
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import TEL_SEQ, TEL_Y
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory
-from rtctl.runner import run_paced
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import json_safe
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import replace
-from rtctl.sim import json_safe
 
 TABLE3 = ((20.0, 2500.0), (30.0, 2630.0), (40.0, 2700.0), (60.0, 2800.0), (95.0, 2500.0))
 KIND_LENGTHS = (1, 20, 200, 2000)  # reads: 0.05, 1, 10 and 100 ms at 20 kHz

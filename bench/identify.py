@@ -45,7 +45,7 @@ from machine import format_machine, machine_info
 
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
 from rtctl.errors import IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.exact import integrated_response
@@ -54,9 +54,9 @@ from rtctl.ident.fit import FitResult, fit_model
 from rtctl.ident.harmonic import TipParams
 from rtctl.ident.plan import plan_sweep
 from rtctl.ident.sweep import predicted_sweep, sweep
-from rtctl.model import ModalModel, modal_model
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory
+from rtctl.physics.model import ModalModel, modal_model
+from rtctl.physics.reference import Trajectory
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import build
 
 NAMES = ("wn", "xi", "k1", "k2", "mu1")

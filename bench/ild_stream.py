@@ -51,7 +51,7 @@ from drivers.ild_stream import (
 )
 from rtctl.kernels.clock import now_ns, wait_until_ns
 from rtctl.kernels.jit import io_kernel, kernel
-from rtctl.realtime import set_timer_slack
+from rtctl.rt.realtime import set_timer_slack
 
 LAYOUT = FrameLayout(("counter", "distance"))
 RATE_HZ = 20_000.0

@@ -33,16 +33,16 @@ from machine import format_machine, machine_info
 
 from drivers.sim import SimDriver
 from rtctl.config import RtctlConfig
-from rtctl.engine import COMPUTE_BIN_NS, LATE_BIN_NS, Engine
+from rtctl.engine.engine import COMPUTE_BIN_NS, LATE_BIN_NS, Engine
+from rtctl.engine.loopstats import histogram_quantile_ns
+from rtctl.engine.runner import RunReport, run_paced
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_SLOT, TEL_T, TEL_XD, TEL_Y
-from rtctl.loopstats import histogram_quantile_ns
-from rtctl.metrics import SETTLE_S
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory
-from rtctl.runner import RunReport, run_paced
+from rtctl.physics.metrics import SETTLE_S
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import SimConfig, json_safe, simulate
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import replace
-from rtctl.sim import SimConfig, json_safe, simulate
 
 CT_HIST_MAX_US = 10_000  # cyclictest histogram range: 200 periods before it overflows
 RATIO_TARGET = 1.2
@@ -93,7 +93,7 @@ class Figures:
 
 
 def figures(h: LateHistogram, period_ns: int) -> Figures:
-    """Quantiles are the upper edge of their bin (rtctl.loopstats' convention)."""
+    """Quantiles are the upper edge of their bin (rtctl.engine.loopstats' convention)."""
     p50, p99, p999 = (
         histogram_quantile_ns(h.counts, h.bin_ns, q) / 1e3 for q in (0.5, 0.99, 0.999)
     )

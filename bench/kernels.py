@@ -6,7 +6,7 @@ measures, on the machine it runs on:
 
 * ns per tick of rtctl.kernels.closedloop.closed_loop (sensor ring push and lookup,
   reference, RK4 observer, SMC, limits, output record and delay queue, 4-substep RK4 beam,
-  trace row), with the arrays built exactly as rtctl.sim.simulate builds them (default
+  trace row), with the arrays built exactly as rtctl.physics.sim.simulate builds them (default
   config: the single-mode beam, ideal amplifier, no sensor latency; 20 um at 2500 rad/s, no
   sensor noise);
 * the same tick in C (bench/tick_ref.c), built now with the system gcc and called through
@@ -50,14 +50,14 @@ from machine import format_machine, machine_info
 
 import rtctl.kernels.layout as layout_mod
 from rtctl.config import LoopConfig, RtctlConfig
-from rtctl.controller import gain_array
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.layout import O_SIZE, S_NOISE
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.controller import gain_array
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.sim import SensorConfig, SimConfig, environment_array, simulate
+from rtctl.physics.simenv import beam_array, beam_state
 from rtctl.schema import replace
-from rtctl.sim import SensorConfig, SimConfig, environment_array, simulate
-from rtctl.simenv import beam_array, beam_state
 
 C_SOURCE = Path(__file__).resolve().with_name("tick_ref.c")
 # The kernels compile for the host CPU with fastmath={"contract"} (a*b+c may become one
@@ -124,7 +124,7 @@ class KernelInputs:
 
 
 def build_inputs(cfg: RtctlConfig, sim: SimConfig) -> KernelInputs:
-    """Mirror rtctl.sim.simulate's array construction (plant = the controller's model)."""
+    """Mirror rtctl.physics.sim.simulate's array construction (plant = the controller's model)."""
     traj = bench_trajectory()
     model = modal_model(cfg.model)
     plant = modal_model(cfg.model)
@@ -370,8 +370,8 @@ _COMPILE_PROBE = textwrap.dedent(
     import json, time
     t0 = time.perf_counter()
     from rtctl.config import LoopConfig, RtctlConfig
-    from rtctl.reference import Trajectory
-    from rtctl.sim import SimConfig, simulate
+    from rtctl.physics.reference import Trajectory
+    from rtctl.physics.sim import SimConfig, simulate
     t1 = time.perf_counter()
     simulate(RtctlConfig(), Trajectory(kind="sine", amplitude_um=20.0, freq_rad_s=2500.0),
              SimConfig(seconds={COMPILE_PROBE_SECONDS!r}))

@@ -53,11 +53,11 @@ from drivers.rig_kernels import I_DEV
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.driver.base import Driver
+from rtctl.engine.runner import run_paced
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
-from rtctl.model import modal_model
-from rtctl.realtime import NO_REALTIME
-from rtctl.reference import Trajectory
-from rtctl.runner import run_paced
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory
+from rtctl.rt.realtime import NO_REALTIME
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}

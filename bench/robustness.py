@@ -21,7 +21,7 @@ factor at a time, then together:
 Each row prints the steady-state peak error (% of amplitude) next to the paper's Table 3,
 and 'lost' where tracking is lost (the beam diverged, or the error passed 20 %). With
 margins on, R's rows also show the loop's delay margin and peak sensitivity
-(rtctl.margins).
+(rtctl.physics.margins).
 """
 
 from __future__ import annotations
@@ -44,11 +44,11 @@ from tracking import DISTURBANCE, GAIN_SETS, TABLE3
 
 from rtctl.config import ModelConfig, RtctlConfig, load_config
 from rtctl.errors import SimulationError
-from rtctl.mismatch import DECLARED, Mismatch, mismatched_plant
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory
+from rtctl.physics.mismatch import DECLARED, Mismatch, mismatched_plant
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import DisturbanceConfig, SimConfig, simulate
 from rtctl.schema import replace
-from rtctl.sim import DisturbanceConfig, SimConfig, simulate
 
 LOST_PCT = 20.0
 R_LATENCY = 2.0
@@ -234,7 +234,7 @@ def main() -> int:
 
 
 def _margins(cfg: RtctlConfig, plant: ModelConfig) -> list[str]:
-    from rtctl.margins import loop_margins
+    from rtctl.physics.margins import loop_margins
 
     parts = []
     for a, w, _ in TABLE3:

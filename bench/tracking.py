@@ -23,10 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import format_machine, machine_info
 
 from rtctl.config import RtctlConfig
-from rtctl.mismatch import DECLARED, Mismatch, corners, mismatched_plant
-from rtctl.reference import Trajectory
+from rtctl.physics.mismatch import DECLARED, Mismatch, corners, mismatched_plant
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import DisturbanceConfig, SimConfig, simulate
 from rtctl.schema import replace
-from rtctl.sim import DisturbanceConfig, SimConfig, simulate
 
 # (amplitude um, frequency rad/s, the paper's steady-state error %)
 TABLE3 = (

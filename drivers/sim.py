@@ -68,8 +68,8 @@ from rtctl.kernels.layout import (
     X_SIZE,
 )
 from rtctl.kernels.simplant import amplifier_target, disturbance, sensor_sample
-from rtctl.model import modal_model
-from rtctl.simenv import (
+from rtctl.physics.model import modal_model
+from rtctl.physics.simenv import (
     SimDriverConfig,
     beam_array,
     beam_state,

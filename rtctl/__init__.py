@@ -1,10 +1,28 @@
 """rtctl: real-time position control of a nonlinear piezoelectric bending actuator.
 
-The public API of the physics core; the kernels themselves live in ``rtctl.kernels``.
-The names below are imported on first use (PEP 562), so ``import rtctl`` and the modules
-that only talk to a running daemon (``rtctl.client``, ``rtctl status``) never load numba.
-The version is declared once, in pyproject.toml, and read from the installed metadata
-(``rtctl.__version__``, on first use).
+The package is layered; a layer imports only from the layers below it (checked by
+``make lint``: the import-linter contracts in pyproject.toml)::
+
+    rtctl.cli        the command line (the only layer, with service, that knows drivers/)
+    rtctl.service    rtctl serve: daemon, command and telemetry servers, sd_notify
+    rtctl.ident      identification: sweeps through the paced loop, fits, model files
+    rtctl.data       records and figures
+    rtctl.engine     the paced loop as a thread: Engine, parameter blocks, shm, stats
+    rtctl.physics    model, references, gains, offline simulation, metrics, margins
+    rtctl.config     the configuration records (on rtctl.schema) and their loading
+    rtctl.driver | rtctl.protocol | rtctl.rt
+                     the driver contract and registry | endpoints and telemetry wire
+                     format | SCHED_FIFO, memory locking, affinity
+    rtctl.kernels    the numba kernels: the tick, the paced loop, the plant
+
+beside ``rtctl.errors`` (the one exception tree) and ``rtctl.schema`` at the bottom and
+``rtctl.client`` (the command client) on ``rtctl.protocol``. Backends (``drivers``, or any
+package's ``rtctl.drivers`` entry points) implement ``rtctl.driver`` from outside.
+
+The names below, the physics core's public API, are imported on first use (PEP 562), so
+``import rtctl`` and the modules that only talk to a running daemon (``rtctl.client``,
+``rtctl status``) never load numba. The version is declared once, in pyproject.toml, and
+read from the installed metadata (``rtctl.__version__``, on first use).
 """
 
 from __future__ import annotations
@@ -21,18 +39,18 @@ _EXPORTS = {
     "RtctlConfig": "rtctl.config",
     "load_config": "rtctl.config",
     "load_model": "rtctl.config",
-    "Metrics": "rtctl.metrics",
-    "Mismatch": "rtctl.mismatch",
-    "mismatched_plant": "rtctl.mismatch",
-    "ModalModel": "rtctl.model",
-    "modal_model": "rtctl.model",
-    "SineComponent": "rtctl.reference",
-    "Trajectory": "rtctl.reference",
-    "DisturbanceConfig": "rtctl.sim",
-    "SensorConfig": "rtctl.sim",
-    "SimConfig": "rtctl.sim",
-    "SimResult": "rtctl.sim",
-    "simulate": "rtctl.sim",
+    "Metrics": "rtctl.physics.metrics",
+    "Mismatch": "rtctl.physics.mismatch",
+    "mismatched_plant": "rtctl.physics.mismatch",
+    "ModalModel": "rtctl.physics.model",
+    "modal_model": "rtctl.physics.model",
+    "SineComponent": "rtctl.physics.reference",
+    "Trajectory": "rtctl.physics.reference",
+    "DisturbanceConfig": "rtctl.physics.sim",
+    "SensorConfig": "rtctl.physics.sim",
+    "SimConfig": "rtctl.physics.sim",
+    "SimResult": "rtctl.physics.sim",
+    "simulate": "rtctl.physics.sim",
 }
 
 __all__ = [
@@ -62,11 +80,11 @@ if TYPE_CHECKING:
     __version__: str
     from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
     from rtctl.errors import ConfigError, RtctlError, SimulationError
-    from rtctl.metrics import Metrics
-    from rtctl.mismatch import Mismatch, mismatched_plant
-    from rtctl.model import ModalModel, modal_model
-    from rtctl.reference import SineComponent, Trajectory
-    from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, SimResult, simulate
+    from rtctl.physics.metrics import Metrics
+    from rtctl.physics.mismatch import Mismatch, mismatched_plant
+    from rtctl.physics.model import ModalModel, modal_model
+    from rtctl.physics.reference import SineComponent, Trajectory
+    from rtctl.physics.sim import DisturbanceConfig, SensorConfig, SimConfig, SimResult, simulate
 
 
 def _version() -> str:

@@ -34,9 +34,9 @@ from typing import Any
 import msgpack
 import zmq
 
-from rtctl.endpoints import default_endpoint
 from rtctl.errors import CommandError, ConfigError, ServiceUnavailableError
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
+from rtctl.protocol.endpoints import default_endpoint
 
 __all__ = [
     "DEFAULT_MAX_MESSAGE_BYTES",

@@ -16,8 +16,8 @@ from typing import Any
 
 from rtctl.errors import ConfigError
 from rtctl.ident.config import IdentifyConfig
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory
+from rtctl.physics.reference import Trajectory
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import build, choice, flag, num, sections, text
 
 __all__ = [

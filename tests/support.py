@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from rtctl.config import NO_TIMING_TRIPS
-from rtctl.realtime import NO_REALTIME
+from rtctl.rt.realtime import NO_REALTIME
 
 __all__ = ["LENIENT", "LENIENT_LOOP", "LENIENT_TOML", "NO_RT"]
 

@@ -1,6 +1,6 @@
 """The realistic plant (docs/plant.md): higher bending modes, sensor latency and moving
 average, output delay and the amplifier's pole, checked against numbers computed here
-independently of rtctl.model and against the kernels' own definitions.
+independently of rtctl.physics.model and against the kernels' own definitions.
 
 The beam is driven through a small compiled wrapper that does per sample what the
 offline closed loop and the ``sim`` backend do: queue the output (output delay), advance
@@ -33,16 +33,22 @@ from rtctl.kernels.beam import beam_period, beam_tip, output_delay, sensor_push,
 from rtctl.kernels.frozen import freeze_model
 from rtctl.kernels.jit import kernel
 from rtctl.kernels.layout import B_HIGH, B_SIZE, B_VA, DS_OK
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
+from rtctl.physics.sim import json_safe
+from rtctl.physics.simenv import (
+    PlantEnvironment,
+    SensorConfig,
+    SimDriverConfig,
+    beam_array,
+    beam_state,
+)
 from rtctl.schema import build
-from rtctl.sim import json_safe
-from rtctl.simenv import PlantEnvironment, SensorConfig, SimDriverConfig, beam_array, beam_state
 
 DT = 1.0 / 20000.0  # the loop's default period
 LINEAR = Dynamics(k1_modal=0.0, k2_modal=0.0, mu1_modal=0.0)  # mode 1 without eq. (21)'s terms
 
 
-# -- the clamped-free beam, computed here (not with rtctl.model) ---------------------------
+# -- the clamped-free beam, computed here (not with rtctl.physics.model) ---------------------------
 
 
 def _beam_roots(n: int) -> list[float]:

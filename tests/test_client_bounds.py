@@ -271,7 +271,7 @@ def test_the_cli_prints_the_replys_warning(
 
 
 def test_status_prints_the_trips_value_and_limit() -> None:
-    from rtctl.cli_service import _format_trip
+    from rtctl.cli.service import _format_trip
 
     trip = {"reason": "position limit", "tick": 1234, "value": 131.2, "limit": 130.0, "unit": "um"}
     assert _format_trip(trip) == "position limit at tick 1234 (131.2 um, limit 130 um)"

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from rtctl.config import RtctlConfig
-from rtctl.controller import gain_array
 from rtctl.errors import ConfigError
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.layout import (
@@ -26,12 +25,19 @@ from rtctl.kernels.layout import (
 from rtctl.kernels.plant import plant_step
 from rtctl.kernels.smc import limit_voltage
 from rtctl.kernels.tick import control_tick, push_output
-from rtctl.mismatch import DECLARED, mismatched_plant
-from rtctl.model import modal_model
-from rtctl.reference import SineComponent, Trajectory, reference_array, reference_pair
+from rtctl.physics.controller import gain_array
+from rtctl.physics.mismatch import DECLARED, mismatched_plant
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import SineComponent, Trajectory, reference_array, reference_pair
+from rtctl.physics.sim import (
+    DisturbanceConfig,
+    SensorConfig,
+    SimConfig,
+    environment_array,
+    simulate,
+)
+from rtctl.physics.simenv import beam_array, beam_state
 from rtctl.schema import replace
-from rtctl.sim import DisturbanceConfig, SensorConfig, SimConfig, environment_array, simulate
-from rtctl.simenv import beam_array, beam_state
 
 TABLE3 = [
     (20.0, 2500.0, 5.6),

@@ -535,7 +535,7 @@ def test_amplifier_bias_and_clipping(
 def test_beam_is_rtctls_plant(emu: ctypes.CDLL, open_device: Opener) -> None:
     from rtctl.config import RtctlConfig
     from rtctl.kernels.plant import plant_step
-    from rtctl.model import modal_model
+    from rtctl.physics.model import modal_model
 
     model = modal_model(RtctlConfig().model).kernel_array()
     dev = open_device("pci1716", clock="virtual", **plant_settings(model))
@@ -641,7 +641,7 @@ def test_introspection_keys(emu: ctypes.CDLL, open_device: Opener) -> None:
 
 def test_plant_settings_carry_rtctls_model(open_device: Opener, emu: ctypes.CDLL) -> None:
     from rtctl.config import RtctlConfig
-    from rtctl.model import modal_model
+    from rtctl.physics.model import modal_model
 
     model = modal_model(RtctlConfig().model).kernel_array()
     settings = plant_settings(model)

@@ -528,8 +528,8 @@ def test_event_log_trips_once_and_bursts_at_most_once_a_second(
 ) -> None:
     import logging
 
-    from rtctl.engine import LoopEvent
-    from rtctl.server import EventLog
+    from rtctl.engine.engine import LoopEvent
+    from rtctl.service.server import EventLog
 
     log = EventLog(logging.getLogger("rtctl.server"))
     trip = {"reason": "position limit", "value": 131.24, "limit": 130.0, "unit": "um"}

@@ -182,8 +182,8 @@ def test_stale_sockets_after_sigkill_are_removed_and_nothing_else_is(
 
 
 def test_the_instance_lock_names_its_holder_and_is_free_once_released(tmp_path: Path) -> None:
-    from rtctl.daemon import AlreadyRunningError, InstanceLock
     from rtctl.errors import ConfigError
+    from rtctl.service.daemon import AlreadyRunningError, InstanceLock
 
     held = InstanceLock(tmp_path)
     held.acquire()

@@ -42,7 +42,7 @@ def _svc(**fields: Any) -> ServiceConfig:
 def test_half_a_key_pair_is_refused_naming_the_missing_field(
     given: str, missing: str, endpoint: str
 ) -> None:
-    from rtctl.server import resolve_endpoints
+    from rtctl.service.server import resolve_endpoints
 
     svc = _svc(**{given.split(".")[1]: "/etc/rtctl/x", "command_endpoint": endpoint})
     with pytest.raises(ConfigError) as info:
@@ -51,7 +51,7 @@ def test_half_a_key_pair_is_refused_naming_the_missing_field(
 
 
 def test_keys_with_only_ipc_endpoints_are_refused_not_ignored(tmp_path: Path) -> None:
-    from rtctl.server import resolve_endpoints
+    from rtctl.service.server import resolve_endpoints
 
     svc = _svc(curve_secret_key_file="/k", curve_clients_dir="/c")
     with pytest.raises(ConfigError) as info:
@@ -64,7 +64,7 @@ def test_keys_with_only_ipc_endpoints_are_refused_not_ignored(tmp_path: Path) ->
 
 
 def test_keys_apply_to_every_tcp_endpoint_loopback_included() -> None:
-    from rtctl.server import uses_curve
+    from rtctl.service.server import uses_curve
 
     keyed = _svc(curve_secret_key_file="/k", curve_clients_dir="/c")
     for ep in ("tcp://127.0.0.1:1", "tcp://localhost:1", "tcp://[::1]:1", "tcp://10.0.0.1:1"):
@@ -152,7 +152,7 @@ def test_curve_keys_on_loopback_are_honoured(tmp_path: Path) -> None:
 
 
 def test_a_missing_runtime_directory_is_created_0750(tmp_path: Path) -> None:
-    from rtctl.endpoints import check_runtime_dir
+    from rtctl.protocol.endpoints import check_runtime_dir
 
     run = tmp_path / "a" / "run"
     old = os.umask(0o002)  # even a lax umask gives no write access to others
@@ -168,7 +168,7 @@ def test_a_missing_runtime_directory_is_created_0750(tmp_path: Path) -> None:
 def test_a_runtime_directory_others_may_write_is_refused_with_the_fix(
     tmp_path: Path, mode: int
 ) -> None:
-    from rtctl.endpoints import check_runtime_dir
+    from rtctl.protocol.endpoints import check_runtime_dir
 
     run = tmp_path / "run"
     run.mkdir()
@@ -181,7 +181,7 @@ def test_a_runtime_directory_others_may_write_is_refused_with_the_fix(
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="making a directory another user owns needs root")
 def test_a_runtime_directory_owned_by_another_user_is_refused(tmp_path: Path) -> None:
-    from rtctl.endpoints import check_runtime_dir
+    from rtctl.protocol.endpoints import check_runtime_dir
 
     run = tmp_path / "run"
     run.mkdir(mode=0o750)
@@ -192,7 +192,7 @@ def test_a_runtime_directory_owned_by_another_user_is_refused(tmp_path: Path) ->
 
 
 def test_a_symlinked_runtime_directory_is_refused(tmp_path: Path) -> None:
-    from rtctl.endpoints import check_runtime_dir
+    from rtctl.protocol.endpoints import check_runtime_dir
 
     real = tmp_path / "real"
     real.mkdir(mode=0o750)

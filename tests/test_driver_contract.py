@@ -14,18 +14,12 @@ import numpy as np
 import pytest
 from test_rig import device_file, rig_config
 
-from drivers.comedi import ComediLibrary, load_library
-from drivers.emulators.comedi_build import build_comedi_emulator
+from drivers.comedi import ComediLibrary
 from rtctl.config import ModelConfig, RtctlConfig, load_config
 from rtctl.driver.base import Driver
 from rtctl.driver.registry import backend_class, backend_names, create_driver
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.layout import DS_OK, DS_WRITE_FAILED
-
-
-@pytest.fixture(scope="module")
-def emu() -> ComediLibrary:
-    return load_library(str(build_comedi_emulator()))
 
 
 @pytest.fixture(params=["sim", "rig"])

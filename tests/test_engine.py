@@ -18,18 +18,18 @@ from drivers.sim import (
     sim_write_voltage,
 )
 from rtctl.config import RtctlConfig
-from rtctl.controller import gain_array
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
+from rtctl.engine.runner import RunReport, run_paced
 from rtctl.errors import ConfigError
 from rtctl.kernels.guard import late_trust
 from rtctl.kernels.layout import O_SIZE, TEL_FLAGS, TEL_SEQ, TEL_SLOT, TEL_U, TEL_XD, TEL_Y
 from rtctl.kernels.tick import degraded_tick
-from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory, reference_array, reference_pair
-from rtctl.runner import RunReport, run_paced
+from rtctl.physics.controller import gain_array
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.sim import SimConfig, simulate
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import build, replace
-from rtctl.sim import SimConfig, simulate
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0)
 HOLD = Trajectory(kind="hold", offset_um=20.0)  # holding 20 um takes ~15 V

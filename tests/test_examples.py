@@ -6,7 +6,7 @@ from pathlib import Path
 
 from rtctl.cli import main
 from rtctl.config import RtctlConfig, load_config, load_model
-from rtctl.mismatch import DECLARED, mismatched_plant
+from rtctl.physics.mismatch import DECLARED, mismatched_plant
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 

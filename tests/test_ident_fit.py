@@ -21,7 +21,7 @@ from rtctl.ident.fit import fit_model
 from rtctl.ident.fundamental import Fundamental, SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, equation_error_fit, response, response_branches
 from rtctl.ident.sweep import predicted_sweep
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 from rtctl.schema import build
 
 PRIOR = modal_model(ModelConfig())

@@ -17,13 +17,13 @@ import pytest
 
 import rtctl.ident
 from rtctl.config import ModelConfig
+from rtctl.data.plot import PlotError
+from rtctl.data.record import MissingDependencyError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fit import FitResult, fit_model
 from rtctl.ident.harmonic import TipParams, response
 from rtctl.ident.sweep import MeasuredPoint
-from rtctl.model import modal_model
-from rtctl.plot import PlotError
-from rtctl.record import MissingDependencyError
+from rtctl.physics.model import modal_model
 
 FREQS_RAD_S = (2512.0, 2580.0, 2637.0, 2680.0, 2736.0)
 VOLTS = (0.5, 1.5, 3.0)

@@ -24,7 +24,7 @@ from rtctl.ident.files import fitted_model, write_model
 from rtctl.ident.fit import FitResult, LinearMode, fit_model
 from rtctl.ident.harmonic import TipParams, response
 from rtctl.ident.sweep import MODE2, MeasuredPoint, mode2_freqs, predicted_sweep
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 from rtctl.schema import build
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
@@ -180,10 +180,10 @@ def test_a_grid_up_to_6_v_does_not_stop(tmp_path: Path) -> None:
     position limit; where the softening jump's steady state is beyond
     identify.max_response_um, that frequency ends with a note and the sweep goes on."""
     from drivers.sim import SimDriver, SimDriverConfig
-    from rtctl.engine import Engine
+    from rtctl.engine.engine import Engine
     from rtctl.ident.sweep import sweep
-    from rtctl.realtime import RealtimeConfig
-    from rtctl.reference import Trajectory
+    from rtctl.physics.reference import Trajectory
+    from rtctl.rt.realtime import RealtimeConfig
 
     cfg = load_config({"loop": {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0}})
     icfg = build(

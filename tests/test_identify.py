@@ -24,14 +24,14 @@ from test_ident_fit import PLANT, PLANT_CFG, PRIOR, _points
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.cli import main
 from rtctl.config import load_config, load_model
-from rtctl.engine import Engine, EngineStatus
+from rtctl.engine.engine import Engine, EngineStatus
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.files import read_points, write_model, write_points
 from rtctl.ident.run import identify
 from rtctl.ident.sweep import SweepResult, sweep
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory
 from rtctl.schema import build
 
 

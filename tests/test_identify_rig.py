@@ -16,20 +16,20 @@ from pathlib import Path
 import pytest
 from support import NO_RT
 from test_ident_fit import PLANT_CFG
-from test_rig import LASER, PCI1716, emu, rig_config  # noqa: F401  (emu is a fixture)
+from test_rig import LASER, PCI1716, rig_config
 
 from drivers.comedi import ComediLibrary
 from drivers.emulators.comedi_build import plant_settings, write_device_file
 from drivers.rig import RigDriver
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.run import identify
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 from rtctl.schema import build
 
 
 @pytest.mark.slow
 def test_identify_on_the_emulated_pci1716_recovers_its_beam(
-    emu: ComediLibrary,  # noqa: F811
+    emu: ComediLibrary,
     tmp_path: Path,
 ) -> None:
     plant = plant_settings(modal_model(PLANT_CFG).kernel_array())

@@ -21,9 +21,9 @@ import pytest
 
 from rtctl.config import load_config
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
-from rtctl.reference import Trajectory
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import SimConfig, simulate
 from rtctl.schema import build
-from rtctl.sim import SimConfig, simulate
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -67,9 +67,9 @@ _CHILD = textwrap.dedent(
     import numpy as np
     from rtctl.config import RtctlConfig, load_config
     from rtctl.kernels.closedloop import closed_loop
-    from rtctl.reference import Trajectory
+    from rtctl.physics.reference import Trajectory
     from rtctl.schema import build
-    from rtctl.sim import SimConfig, simulate
+    from rtctl.physics.sim import SimConfig, simulate
 
     # Under NUMBA_DISABLE_JIT the decorator hands back the plain Python function.
     assert not hasattr(closed_loop, "py_func"), "JIT is not disabled in the child"

@@ -1,5 +1,5 @@
 """Loop modes, arming, trip clearing, statistics reset and live changes, on the real paced
-loop (rtctl.engine.Engine) driving the simulated plant (drivers.sim.SimDriver).
+loop (rtctl.engine.engine.Engine) driving the simulated plant (drivers.sim.SimDriver).
 
 Every assertion is read from the loop's telemetry (one row per tick) and its status, never
 from this shared VM's timing. The VM skips slots (single ones every few ms, more when other
@@ -37,8 +37,7 @@ from support import LENIENT_LOOP, NO_RT
 
 from drivers.sim import SimDriver, SimDriverConfig, sim_read_position, sim_write_voltage
 from rtctl.config import RtctlConfig
-from rtctl.controller import gain_array
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
 from rtctl.errors import ConfigError
 from rtctl.kernels.guard import late_trust
 from rtctl.kernels.layout import (
@@ -68,8 +67,9 @@ from rtctl.kernels.layout import (
 )
 from rtctl.kernels.reference import reference_at, reference_eval
 from rtctl.kernels.tick import degraded_tick
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory, VoltageWave, reference_pair, voltage_reference_array
+from rtctl.physics.controller import gain_array
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, VoltageWave, reference_pair, voltage_reference_array
 from rtctl.schema import build, replace
 
 T = TypeVar("T")

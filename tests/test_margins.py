@@ -1,4 +1,4 @@
-"""rtctl.margins against closed-loop simulation: what it predicts unstable diverges, and
+"""rtctl.physics.margins against closed-loop simulation: what it predicts unstable diverges, and
 what it gives a delay margin tolerates that much unmodelled latency and no more."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import pytest
 from rtctl.cli import main
 from rtctl.config import RtctlConfig
 from rtctl.errors import SimulationError
-from rtctl.margins import loop_margins
-from rtctl.reference import Trajectory
+from rtctl.physics.margins import loop_margins
+from rtctl.physics.reference import Trajectory
+from rtctl.physics.sim import SimConfig, simulate
 from rtctl.schema import replace
-from rtctl.sim import SimConfig, simulate
 
 TRAJ = Trajectory(amplitude_um=40.0, freq_rad_s=2700.0)
 
@@ -91,7 +91,7 @@ def test_loading_a_thin_margin_configuration_warns() -> None:
     a warning naming the instability for the single-mode design on a model that declares
     the real beam's mode 2, and
     the sub-sample delay margin for an unmodelled 1.2-sample latency."""
-    from rtctl.margins import margin_warning
+    from rtctl.physics.margins import margin_warning
 
     cfg = RtctlConfig()
     assert margin_warning(cfg, TRAJ, None) is None

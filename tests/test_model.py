@@ -1,6 +1,6 @@
-"""rtctl.model against hand calculations from Table 1 (PAPER.md), written out independently.
+"""rtctl.physics.model against hand calculations from Table 1 (PAPER.md), written out independently.
 
-Nothing here calls rtctl.model's helpers: the expected values are computed from the
+Nothing here calls rtctl.physics.model's helpers: the expected values are computed from the
 paper's formulas in a different arrangement (parallel-axis integral for eq. (6), a root
 solve for the mode's eigenvalue, scipy quadrature for the normalisation, closed forms for
 the tip value and slope) and, where exact, also spelled out as decimal literals.
@@ -15,7 +15,7 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 
 from rtctl.config import ModelConfig
-from rtctl.model import ModalModel, modal_model
+from rtctl.physics.model import ModalModel, modal_model
 from rtctl.schema import build
 
 # Table 1, SI.

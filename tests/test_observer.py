@@ -17,7 +17,7 @@ from rtctl.config import ModelConfig
 from rtctl.kernels.layout import O_SIZE, O_V
 from rtctl.kernels.observer import observer_reset, observer_step, observer_step_euler
 from rtctl.kernels.plant import plant_step
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 
 DT = 5e-5
 MODEL = modal_model(ModelConfig()).kernel_array()

@@ -19,7 +19,7 @@ from scipy.integrate import solve_ivp
 from rtctl.config import ModelConfig
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 from rtctl.kernels.plant import plant_step
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 
 DT = 5e-5  # 20 kHz
 N = 400  # 20 ms

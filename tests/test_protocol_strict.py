@@ -14,12 +14,12 @@ import pytest
 from support import LENIENT, NO_RT
 
 from drivers.sim import SimDriver
-from rtctl.commands import CommandHandler
 from rtctl.config import RtctlConfig
-from rtctl.engine import MIN_BLEND_S, Engine
+from rtctl.engine.engine import MIN_BLEND_S, Engine
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
-from rtctl.reference import Trajectory
+from rtctl.physics.reference import Trajectory
 from rtctl.schema import replace
+from rtctl.service.commands import CommandHandler
 
 MAX_BYTES = 1 << 20
 HOLD = Trajectory(kind="hold", offset_um=0.0)

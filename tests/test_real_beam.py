@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
-from rtctl.controller import gain_array
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.layout import (
     C_DESIGN,
@@ -32,13 +31,14 @@ from rtctl.kernels.layout import (
     O_SIZE,
 )
 from rtctl.kernels.tick import control_tick
-from rtctl.metrics import error_figures
-from rtctl.mismatch import DECLARED, Mismatch, mismatched_plant
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.controller import gain_array
+from rtctl.physics.metrics import error_figures
+from rtctl.physics.mismatch import DECLARED, Mismatch, mismatched_plant
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.sim import DisturbanceConfig, SimConfig, simulate
+from rtctl.physics.simenv import beam_array, beam_state, environment_array
 from rtctl.schema import replace
-from rtctl.sim import DisturbanceConfig, SimConfig, simulate
-from rtctl.simenv import beam_array, beam_state, environment_array
 
 TABLE3 = (
     (20.0, 2500.0, 5.6),

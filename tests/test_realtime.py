@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import pytest
 
 from rtctl.errors import ConfigError
-from rtctl.realtime import (
+from rtctl.rt.realtime import (
     CpuDmaLatency,
     RealtimeConfig,
     RealtimeSetup,
@@ -257,7 +257,7 @@ def test_release_from_another_thread_restores_sched_other() -> None:
 _CHILD = textwrap.dedent(
     """
     import ctypes, dataclasses, json, os, resource
-    from rtctl.realtime import (RealtimeConfig, apply_realtime, configure_sched_fifo,
+    from rtctl.rt.realtime import (RealtimeConfig, apply_realtime, configure_sched_fifo,
                                 hold_cpu_dma_latency, lock_memory, set_timer_slack)
 
     def row(r):

@@ -1,5 +1,5 @@
 """Reference trajectories: analytic derivatives, the C2 ramp, and the validation of
-rtctl.reference.Trajectory / reference_array."""
+rtctl.physics.reference.Trajectory / reference_array."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import R_HEADER
 from rtctl.kernels.reference import reference_eval, smoothstep
-from rtctl.reference import Trajectory, reference_array
+from rtctl.physics.reference import Trajectory, reference_array
 from rtctl.schema import build
 
 RATE = 20000.0

@@ -5,7 +5,6 @@ whose position comes back on an analog input), and the optoNCDT 2300 emulator on
 
 from __future__ import annotations
 
-import ctypes
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -16,8 +15,8 @@ import numpy as np
 import pytest
 from support import LENIENT_LOOP, NO_RT
 
-from drivers.comedi import ComediLibrary, load_library
-from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
+from drivers.comedi import ComediLibrary
+from drivers.emulators.comedi_build import plant_settings, write_device_file
 from drivers.emulators.ild2300 import Ild2300Emulator
 from drivers.ild_stream import stream_stats
 from drivers.rig import RigDriver
@@ -25,28 +24,18 @@ from drivers.rig_kernels import I_DEV, I_REPEATED
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.cli import main
 from rtctl.config import RtctlConfig, load_config
-from rtctl.controller import gain_array
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
+from rtctl.engine.runner import run_paced
 from rtctl.errors import DriverError
 from rtctl.kernels.layout import O_SIZE, TEL_T, TEL_XD, TEL_Y
 from rtctl.kernels.tick import control_tick
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory, reference_array, reference_pair
-from rtctl.runner import run_paced
+from rtctl.physics.controller import gain_array
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import to_dict
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
-
-
-@pytest.fixture(scope="module")
-def emu() -> ComediLibrary:
-    lib = load_library(str(build_comedi_emulator()))
-    lib.lib.rtctl_emu_get.argtypes = [ctypes.c_void_p, ctypes.c_char_p]
-    lib.lib.rtctl_emu_get.restype = ctypes.c_double
-    lib.lib.rtctl_emu_set.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_double]
-    lib.lib.rtctl_emu_set.restype = ctypes.c_int
-    return lib
 
 
 def emu_get(lib: ComediLibrary, drv: RigDriver, key: str) -> float:

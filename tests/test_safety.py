@@ -16,7 +16,8 @@ from support import NO_RT
 
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import RtctlConfig
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
+from rtctl.engine.runner import RunReport, TelemetryConsumer, run_paced
 from rtctl.kernels.guard import G_DENSITY, G_SIZE, guard_reset, miss_density
 from rtctl.kernels.layout import (
     M_B,
@@ -32,9 +33,8 @@ from rtctl.kernels.layout import (
 )
 from rtctl.kernels.observer import observer_coast
 from rtctl.kernels.plant import rk4_step
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory
-from rtctl.runner import RunReport, TelemetryConsumer, run_paced
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory
 from rtctl.schema import build, replace
 
 RATE_HZ = 20000.0

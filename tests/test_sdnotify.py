@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from rtctl.sdnotify import Heartbeat, Notifier
+from rtctl.service.sdnotify import Heartbeat, Notifier
 
 RECV_TIMEOUT_S = 5.0
 

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from rtctl.engine.shm import ParamSlot, TelemetryRing
 from rtctl.errors import ConfigError
 from rtctl.kernels.atomics import load_acquire, load_relaxed, store_relaxed, store_release
 from rtctl.kernels.jit import inline_kernel, kernel
@@ -32,7 +33,6 @@ from rtctl.kernels.shm import (
     ring_reserve,
     slot_try_read,
 )
-from rtctl.shm import ParamSlot, TelemetryRing
 
 JOIN_S = 20.0  # generous: every thread below ends on its own well within a second or two
 DEADLINE_S = 10.0  # a consumer or writer gives up (and stops its peer) after this long
@@ -393,7 +393,7 @@ def test_kernels_run_as_plain_python() -> None:
         """
         import numpy as np
         from rtctl.kernels.shm import ring_commit, ring_reserve, slot_try_read
-        from rtctl.shm import ParamSlot, TelemetryRing
+        from rtctl.engine.shm import ParamSlot, TelemetryRing
         slot = ParamSlot(2)
         out = np.zeros(2)
         assert slot.publish([1.0, 2.0]) == 2

@@ -296,7 +296,7 @@ def test_sysusers_creates_user_group_and_membership(tmp_path: Path) -> None:
 
 
 def test_the_runtime_directory_passes_the_daemons_own_check(unit: Unit) -> None:
-    """rtctl.endpoints.check_runtime_dir refuses a directory the daemon's user does not own
+    """rtctl.protocol.endpoints.check_runtime_dir refuses a directory the daemon's user does not own
     or that its group or others may write; the one systemd creates must pass it."""
     mode = int(unit.get("Service", "RuntimeDirectoryMode") or "0755", 8)
     assert mode & 0o022 == 0, f"RuntimeDirectoryMode={mode:04o}: the daemon would refuse it"

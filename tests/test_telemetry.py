@@ -23,7 +23,9 @@ import numpy as np
 import pytest
 import zmq
 
-from rtctl.cli_telemetry import HANDLERS, add_parsers, cmd_monitor, cmd_plot, cmd_record
+from rtctl.cli.monitor import monitor
+from rtctl.cli.telemetry import HANDLERS, add_parsers, cmd_monitor, cmd_plot, cmd_record
+from rtctl.data.record import RecordError, load_record, record, write_record
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import (
     DS_NO_DATA,
@@ -42,9 +44,7 @@ from rtctl.kernels.layout import (
     TEL_Y,
     TRIP_POSITION,
 )
-from rtctl.monitor import monitor
-from rtctl.record import RecordError, load_record, record, write_record
-from rtctl.telemetry import (
+from rtctl.protocol.telemetry import (
     COLUMNS,
     INT_COLUMNS,
     UNITS,
@@ -441,7 +441,7 @@ def _assert_png(path: Path) -> None:
 
 def test_plot_record_writes_a_png(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    from rtctl.plot import PlotError, plot_record
+    from rtctl.data.plot import PlotError, plot_record
 
     out = plot_record(_steady_columns(), tmp_path / "fig.png", meta={"trajectory": TRAJECTORY})
     _assert_png(out)

@@ -21,8 +21,8 @@ _CHILD = textwrap.dedent(
     import json, os, resource
     from drivers.sim import SimDriver
     from rtctl.config import load_config
-    from rtctl.engine import Engine
-    from rtctl.reference import Trajectory
+    from rtctl.engine.engine import Engine
+    from rtctl.physics.reference import Trajectory
 
     lenient = {"trip_consecutive_misses": 0, "max_miss_fraction": 1.0, "max_late_fraction": 1.0}
     cfg = load_config({"loop": lenient})

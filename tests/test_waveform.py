@@ -23,9 +23,9 @@ from rtctl.config import RtctlConfig
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import R_KIND, R_WAVE, R_WAVE_MAX, R_WAVE_N, R_WAVE_PERIOD, REF_WAVE
 from rtctl.kernels.reference import reference_eval
-from rtctl.reference import Trajectory, periodic_spline_m, reference_array
+from rtctl.physics.reference import Trajectory, periodic_spline_m, reference_array
+from rtctl.physics.sim import SimConfig, simulate
 from rtctl.schema import build, describe, replace
-from rtctl.sim import SimConfig, simulate
 
 RATE = 20000.0
 W = 2500.0

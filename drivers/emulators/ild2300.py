@@ -36,7 +36,7 @@ from types import TracebackType
 from drivers.ild_commands import MEASRATES_KHZ, OUTADD_TOKENS, measrate_token
 from drivers.ild_stream import FrameLayout, encode_packet
 from rtctl.errors import ConfigError
-from rtctl.realtime import set_timer_slack
+from rtctl.rt.realtime import set_timer_slack
 
 __all__ = ["Ild2300Emulator"]
 

@@ -31,7 +31,7 @@ from types import TracebackType
 
 from drivers.ild_rs422 import encode_frame, encode_value
 from rtctl.errors import ConfigError
-from rtctl.realtime import set_timer_slack
+from rtctl.rt.realtime import set_timer_slack
 
 __all__ = ["Ild2300Rs422Emulator"]
 

@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 
+from rtctl.data.record import require_optional
 from rtctl.ident.fundamental import fundamental
 from rtctl.ident.harmonic import TipParams
-from rtctl.record import require_optional
 
 __all__ = ["integrated_response"]
 

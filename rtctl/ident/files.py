@@ -23,7 +23,7 @@ from rtctl.config import ModelConfig, load_model
 from rtctl.errors import ConfigError
 from rtctl.ident.fit import FitResult
 from rtctl.ident.sweep import MeasuredPoint
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 from rtctl.schema import replace, to_dict
 
 __all__ = [
@@ -171,6 +171,6 @@ def read_points(path: Path) -> list[MeasuredPoint]:
 
 def write_report(path: Path, doc: dict[str, Any]) -> None:
     """JSON; a non-finite figure (an undetermined standard error) becomes null."""
-    from rtctl.sim import json_safe
+    from rtctl.physics.sim import json_safe
 
     path.write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n")

@@ -37,7 +37,7 @@ from rtctl.errors import IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.harmonic import TipParams, equation_error_fit, response
 from rtctl.ident.sweep import MODE1, MODE2, MeasuredPoint
-from rtctl.model import ModalModel
+from rtctl.physics.model import ModalModel
 
 __all__ = [
     "MIN_POINTS",

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtctl.model import ModalModel
+from rtctl.physics.model import ModalModel
 
 __all__ = ["TipParams", "equation_error_fit", "response", "response_branches"]
 

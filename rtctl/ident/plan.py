@@ -26,7 +26,7 @@ from rtctl.ident.sweep import (
     prior_mode2,
     ramp_time_s,
 )
-from rtctl.model import modal_model
+from rtctl.physics.model import modal_model
 
 __all__ = ["PlannedPoint", "format_plan", "plan_sweep"]
 

@@ -8,7 +8,7 @@ branch, so the softening jump shows as the two stable branches (solid) with the 
 one (dotted) between them, where a simulation would show only the branch it fell into.
 
 matplotlib is optional (``rtctl[plot]``), used through its Agg canvas only, as in
-rtctl.plot.
+rtctl.data.plot.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rtctl.data.plot import PlotError
+from rtctl.data.record import require_optional
 from rtctl.ident.harmonic import TipParams, response_branches
-from rtctl.plot import PlotError
-from rtctl.record import require_optional
 
 if TYPE_CHECKING:
     from rtctl.ident.fit import FitResult

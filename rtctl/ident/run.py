@@ -18,7 +18,7 @@ from typing import Any
 
 from rtctl.config import RtctlConfig
 from rtctl.driver.base import Driver
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
 from rtctl.errors import IdentificationError, RtctlError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.files import (
@@ -31,9 +31,9 @@ from rtctl.ident.files import (
 from rtctl.ident.fit import FitResult, fit_model, mode1_points
 from rtctl.ident.sweep import MODE1, MODE2, MeasuredPoint, SweepResult, check_grid, sweep
 from rtctl.ident.target import SweepTarget
-from rtctl.model import modal_model
-from rtctl.realtime import RealtimeConfig
-from rtctl.reference import Trajectory
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory
+from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import to_dict
 
 __all__ = [

@@ -25,15 +25,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rtctl.config import ModelConfig, RtctlConfig
-from rtctl.engine import Engine
+from rtctl.engine.engine import Engine
 from rtctl.errors import ConfigError, IdentificationError
 from rtctl.ident.config import IdentifyConfig
 from rtctl.ident.fundamental import SettleDetector, fundamental
 from rtctl.ident.harmonic import TipParams, response
 from rtctl.ident.target import EngineTarget, SweepTarget
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
-from rtctl.model import modal_model
-from rtctl.reference import VoltageWave
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import VoltageWave
 from rtctl.schema import replace as schema_replace
 
 __all__ = [

@@ -18,12 +18,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from rtctl.client import Client
-from rtctl.engine import MIN_BLEND_S, Engine
+from rtctl.engine.engine import MIN_BLEND_S, Engine
 from rtctl.errors import CommandError, ConfigError, IdentificationError
 from rtctl.kernels.layout import R_T0, TEL_FLAGS, TEL_SEQ, TEL_SIZE
-from rtctl.reference import VoltageWave, voltage_reference_array
+from rtctl.physics.reference import VoltageWave, voltage_reference_array
+from rtctl.protocol.telemetry import Subscriber, TelemetryBatch, trip_name
 from rtctl.schema import to_dict
-from rtctl.telemetry import Subscriber, TelemetryBatch, trip_name
 
 __all__ = ["DaemonTarget", "EngineTarget", "SweepTarget"]
 

@@ -4,7 +4,7 @@ sys.path.insert(0,'docs/study/robust-controller')
 import h2
 from h2 import *
 from fir import notch_fir
-from rtctl.mismatch import Mismatch
+from rtctl.physics.mismatch import Mismatch
 F5=list(notch_fir())
 CANDS={
  "C1": ({"observer_gain_rad_s":5000.,"lambda_rad_s":2000.,"boundary_layer_mm_s":7.5}, {"hm":True,"fir":F5,"rf":2,"oe":10e-3,"li":8e6,"ff":1}),

@@ -3,14 +3,14 @@ import math, sys
 import numpy as np
 sys.path.insert(0, "docs/study/robust-controller")
 from rtctl.config import load_config, ModelConfig, HigherMode
-from rtctl.mismatch import DECLARED, Mismatch, mismatched_plant
-from rtctl.model import modal_model
-from rtctl.reference import Trajectory, reference_array, reference_pair
+from rtctl.physics.mismatch import DECLARED, Mismatch, mismatched_plant
+from rtctl.physics.model import modal_model
+from rtctl.physics.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import replace
-from rtctl.sim import SimConfig, DisturbanceConfig
-from rtctl.simenv import beam_array, beam_state, environment_array, expm
-from rtctl.controller import gain_array
-from rtctl.metrics import error_figures
+from rtctl.physics.sim import SimConfig, DisturbanceConfig
+from rtctl.physics.simenv import beam_array, beam_state, environment_array, expm
+from rtctl.physics.controller import gain_array
+from rtctl.physics.metrics import error_figures
 from k2 import cl2, E_SIZE, E_LC, E_D, E_NHM, E_SUB, E_FF, E_FB, E_NFIR, E_G, E_BGAIN, E_RF, E_TK, E_TC, E_AOBS, E_KMAX, E_CMAX, E_TP, E_XF, E_OE, E_OEC, E_ZETA, E_OEB, E_LI, E_FREF, HM_STRIDE
 
 TABLE3 = ((20.0, 2500.0, 5.6), (30.0, 2630.0, 4.3), (40.0, 2700.0, 1.8), (60.0, 2800.0, 3.1), (95.0, 2500.0, 4.9))

@@ -2,7 +2,7 @@
 radius and loop-gain margins at the plant input. Mirrors k2.cl2's controller exactly (linear drift)."""
 import sys; sys.path.insert(0,'docs/study/robust-controller')
 import numpy as np
-from rtctl.simenv import expm
+from rtctl.physics.simenv import expm
 DT=5e-5; NH=40
 WN=2637.0; MU=2*0.01*WN; B1=9.280767009248693
 def ctrl_matrices(h, lam, kp, Lc, D, fir=None, hm=(), sub=False, wn2=WN**2, mu=MU, b=B1, li=0.0, fref=False):

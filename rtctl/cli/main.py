@@ -1,0 +1,133 @@
+"""The ``rtctl`` command line: simulate, run the loop, serve, and talk to the service.
+
+Options override files, files override defaults, and everything passes through the same
+validation, so an error names the field (and the option that set it) and its allowed range.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from rtctl.cli import identify as cli_identify
+from rtctl.cli import margins as cli_margins
+from rtctl.cli import service as cli_service
+from rtctl.cli import telemetry as cli_telemetry
+from rtctl.cli.common import SIM_OPTIONS
+from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
+
+__all__ = ["main"]
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: the installed package's version, looked up only when asked for."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="print rtctl's version and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: Any) -> None:
+        import rtctl
+
+        print(f"rtctl {rtctl.__version__}")
+        parser.exit()
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action=_VersionAction)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("model", help="print the modal model derived from Table 1")
+    src = m.add_mutually_exclusive_group()
+    src.add_argument("--config", type=Path, help="rtctl TOML config (uses its [model])")
+    src.add_argument("--model", type=Path, help="model TOML ([actuator], [dynamics])")
+    m.add_argument("--json", action="store_true", help="machine-readable output")
+
+    s = sub.add_parser("sim", help="offline closed-loop simulation on the compiled kernels")
+    s.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
+    s.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
+    s.add_argument("--plant", type=Path, help="plant TOML in the model schema (mismatch)")
+    s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
+    for opt, (path, typ) in SIM_OPTIONS.items():
+        s.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+    s.add_argument("--save", type=Path, help="write the trace to this .npz file")
+
+    r = sub.add_parser("run", help="the paced 20 kHz loop in the foreground on a driver")
+    r.add_argument("--driver", help="driver backend (default: the config's driver.backend)")
+    r.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
+    r.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
+    r.add_argument("--plant", type=Path, help="sim driver: plant TOML in the model schema")
+    r.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
+    for opt, (path, typ) in SIM_OPTIONS.items():
+        r.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    r.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
+    r.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
+    r.add_argument(
+        "--fault",
+        action="append",
+        metavar="KIND:AT_TICK:LENGTH[:VALUE]",
+        help="sim driver: inject a fault for LENGTH reads from read AT_TICK (repeatable); "
+        "KIND: dropout, error_value, nan, stuck, write_fail, stall (VALUE: us per read)",
+    )
+    r.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sub.add_parser("config-schema", help="list every configuration field and its range")
+    pr = sub.add_parser("probe", help="the rig: devices, ranges, tick I/O time, laser stream")
+    pr.add_argument("--config", type=Path, help="rtctl TOML config (its [driver.rig])")
+    pr.add_argument("--ticks", type=int, default=2000, help="ticks of I/O to time (2000)")
+    pr.add_argument("--json", action="store_true", help="machine-readable output")
+    for name in list(sub.choices):
+        sub.choices[name].set_defaults(handler_module="rtctl.cli.offline")
+    for module in (cli_service, cli_telemetry, cli_identify, cli_margins):
+        before = set(sub.choices)
+        module.add_parsers(sub)
+        for name in set(sub.choices) - before:
+            sub.choices[name].set_defaults(handler_module=module.__name__)
+    return p
+
+
+_OPTION_OF_FIELD = {
+    **{
+        path.removeprefix("config."): "--" + opt.replace("_", "-")
+        for opt, (path, _) in SIM_OPTIONS.items()
+    },
+    **{f: "--fault" for f in ("fault", "fault.kind", "fault.at_tick", "fault.length")},
+    "fault.value_us": "--fault",
+}
+
+
+def _option_for(field: str) -> str:
+    """' (--option)' when a CLI option sets this dotted field, so the user knows what to fix."""
+    opt = _OPTION_OF_FIELD.get(field)
+    return f" ({opt})" if opt else ""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the process exit code."""
+    args = _parser().parse_args(argv)
+    try:
+        # Only the chosen command's module is imported: talking to a daemon loads no numba.
+        module = importlib.import_module(args.handler_module)
+        handler: Callable[[argparse.Namespace], int] = module.HANDLERS[args.command]
+        return handler(args)
+    except ConfigError as exc:
+        print(f"rtctl: invalid {exc.field}{_option_for(exc.field)}: {exc.reason}", file=sys.stderr)
+        return 2
+    except CommandError as exc:
+        print(f"rtctl: the daemon refused: {exc}", file=sys.stderr)
+        return 2
+    except ServiceUnavailableError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 4
+    except RtctlError as exc:
+        print(f"rtctl: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""CLI commands that run or talk to the service: ``serve``, ``status``, ``set``, ``gains``,
+``voltage``, ``mode``, ``arm``, ``disarm``, ``clear-trip``, ``reset-stats``, ``safe-off``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from rtctl.client import Client
+from rtctl.errors import ConfigError
+from rtctl.kernels.layout import R_WAVE_MAX
+
+if TYPE_CHECKING:
+    from rtctl.config import RtctlConfig
+
+__all__ = ["HANDLERS", "add_parsers", "read_samples_file"]
+
+_TRAJ_FIELDS: dict[str, type] = {
+    "kind": str,
+    "amplitude_um": float,
+    "freq_rad_s": float,
+    "phase_rad": float,
+    "offset_um": float,
+    "target_um": float,
+    "ramp_s": float,
+    "period_s": float,
+    "blend_s": float,
+}
+_GAIN_FIELDS: dict[str, type] = {
+    "lambda_rad_s": float,
+    "switching_gain_mm_s2": float,
+    "boundary_layer_mm_s": float,
+    "observer_gain_rad_s": float,
+    "b_min_ratio": float,
+    "b_max_ratio": float,
+}
+_VOLTAGE_FIELDS: dict[str, type] = {
+    "kind": str,
+    "amplitude_v": float,
+    "freq_rad_s": float,
+    "phase_rad": float,
+    "offset_v": float,
+    "target_v": float,
+    "ramp_s": float,
+}
+_SIMPLE = {
+    "arm": "allow the loop to drive the output",
+    "disarm": "output the safe value (ramped)",
+    "clear-trip": "leave the tripped state",
+    "reset-stats": "zero the timing statistics",
+}
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--endpoint", help="command endpoint (default: this machine's daemon)")
+    p.add_argument("--timeout-s", type=float, default=3.0, help="wait per attempt (default 3)")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=1,
+        help="re-send status after a timeout this often (changes are sent once; default 1)",
+    )
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+
+def _fields(p: argparse.ArgumentParser, fields: dict[str, type]) -> None:
+    for name, typ in fields.items():
+        p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ)
+
+
+def add_parsers(sub: Any) -> None:
+    """Register the service commands on the top-level subparsers."""
+    s = sub.add_parser("serve", help="run the daemon (systemd's ExecStart)")
+    s.add_argument("--config", type=Path, help="rtctl TOML config")
+    s.add_argument("--driver", help="override [driver] backend")
+    s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
+    s.add_argument("--log-level", default="INFO")
+    st = sub.add_parser("status", help="the daemon's state, trip and timing")
+    _client_args(st)
+    t = sub.add_parser("set", help="set the position trajectory (blended in, no jump)")
+    _client_args(t)
+    _fields(t, _TRAJ_FIELDS)
+    t.add_argument("--samples-um", type=_floats, help="waveform: one period, comma-separated")
+    t.add_argument(
+        "--samples-file", type=Path, help="waveform: one period, one value (um) per line"
+    )
+    g = sub.add_parser("gains", help="set controller gains (unset ones stay)")
+    _client_args(g)
+    _fields(g, _GAIN_FIELDS)
+    v = sub.add_parser("voltage", help="set the open-loop voltage reference")
+    _client_args(v)
+    _fields(v, _VOLTAGE_FIELDS)
+    m = sub.add_parser("mode", help="off, open_loop or closed_loop")
+    _client_args(m)
+    m.add_argument("mode", choices=("off", "open_loop", "closed_loop"))
+    for name, text in _SIMPLE.items():
+        _client_args(sub.add_parser(name, help=text))
+    so = sub.add_parser("safe-off", help="mode off and disarm (--direct: without the daemon)")
+    _client_args(so)
+    so.add_argument(
+        "--direct",
+        action="store_true",
+        help="open the driver from --config and write its safe value",
+    )
+    so.add_argument("--config", type=Path, help="rtctl TOML config (with --direct)")
+
+
+def _print(args: argparse.Namespace, result: dict[str, Any], tick: int | None) -> None:
+    if args.json:
+        print(json.dumps({"tick": tick, "result": result}, indent=2, default=str))
+    elif result.get("unchanged"):
+        print(f"ok: unchanged, already in use (tick {tick})")
+    else:
+        applied = f" (applied at tick {tick})" if tick is not None else ""
+        print(f"ok{applied}")
+    if result.get("warning"):  # the change was stored but cannot move the output now
+        print(f"rtctl: warning: {result['warning']}", file=sys.stderr)
+
+
+def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
+    with Client(args.endpoint, args.timeout_s, retries=max(0, args.retries)) as client:
+        result = client.call(cmd, **fields)
+        if cmd == "status" and not args.json:
+            print(_format_status(result))
+        else:
+            _print(args, result, client.last_tick)
+    return 0
+
+
+def _given(args: argparse.Namespace, fields: dict[str, type]) -> dict[str, Any]:
+    return {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
+
+
+def read_samples_file(path: Path) -> list[float]:
+    """One waveform period from a text file: numbers separated by newlines, commas or
+    spaces, ``#`` comments. ConfigError naming the bad line, or the count when there are
+    more than R_WAVE_MAX samples (counted without parsing: a huge file fails at once)."""
+    try:
+        size = path.stat().st_size
+        if size > _MAX_SAMPLES_FILE_BYTES:
+            raise ConfigError(
+                "--samples-file",
+                f"{path}: {size} bytes: a waveform of at most {R_WAVE_MAX} samples is far smaller",
+            )
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("--samples-file", f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("--samples-file", f"{path}: not a text file") from None
+    samples: list[float] = []
+    count = 0
+    for number, line in enumerate(text.splitlines(), 1):
+        tokens = line.split("#", 1)[0].replace(",", " ").split()
+        count += len(tokens)
+        if count > R_WAVE_MAX:
+            continue  # only counted from here on
+        for token in tokens:
+            samples.append(_sample(path, number, token))
+    if count > R_WAVE_MAX:
+        raise ConfigError(
+            "--samples-file", f"{path}: {count} samples: allowed at most {R_WAVE_MAX}"
+        )
+    return samples
+
+
+_MAX_SAMPLES_FILE_BYTES = 16 << 20
+
+
+def _sample(path: Path, line: int, token: str) -> float:
+    try:
+        value = float(token)
+    except ValueError:
+        raise ConfigError(
+            "--samples-file", f"{path} line {line}: {token!r} is not a number"
+        ) from None
+    if not math.isfinite(value):
+        raise ConfigError("--samples-file", f"{path} line {line}: {token!r} is not a finite number")
+    return value
+
+
+def _trajectory_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The set command's fields; an uploaded waveform from --samples-um or --samples-file."""
+    fields = _given(args, _TRAJ_FIELDS)
+    samples = args.samples_um
+    if args.samples_file is not None:
+        samples = read_samples_file(args.samples_file)
+    if samples is not None:
+        fields["samples_um"] = samples
+        fields.setdefault("kind", "waveform")
+    return fields
+
+
+def _format_trip(trip: dict[str, Any]) -> str:
+    """'position limit at tick 1234 (131.2 um, limit 130 um)', or 'none'."""
+    if trip["reason"] == "none":
+        return "none"
+    text = f"{trip['reason']} at tick {trip['tick']}"
+    if trip.get("value") is not None:
+        unit = f" {trip['unit']}" if trip.get("unit") else ""
+        text += f" ({trip['value']:.4g}{unit}, limit {trip['limit']:.4g}{unit})"
+    return text
+
+
+def _format_status(r: dict[str, Any]) -> str:
+    s = r["stats"]
+    trip = r["trip"]
+    lines = [
+        f"state {r['state']}, mode {r['mode']}, {'armed' if r['armed'] else 'disarmed'}, "
+        f"driver {r['driver']}, tick {r['tick']}",
+        "trip: " + _format_trip(trip),
+        f"lateness p50 {s['late_p50_us']:.1f}  p99 {s['late_p99_us']:.1f}  max "
+        f"{s['late_max_us']:.1f} us; compute p50 {s['compute_p50_us']:.2f} us",
+        f"missed {s['missed']} ticks, skipped {s['skipped_slots']} slots, telemetry dropped "
+        f"{s['telemetry_dropped']}",
+        f"trajectory {r['trajectory']['kind']} {r['trajectory']['amplitude_um']:g} um at "
+        f"{r['trajectory']['freq_rad_s']:g} rad/s",
+        "realtime: "
+        + ", ".join(f"{x['name']} {'ok' if x['ok'] else 'LACKING'}" for x in r["realtime"]),
+    ]
+    health = r.get("driver_health") or {}
+    if health:
+        lines.append("driver: " + ", ".join(f"{k} {v:.4g}" for k, v in health.items()))
+    return "\n".join(lines)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from rtctl.cli.common import apply_model_option
+    from rtctl.config import load_config
+    from rtctl.driver.registry import create_driver
+    from rtctl.schema import replace
+    from rtctl.service.daemon import Daemon
+
+    logging.basicConfig(
+        level=args.log_level, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s"
+    )
+    cfg = apply_model_option(load_config(args.config), args.model)
+    if args.driver:
+        cfg = replace(cfg, {"driver": {"backend": args.driver}})
+    driver = create_driver(cfg)
+    return Daemon(cfg, driver).run()
+
+
+def _cmd_safe_off(args: argparse.Namespace) -> int:
+    if not args.direct:
+        return _call(args, "safe_off")
+    from rtctl.config import load_config
+    from rtctl.driver.registry import create_driver
+
+    cfg: RtctlConfig = load_config(args.config)
+    driver = create_driver(cfg)
+    try:
+        driver.open_output()  # the output only: a dead sensor must not stop this
+        driver.safe()
+        info = driver.describe()
+    finally:
+        driver.close()
+    print(f"{info.backend}: output at its safe value {info.safe_voltage_v:g} V")
+    return 0
+
+
+HANDLERS = {
+    "serve": _cmd_serve,
+    "status": lambda a: _call(a, "status"),
+    "set": lambda a: _call(a, "set_trajectory", **_trajectory_args(a)),
+    "gains": lambda a: _call(a, "set_gains", **_given(a, _GAIN_FIELDS)),
+    "voltage": lambda a: _call(a, "set_voltage", **_given(a, _VOLTAGE_FIELDS)),
+    "mode": lambda a: _call(a, "set_mode", mode=a.mode),
+    "arm": lambda a: _call(a, "arm"),
+    "disarm": lambda a: _call(a, "disarm"),
+    "clear-trip": lambda a: _call(a, "clear_trip"),
+    "reset-stats": lambda a: _call(a, "reset_stats"),
+    "safe-off": _cmd_safe_off,
+}

@@ -1,0 +1,1 @@
+"""Recorded data: telemetry to .npz/.h5 (record) and the paper-style figures (plot)."""

@@ -1,0 +1,142 @@
+"""Tracking metrics of a trace, as the paper reports them (PAPER.md point 9).
+
+Peak |e| over a steady-state window of at least 10 periods after the ramp, divided by the
+trajectory amplitude, with the RMS beside it; absolute figures in nm beside the
+percentages, so a hold (amplitude 0) still has meaningful numbers.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtctl.errors import ConfigError
+from rtctl.kernels.closedloop import TRACE_COLUMNS
+from rtctl.kernels.layout import F_BAD_SAMPLE, F_BAD_STATE, F_CLAMPED, F_SLEWED
+from rtctl.physics.reference import Trajectory
+
+__all__ = ["ErrorFigures", "Metrics", "error_figures", "steady_window", "tracking_metrics"]
+
+MIN_STEADY_PERIODS = 10
+MAX_STEADY_PERIODS = 40
+SETTLE_S = 0.005  # after the ramp, before the window may start
+_MIN_VELOCITY_M_S = 1e-4  # below this peak velocity a relative velocity error means nothing
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Steady-state figures of a run; errors in % of the trajectory amplitude (NaN when the
+    trajectory has no amplitude: see the nm figures)."""
+
+    peak_error_pct: float
+    rms_error_pct: float
+    peak_error_nm: float
+    rms_error_nm: float
+    peak_velocity_error_pct: float  # peak |x' - x2_hat| / peak |x'|
+    rms_velocity_error_pct: float
+    peak_voltage_v: float  # whole run
+    peak_voltage_steady_v: float
+    max_step_v: float  # largest |u_k - u_k-1| in the window (chattering shows here)
+    clamped_samples: int  # whole run: samples whose voltage hit the range limit
+    slewed_samples: int  # whole run: samples whose voltage change was slew-limited
+    fault_samples: int  # whole run: samples with a non-finite input or state
+    window_start_s: float
+    window_end_s: float
+    window_periods: float
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+def steady_window(traj: Trajectory, seconds: float) -> tuple[float, float, float]:
+    """(start, end, periods) of the steady-state window: after ramp and settling, the last
+    up to 40 periods, at least 10. Refuses (naming sim.seconds) a run too short for one."""
+    earliest = traj.start_s + traj.ramp_s + SETTLE_S
+    w = traj.fundamental_rad_s()
+    if w is None:
+        if seconds - earliest < 1e-3:
+            raise ConfigError(
+                "sim.seconds",
+                f"{seconds:g} s leaves no steady state; need at least {earliest + 1e-3:g} s",
+            )
+        return earliest, seconds, 0.0
+    period = 2 * math.pi / w
+    start = max(earliest, seconds - MAX_STEADY_PERIODS * period)
+    periods = (seconds - start) / period
+    if periods < MIN_STEADY_PERIODS:
+        need = earliest + MIN_STEADY_PERIODS * period
+        raise ConfigError(
+            "sim.seconds",
+            f"{seconds:g} s holds only {max(periods, 0.0):.1f} steady-state periods after the "
+            f"ramp; need at least {MIN_STEADY_PERIODS}: allowed seconds >= {need:.4g}",
+        )
+    return start, seconds, periods
+
+
+@dataclass(frozen=True)
+class ErrorFigures:
+    """Peak and RMS tracking error over the steady-state window, in % and nm."""
+
+    peak_pct: float
+    rms_pct: float
+    peak_nm: float
+    rms_nm: float
+    window_start_s: float
+    window_end_s: float
+    window_periods: float
+    samples: int
+
+
+def error_figures(
+    t_s: np.ndarray, error_m: np.ndarray, traj: Trajectory, seconds: float
+) -> ErrorFigures:
+    """The paper's error metric for any record of (time, error), a trace or telemetry."""
+    start, end, periods = steady_window(traj, seconds)
+    err = error_m[t_s >= start]
+    if err.size == 0:
+        raise ConfigError("sim.seconds", "no sample falls in the steady-state window")
+    peak = float(np.max(np.abs(err)))
+    rms = float(np.sqrt(np.mean(err**2)))
+    amp_m = traj.amplitude_for_metric_um() * 1e-6
+    scale = 100.0 / amp_m if amp_m > 0 else math.nan
+    return ErrorFigures(
+        peak * scale, rms * scale, peak * 1e9, rms * 1e9, start, end, periods, int(err.size)
+    )
+
+
+def _count(flags: np.ndarray, bit: int) -> int:
+    return int(np.count_nonzero(flags.astype(np.int64) & bit))
+
+
+def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Metrics:
+    """The metrics over the steady-state window of a closed_loop trace."""
+    col = TRACE_COLUMNS.index
+    t = trace[:, col("t_s")]
+    e = error_figures(t, trace[:, col("x_m")] - trace[:, col("xd_m")], traj, seconds)
+    win = t >= e.window_start_s
+    v = trace[win, col("v_m_s")]
+    dv = v - trace[win, col("v_hat_m_s")]
+    v_peak = float(np.max(np.abs(v)))
+    v_scale = 100.0 / v_peak if v_peak > _MIN_VELOCITY_M_S else math.nan
+    u = trace[:, col("u_v")]
+    u_win = u[win]
+    flags = trace[:, col("flags")]
+    return Metrics(
+        peak_error_pct=e.peak_pct,
+        rms_error_pct=e.rms_pct,
+        peak_error_nm=e.peak_nm,
+        rms_error_nm=e.rms_nm,
+        peak_velocity_error_pct=float(np.max(np.abs(dv))) * v_scale,
+        rms_velocity_error_pct=float(np.sqrt(np.mean(dv**2))) * v_scale,
+        peak_voltage_v=float(np.max(np.abs(u))),
+        peak_voltage_steady_v=float(np.max(np.abs(u_win))),
+        max_step_v=float(np.max(np.abs(np.diff(u_win)))) if u_win.size > 1 else 0.0,
+        clamped_samples=_count(flags, F_CLAMPED),
+        slewed_samples=_count(flags, F_SLEWED),
+        fault_samples=_count(flags, F_BAD_SAMPLE | F_BAD_STATE),
+        window_start_s=e.window_start_s,
+        window_end_s=e.window_end_s,
+        window_periods=e.window_periods,
+    )

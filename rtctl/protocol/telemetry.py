@@ -1,0 +1,530 @@
+"""The telemetry channel's wire format (docs/protocol.md, "Telemetry") and a subscriber.
+
+The daemon's publisher turns ring rows into ``samples``/``decimated`` bodies with
+:func:`encode_batch`; every consumer (``rtctl monitor``, ``rtctl record``, tests, user
+scripts) reads them back with :func:`decode_batch` or :class:`Subscriber`. Keeping both
+directions in one module is what keeps them in agreement.
+
+Columns travel as raw little-endian bytes, never as msgpack lists: a 10 ms batch at
+20 kHz is 200 rows x 10 columns, and packing 2000 Python floats per batch would cost the
+publisher more than the loop spends computing them. Decoding is zero-copy
+(``numpy.frombuffer``), so a decoded batch's columns are read-only views of the body.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, NamedTuple
+
+import msgpack
+import numpy as np
+import zmq
+
+from rtctl.errors import RtctlError
+from rtctl.kernels.layout import (
+    DS_HELD,
+    DS_NO_DATA,
+    DS_OK,
+    DS_SENSOR_ERROR,
+    DS_WRITE_FAILED,
+    MODE_CLOSED_LOOP,
+    MODE_OFF,
+    MODE_OPEN_LOOP,
+    TEL_FLAGS,
+    TEL_LATE_NS,
+    TEL_S,
+    TEL_SEQ,
+    TEL_SIZE,
+    TEL_SLOT,
+    TEL_T,
+    TEL_U,
+    TEL_V_HAT,
+    TEL_XD,
+    TEL_Y,
+    TRIP_NAMES,
+)
+from rtctl.protocol.endpoints import TELEMETRY_ENV, default_endpoint, runtime_dir
+
+__all__ = [
+    "BATCH_TOPICS",
+    "COLUMNS",
+    "ENDPOINT_ENV",
+    "INT_COLUMNS",
+    "PROTOCOL_VERSION",
+    "RCVHWM",
+    "TOPICS",
+    "UNITS",
+    "FlagFields",
+    "SeqTracker",
+    "Subscriber",
+    "TelemetryBatch",
+    "TelemetryError",
+    "decode_batch",
+    "decode_message",
+    "default_endpoint",
+    "encode_batch",
+    "encode_event",
+    "encode_stats",
+    "mode_name",
+    "runtime_dir",
+    "status_name",
+    "status_of",
+    "telemetry_endpoint",
+    "trip_name",
+    "unpack_flags",
+]
+
+PROTOCOL_VERSION = 1
+TOPICS = ("samples", "decimated", "stats", "event")
+BATCH_TOPICS = ("samples", "decimated")
+ENDPOINT_ENV = TELEMETRY_ENV  # overrides the default telemetry endpoint of clients
+
+# Wire name of every TEL_* column of a ring row; COLUMNS is in ring order.
+_COLUMN_INDEX = {
+    "seq": TEL_SEQ,
+    "slot": TEL_SLOT,
+    "t_s": TEL_T,
+    "y_m": TEL_Y,
+    "xd_m": TEL_XD,
+    "v_hat_m_s": TEL_V_HAT,
+    "u_v": TEL_U,
+    "s_m_s": TEL_S,
+    "late_ns": TEL_LATE_NS,
+    "flags": TEL_FLAGS,
+}
+COLUMNS: tuple[str, ...] = tuple(sorted(_COLUMN_INDEX, key=_COLUMN_INDEX.__getitem__))
+INT_COLUMNS = frozenset({"seq", "slot", "flags"})  # "<i8" on the wire; the rest "<f8"
+_DTYPES = {name: np.dtype("<i8" if name in INT_COLUMNS else "<f8") for name in COLUMNS}
+UNITS: dict[str, str] = {
+    "seq": "tick",
+    "slot": "slot",
+    "t_s": "s",
+    "y_m": "m",
+    "xd_m": "m",
+    "v_hat_m_s": "m/s",
+    "u_v": "V",
+    "s_m_s": "m/s",
+    "late_ns": "ns",
+    "flags": "bits: F_* 0-7, driver status 8-15, trip reason 16-23, mode 24-25, armed 26",
+}
+
+# A full-rate subscriber gets ~100 samples + ~100 decimated messages a second (about
+# 16 kB each at 20 kHz) and 4 stats: 2000 messages queue ~10 s (~32 MB) before ZMQ drops,
+# enough to ride out a consumer's pause (a redraw, a file write) without a gap.
+RCVHWM = 2000
+
+_STATUS_SHIFT = 8
+_TRIP_SHIFT = 16
+_MODE_SHIFT = 24
+_ARMED_SHIFT = 26
+_MODE_NAMES = {MODE_OFF: "off", MODE_OPEN_LOOP: "open_loop", MODE_CLOSED_LOOP: "closed_loop"}
+_STATUS_NAMES = {
+    DS_OK: "ok",
+    DS_NO_DATA: "no data",
+    DS_SENSOR_ERROR: "sensor error",
+    DS_WRITE_FAILED: "write failed",
+    DS_HELD: "held",
+}
+
+
+class TelemetryError(RtctlError):
+    """A telemetry message does not follow docs/protocol.md (version, names, lengths), or
+    telemetry could not be received. The message says which part is wrong."""
+
+
+def telemetry_endpoint(explicit: str | None = None) -> str:
+    """The endpoint a client subscribes to: ``explicit``, else $RTCTL_TELEMETRY, else the
+    daemon's default (:func:`default_endpoint`), so a client finds a default daemon with
+    no option at all."""
+    return explicit or os.environ.get(ENDPOINT_ENV) or default_endpoint("telemetry")
+
+
+# --- flags ------------------------------------------------------------------------------
+
+
+class FlagFields(NamedTuple):
+    """One row's ``flags`` word, unpacked."""
+
+    control: int  # F_* bits
+    status: int  # DS_*
+    trip: int  # TRIP_*
+    mode: int  # MODE_*
+    armed: bool
+
+
+def unpack_flags(flags: int) -> FlagFields:
+    """The fields of one ``flags`` value (see UNITS["flags"])."""
+    f = int(flags)
+    return FlagFields(
+        f & 0xFF,
+        (f >> _STATUS_SHIFT) & 0xFF,
+        (f >> _TRIP_SHIFT) & 0xFF,
+        (f >> _MODE_SHIFT) & 0x3,
+        bool((f >> _ARMED_SHIFT) & 1),
+    )
+
+
+def trip_name(code: int) -> str:
+    """TRIP_NAMES entry of a trip reason code (the code itself if unknown)."""
+    return TRIP_NAMES[code] if 0 <= code < len(TRIP_NAMES) else f"trip {code}"
+
+
+def mode_name(code: int) -> str:
+    """The protocol's name of a MODE_* code (``off``, ``open_loop``, ``closed_loop``)."""
+    return _MODE_NAMES.get(code, f"mode {code}")
+
+
+def status_name(code: int) -> str:
+    """A readable name of a driver status DS_* code."""
+    return _STATUS_NAMES.get(code, f"status {code}")
+
+
+# --- batches ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TelemetryBatch:
+    """One ``samples`` or ``decimated`` message: ``n`` rows from tick ``seq0``.
+
+    ``columns`` maps each name of COLUMNS to an array of ``n`` values (int64 for
+    INT_COLUMNS, float64 otherwise); decoded arrays are read-only views of the body.
+    """
+
+    seq0: int
+    n: int
+    columns: Mapping[str, np.ndarray]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.columns[name]
+
+    @property
+    def seq(self) -> np.ndarray:
+        return self.columns["seq"]
+
+    @property
+    def flags(self) -> np.ndarray:
+        return self.columns["flags"]
+
+    def control_flags(self) -> np.ndarray:
+        """F_* bits of every row (bad sample, bad state, clamped, slewed)."""
+        return self.flags & 0xFF
+
+    def driver_status(self) -> np.ndarray:
+        """DS_* driver status of every row."""
+        return (self.flags >> _STATUS_SHIFT) & 0xFF
+
+    def trip_reason(self) -> np.ndarray:
+        """TRIP_* of every row (0: not tripped); names in TRIP_NAMES."""
+        return (self.flags >> _TRIP_SHIFT) & 0xFF
+
+    def mode(self) -> np.ndarray:
+        """MODE_* of every row."""
+        return (self.flags >> _MODE_SHIFT) & 0x3
+
+    def armed(self) -> np.ndarray:
+        """True where the loop was armed."""
+        return ((self.flags >> _ARMED_SHIFT) & 1).astype(bool)
+
+    def rows(self) -> np.ndarray:
+        """The batch as float64 ring rows (n, TEL_SIZE), the layout the engine writes."""
+        out = np.empty((self.n, TEL_SIZE))
+        for name, idx in _COLUMN_INDEX.items():
+            out[:, idx] = self.columns[name]
+        return out
+
+
+def encode_batch(rows: np.ndarray) -> bytes:
+    """The documented body of ring rows (k, TEL_SIZE) float64, k >= 1.
+
+    Integer columns (seq, slot, flags) are converted to int64; the loop writes them as
+    exact integers, so nothing is lost. Float columns are sent bit for bit.
+    """
+    if rows.ndim != 2 or rows.shape[1] != TEL_SIZE:
+        raise TelemetryError(
+            f"encode_batch: expected rows of shape (k, {TEL_SIZE}), got {rows.shape}"
+        )
+    n = rows.shape[0]
+    if n == 0:
+        raise TelemetryError("encode_batch: no rows to encode (skip the message instead)")
+    # One transposing copy makes every column contiguous (faster than ten strided ones).
+    by_column = np.array(rows.T, dtype="<f8", order="C")
+    cols = {
+        name: (by_column[idx].astype("<i8") if name in INT_COLUMNS else by_column[idx]).tobytes()
+        for name, idx in _COLUMN_INDEX.items()
+    }
+    body = {"v": PROTOCOL_VERSION, "seq0": int(rows[0, TEL_SEQ]), "n": n, "columns": cols}
+    out: bytes = msgpack.packb(body, use_bin_type=True)
+    return out
+
+
+def _unpack(body: bytes, what: str) -> dict[str, Any]:
+    if not isinstance(body, bytes | bytearray | memoryview):
+        raise TelemetryError(f"{what}: expected bytes, got {type(body).__name__}")
+    try:
+        doc = msgpack.unpackb(body, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise TelemetryError(f"{what}: not a msgpack body ({type(exc).__name__}: {exc})") from None
+    if not isinstance(doc, dict):
+        raise TelemetryError(f"{what}: expected a msgpack map, got {type(doc).__name__}")
+    v = doc.get("v")
+    if type(v) is not int or v != PROTOCOL_VERSION:
+        raise TelemetryError(
+            f"{what}: protocol version v={v!r}, this client speaks v={PROTOCOL_VERSION}"
+        )
+    return doc
+
+
+def _int_field(doc: Mapping[str, Any], key: str, what: str, minimum: int | None = None) -> int:
+    value = doc.get(key)
+    if type(value) is not int:
+        raise TelemetryError(f"{what}: {key!r} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise TelemetryError(f"{what}: {key!r} must be >= {minimum}, got {value}")
+    return value
+
+
+def decode_batch(body: bytes, topic: str = "samples") -> TelemetryBatch:
+    """The columns of a ``samples``/``decimated`` body, validated: v == 1, exactly the
+    documented column names, each ``n`` values long, and ``seq[0] == seq0``."""
+    what = f"telemetry {topic!r} message"
+    doc = _unpack(body, what)
+    seq0 = _int_field(doc, "seq0", what)
+    n = _int_field(doc, "n", what, minimum=0)
+    raw = doc.get("columns")
+    if not isinstance(raw, dict):
+        raise TelemetryError(f"{what}: 'columns' must be a map, got {type(raw).__name__}")
+    missing = [c for c in COLUMNS if c not in raw]
+    if missing:
+        raise TelemetryError(f"{what}: missing columns {missing}; expected {list(COLUMNS)}")
+    unknown = sorted(set(raw) - set(COLUMNS))
+    if unknown:
+        raise TelemetryError(f"{what}: unknown columns {unknown}; expected {list(COLUMNS)}")
+    columns: dict[str, np.ndarray] = {}
+    for name in COLUMNS:
+        data = raw[name]
+        if not isinstance(data, bytes):
+            raise TelemetryError(
+                f"{what}: column {name!r} is {type(data).__name__}, expected bytes (msgpack bin)"
+            )
+        dtype = _DTYPES[name]
+        if len(data) != n * dtype.itemsize:
+            raise TelemetryError(
+                f"{what}: column {name!r} has {len(data)} bytes, expected {n * dtype.itemsize} "
+                f"(n={n} values of {dtype.itemsize} bytes)"
+            )
+        columns[name] = np.frombuffer(data, dtype=dtype)
+    if n and int(columns["seq"][0]) != seq0:
+        raise TelemetryError(f"{what}: seq0={seq0} but the first seq is {int(columns['seq'][0])}")
+    return TelemetryBatch(seq0=seq0, n=n, columns=columns)
+
+
+def decode_message(topic: str, body: bytes) -> TelemetryBatch | dict[str, Any]:
+    """Any telemetry message: a :class:`TelemetryBatch` for samples/decimated, the
+    validated map for stats/event (an event has a string ``kind`` and an integer ``tick``)."""
+    if topic in BATCH_TOPICS:
+        return decode_batch(body, topic)
+    if topic not in TOPICS:
+        raise TelemetryError(f"unknown telemetry topic {topic!r}; expected one of {list(TOPICS)}")
+    what = f"telemetry {topic!r} message"
+    doc = _unpack(body, what)
+    if topic == "event":
+        if not isinstance(doc.get("kind"), str):
+            raise TelemetryError(f"{what}: 'kind' must be a string, got {doc.get('kind')!r}")
+        _int_field(doc, "tick", what)
+        if not isinstance(doc.setdefault("detail", {}), dict):
+            raise TelemetryError(f"{what}: 'detail' must be a map")
+    return doc
+
+
+def status_of(stats_body: Mapping[str, Any]) -> dict[str, Any]:
+    """The status map of a ``stats`` message.
+
+    docs/protocol.md nests it (``{"v", "status": {...}, "stats": {...}}``); a publisher
+    may also put the status fields at the top level with ``stats`` beside them. Both read
+    the same here, so consumers need not care.
+    """
+    inner = stats_body.get("status")
+    status = dict(inner) if isinstance(inner, Mapping) else dict(stats_body)
+    if "stats" not in status and isinstance(stats_body.get("stats"), Mapping):
+        status["stats"] = stats_body["stats"]
+    status.pop("v", None)
+    return status
+
+
+def encode_stats(status: Mapping[str, Any], stats: Mapping[str, Any]) -> bytes:
+    """A ``stats`` body as docs/protocol.md writes it."""
+    body = {"v": PROTOCOL_VERSION, "status": dict(status), "stats": dict(stats)}
+    out: bytes = msgpack.packb(body, use_bin_type=True)
+    return out
+
+
+def encode_event(kind: str, tick: int, detail: Mapping[str, Any] | None = None) -> bytes:
+    """An ``event`` body."""
+    body = {"v": PROTOCOL_VERSION, "kind": kind, "tick": int(tick), "detail": dict(detail or {})}
+    out: bytes = msgpack.packb(body, use_bin_type=True)
+    return out
+
+
+# --- gaps -------------------------------------------------------------------------------
+
+
+class SeqTracker:
+    """Counts the discontinuities of one topic's ``seq``, within and across batches.
+
+    ``stride`` is 1 for ``samples``; for ``decimated`` (None) it is learnt as the smallest
+    step seen, so the subscriber need not know the daemon's decimation. A step backwards
+    (a restarted daemon) counts as a gap with no rows missed.
+    """
+
+    def __init__(self, stride: int | None = None) -> None:
+        self.stride = stride
+        self._learn = stride is None
+        self.last: int | None = None
+        self.gaps = 0
+        self.missed_rows = 0
+
+    def update(self, seq: np.ndarray) -> int:
+        """Account for one batch's seq column; returns the gaps it revealed."""
+        if seq.size == 0:
+            return 0
+        chain = seq if self.last is None else np.concatenate(([self.last], seq))
+        self.last = int(seq[-1])
+        if chain.size < 2:
+            return 0
+        steps = np.diff(chain.astype(np.int64))
+        if self._learn:
+            positive = steps[steps > 0]
+            if positive.size:
+                smallest = int(positive.min())
+                self.stride = smallest if self.stride is None else min(self.stride, smallest)
+        if self.stride is None:
+            return 0
+        bad = steps != self.stride
+        found = int(np.count_nonzero(bad))
+        forward = steps[bad & (steps > 0)]
+        self.gaps += found
+        self.missed_rows += int(np.sum(forward // self.stride - 1))
+        return found
+
+
+# --- subscriber -------------------------------------------------------------------------
+
+Message = tuple[str, TelemetryBatch | dict[str, Any]]
+
+
+class Subscriber:
+    """A SUB socket on the daemon's telemetry, decoding and gap-counting what it receives.
+
+    Use as a context manager. PUB/SUB has a slow-joiner window: messages published before
+    the connection completes are never seen; ``gaps`` counts only what went missing after
+    the first batch. Meant for one publisher per topic (seq numbers are per daemon).
+    """
+
+    def __init__(
+        self,
+        endpoint: str | None = None,
+        topics: Iterable[str] = TOPICS,
+        *,
+        rcvhwm: int = RCVHWM,
+        context: zmq.Context[Any] | None = None,
+    ) -> None:
+        self.topics = tuple(dict.fromkeys(topics))
+        for topic in self.topics:
+            if topic not in TOPICS:
+                raise TelemetryError(f"unknown telemetry topic {topic!r}; expected {list(TOPICS)}")
+        ctx = context if context is not None else zmq.Context.instance()
+        self._sock: zmq.Socket[Any] = ctx.socket(zmq.SUB)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.RCVHWM, rcvhwm)
+        for topic in self.topics:
+            self._sock.setsockopt(zmq.SUBSCRIBE, topic.encode())
+        self._trackers = {t: SeqTracker(1 if t == "samples" else None) for t in BATCH_TOPICS}
+        self.endpoints: list[str] = []
+        self.received: dict[str, int] = dict.fromkeys(TOPICS, 0)
+        self.rows: dict[str, int] = dict.fromkeys(BATCH_TOPICS, 0)
+        self.closed = False
+        if endpoint is not None:
+            self.connect(endpoint)
+
+    def connect(self, endpoint: str) -> None:
+        """Connect to a publisher (returns at once; ZMQ completes the connection, and
+        reconnects, in the background)."""
+        try:
+            self._sock.connect(endpoint)
+        except zmq.ZMQError as exc:
+            raise TelemetryError(
+                f"cannot connect to telemetry endpoint {endpoint!r}: {exc}"
+            ) from None
+        self.endpoints.append(endpoint)
+
+    @property
+    def socket(self) -> zmq.Socket[Any]:
+        """The SUB socket, for a caller's own poller."""
+        return self._sock
+
+    @property
+    def gaps(self) -> int:
+        """Discontinuities seen in seq so far, over samples and decimated."""
+        return sum(t.gaps for t in self._trackers.values())
+
+    @property
+    def missed_rows(self) -> int:
+        """Rows known to be missing (in units of each topic's stride)."""
+        return sum(t.missed_rows for t in self._trackers.values())
+
+    def gaps_in(self, topic: str) -> int:
+        """Discontinuities seen in one batch topic's seq."""
+        return self._trackers[topic].gaps
+
+    def missed_rows_in(self, topic: str) -> int:
+        """Rows known to be missing from one batch topic."""
+        return self._trackers[topic].missed_rows
+
+    def recv(self, timeout_s: float | None) -> Message | None:
+        """The next message of a subscribed topic, decoded, or None after ``timeout_s``
+        (None: wait indefinitely). Raises TelemetryError for a malformed message."""
+        deadline = None if timeout_s is None else time.monotonic() + max(timeout_s, 0.0)
+        while True:
+            if deadline is None:
+                wait_ms = -1
+            else:
+                wait_ms = max(0, int(np.ceil((deadline - time.monotonic()) * 1e3)))
+            if not self._sock.poll(wait_ms, zmq.POLLIN):
+                return None
+            frames = self._sock.recv_multipart(zmq.NOBLOCK)
+            if len(frames) != 2:
+                raise TelemetryError(
+                    f"telemetry message with {len(frames)} frames, expected 2 (topic, body)"
+                )
+            try:
+                topic = frames[0].decode()
+            except UnicodeDecodeError:
+                raise TelemetryError(f"telemetry topic {frames[0][:40]!r} is not UTF-8") from None
+            if topic not in self.topics:  # a prefix match of a longer, unknown topic
+                continue
+            decoded = decode_message(topic, frames[1])
+            self.received[topic] += 1
+            if isinstance(decoded, TelemetryBatch):
+                self._trackers[topic].update(decoded.seq)
+                self.rows[topic] += decoded.n
+            return topic, decoded
+
+    def close(self) -> None:
+        if not self.closed:
+            self._sock.close(linger=0)
+            self.closed = True
+
+    def __enter__(self) -> Subscriber:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
