@@ -416,7 +416,7 @@ class DriverConfig:
     module names a backend)."""
 
     backend: str = text("sim", max_len=64, doc="a registered backend (rtctl run --driver)")
-    tables: Mapping[str, Any] = sections(
+    tables: tuple[tuple[str, Any], ...] = sections(
         _backend_section_type, _backend_section_types, what="backend"
     )
 
@@ -424,8 +424,9 @@ class DriverConfig:
         """The ``[driver.<backend>]`` record (default: the chosen backend's); its defaults
         when the file has no such table."""
         name = backend or self.backend
-        if name in self.tables:
-            return self.tables[name]
+        for table, record in self.tables:
+            if table == name:
+                return record
         return build(_backend_section_type(name, "driver"), {}, f"driver.{name}")
 
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import types
 import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
@@ -158,27 +157,29 @@ class _SectionsSpec:
     known: Any  # Callable[[], list[tuple[str, type]]]: every section there can be
     what: str
     doc: str
+    fields: str = ""  # the record's declared keys, for the error on a misspelt one
 
     def allowed(self) -> str:
         return f"[{{table}}.<{self.what}>] tables, each in its {self.what}'s own schema"
 
-    def check(self, path: str, value: Mapping[str, Any]) -> Mapping[str, Any]:
-        out = {}
-        for name, table in value.items():
-            cls = self.resolve(name, path)
-            out[name] = build(cls, table, f"{path}.{name}" if path else name)
-        return types.MappingProxyType(out)
+    def check(self, path: str, value: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
+        out = []
+        for name, table in sorted(value.items()):
+            where = f"{path}.{name}" if path else name
+            if not isinstance(table, Mapping):  # a misspelt scalar key, not a sub-table
+                raise ConfigError(where, f"unknown key; allowed: {self.fields}, or a table")
+            out.append((name, build(self.resolve(name, path), table, where)))
+        return tuple(out)
 
 
 def sections(resolve: Any, known: Any, *, what: str, doc: str = "") -> Any:
     """A record's open part: the sub-tables its table has beyond its declared fields (a
     ``[driver.sim]`` beside ``[driver] backend``), each validated by the record type that
     ``resolve(name, path)`` returns (``known()`` lists them all, for :func:`describe`).
-    Read-only mapping name -> record; empty by default."""
+    The value is a tuple of (name, record) pairs, sorted by name (hashable and picklable
+    like the rest of a record); empty by default."""
     spec = _SectionsSpec(resolve, known, what, doc)
-    return dataclasses.field(
-        default_factory=lambda: types.MappingProxyType({}), metadata={_META: spec}
-    )
+    return dataclasses.field(default=(), metadata={_META: spec})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -318,7 +319,7 @@ def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -
         raise ConfigError(path or "<root>", f"expected a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     rest = _sections_field(cls)
-    unknown = sorted(set(data) - set(fields) - ({rest} if rest else set()))
+    unknown = sorted(set(data) - (set(fields) - {rest}))  # "tables" itself is no key
     if unknown and rest is None:
         where = f"{path}.{unknown[0]}" if path else unknown[0]
         raise ConfigError(where, f"unknown key; allowed keys: {', '.join(sorted(fields))}")
@@ -329,6 +330,8 @@ def build(cls: type[T], data: Mapping[str, Any] | None = None, path: str = "") -
         spec = f.metadata.get(_META)
         if spec is not None and name == rest:
             if unknown:
+                declared = ", ".join(sorted(set(fields) - {rest}))
+                spec = dataclasses.replace(spec, fields=declared)
                 values[name] = spec.check(path, {k: data[k] for k in unknown})
         elif spec is not None:
             if name in data:
@@ -380,7 +383,7 @@ def to_dict(record: Any) -> dict[str, Any]:
     for f in dataclasses.fields(record):
         value = getattr(record, f.name)
         if isinstance(f.metadata.get(_META), _SectionsSpec):  # flat, as in the TOML
-            out.update({name: to_dict(sub) for name, sub in value.items()})
+            out.update({name: to_dict(sub) for name, sub in value})
         elif dataclasses.is_dataclass(value):
             out[f.name] = to_dict(value)
         elif isinstance(value, tuple):

@@ -23,3 +23,16 @@ def emu() -> ComediLibrary:
     lib.lib.rtctl_emu_set.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_double]
     lib.lib.rtctl_emu_set.restype = ctypes.c_int
     return lib
+
+
+@pytest.fixture(scope="session")
+def margin_kernels() -> None:
+    """Compile the kernels of the daemon's margin check (rtctl.physics.margins) into the
+    on-disk cache once, in this process, before a test starts a daemon. A daemon runs the
+    check in a background thread after READY; on a cold cache each short-lived test daemon
+    would otherwise spend its life compiling them beside its loop, and never store them."""
+    from rtctl.config import RtctlConfig
+    from rtctl.physics.margins import margin_warning
+
+    cfg = RtctlConfig()
+    margin_warning(cfg, cfg.trajectory, None)

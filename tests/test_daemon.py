@@ -27,6 +27,9 @@ from support import LENIENT_TOML
 from rtctl.client import Client
 from rtctl.errors import CommandError, ServiceUnavailableError
 
+# A daemon here may judge its margins: their kernels are compiled first (conftest.py).
+pytestmark = pytest.mark.usefixtures("margin_kernels")
+
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = """
 [loop]
@@ -557,24 +560,32 @@ def test_event_log_trips_once_and_bursts_at_most_once_a_second(
 
 def test_serve_warns_at_load_when_the_loop_cannot_hold_the_plant(tmp_path: Path) -> None:
     """A model that declares the real beam's mode 2, with the single-mode design forced: its
-    gains cannot hold that beam (rtctl margins: spectral radius about 1.5). The daemon says
-    so at load, before it serves, then serves and stops on SIGTERM like any other."""
-    config = (
-        "[loop]\ntrip_consecutive_misses = 0\nmax_miss_fraction = 1.0\n"
-        'max_late_fraction = 1.0\n[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
-    )
+    gains cannot hold that beam (rtctl margins: spectral radius about 1.5). Once the loop
+    ticks, the daemon says so in its log (the check runs in a background thread, so a cold
+    kernel cache cannot delay READY), and it still stops on SIGTERM like any other."""
+    config = LENIENT_TOML + '[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
     proc, notify = _serve(tmp_path, config)
     svc = Service(proc, notify, "", "")
+    warned = threading.Event()
+    lines: list[str] = []
+
+    def read_stderr() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if "predicted unstable" in line:
+                warned.set()
+
+    reader = threading.Thread(target=read_stderr, daemon=True)
+    reader.start()
     try:
-        assert any(m.get("READY") == "1" for m in svc.notifications(120.0))
+        assert any(m.get("READY") == "1" for m in svc.notifications(240.0))
+        assert warned.wait(300.0), "".join(lines[-20:])
     finally:
         proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=30)
+        proc.wait(timeout=60)
+        reader.join(timeout=10)
         notify.close()
-    assert proc.returncode == 0, err
-    lines = err.splitlines()
-    warned = [i for i, line in enumerate(lines) if "predicted unstable" in line]
-    serving = [i for i, line in enumerate(lines) if "serving:" in line]
-    assert warned and serving and warned[0] < serving[0], err
-    assert lines[warned[0]].startswith("WARNING rtctl.margins:")
-    assert "spectral radius 1." in lines[warned[0]]
+    assert proc.returncode == 0, "".join(lines[-20:])
+    warning = next(line for line in lines if "predicted unstable" in line)
+    assert warning.startswith("WARNING rtctl.margins:") and "spectral radius 1." in warning

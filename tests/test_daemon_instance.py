@@ -21,6 +21,9 @@ import pytest
 
 from rtctl.client import Client
 
+# A daemon here may judge its margins: their kernels are compiled first (conftest.py).
+pytestmark = pytest.mark.usefixtures("margin_kernels")
+
 REPO = Path(__file__).resolve().parents[1]
 SIM = """
 [loop]

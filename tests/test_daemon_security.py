@@ -26,6 +26,9 @@ from rtctl.config import ServiceConfig
 from rtctl.errors import ConfigError, ServiceUnavailableError
 from rtctl.schema import replace
 
+# A daemon here may judge its margins: their kernels are compiled first (conftest.py).
+pytestmark = pytest.mark.usefixtures("margin_kernels")
+
 KEYS = ("service.curve_secret_key_file", "service.curve_clients_dir")
 
 

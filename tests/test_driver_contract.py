@@ -37,6 +37,11 @@ def backend(cfg: RtctlConfig) -> str:
 
 @pytest.mark.parametrize("backend", ["sim", "rig"])
 def test_the_backend_is_found_by_name_through_its_entry_point(backend: str) -> None:
+    from importlib import metadata
+
+    # In the installed metadata, not merely registered by an import of drivers.* here.
+    points = {ep.name: ep.value for ep in metadata.entry_points(group="rtctl.drivers")}
+    assert points[backend] == f"drivers.{backend}:{backend.capitalize()}Driver"
     assert backend in backend_names()
     cls = backend_class(backend)
     assert issubclass(cls, Driver) and cls.backend == backend

@@ -203,8 +203,8 @@ def test_run_on_sim_takes_the_configs_driver_sim_section_then_the_options(
     class CapturedError(Exception):
         pass
 
-    def capture(name: str, *args: Any, **kwargs: Any) -> Any:
-        seen["name"], seen["options"] = name, args[1]
+    def capture(cfg: Any, backend: str | None = None, **kwargs: Any) -> Any:
+        seen["name"], seen["options"] = backend, kwargs["options"]
         raise CapturedError
 
     monkeypatch.setattr("rtctl.driver.registry.create_driver", capture)

@@ -19,6 +19,9 @@ from rtctl.cli import main
 from rtctl.client import Client
 from rtctl.config import load_model
 
+# A daemon here may judge its margins: their kernels are compiled first (conftest.py).
+pytestmark = pytest.mark.usefixtures("margin_kernels")
+
 
 @pytest.mark.slow
 def test_identify_through_the_daemon_recovers_its_plant_and_leaves_it_safe(

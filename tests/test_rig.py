@@ -34,6 +34,9 @@ from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory, reference_array, reference_pair
 from rtctl.schema import to_dict
 
+# A daemon here may judge its margins: their kernels are compiled first (conftest.py).
+pytestmark = pytest.mark.usefixtures("margin_kernels")
+
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 

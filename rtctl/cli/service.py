@@ -7,6 +7,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -249,7 +250,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.driver:
         cfg = replace(cfg, {"driver": {"backend": args.driver}})
     driver = create_driver(cfg)
-    return Daemon(cfg, driver).run()
+    daemon = Daemon(cfg, driver)
+    code = daemon.run()
+    if daemon.abandon_margin_check():
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _cmd_safe_off(args: argparse.Namespace) -> int:

@@ -70,8 +70,11 @@ class Driver(ABC):
     @classmethod
     def from_config(cls, cfg: Any, *args: Any, **kwargs: Any) -> Driver:
         """An unopened driver for ``cfg`` (an ``RtctlConfig``, with its ``[driver.<backend>]``
-        table); backends override this, with their own optional extras."""
-        raise NotImplementedError(f"backend {cls.backend!r} does not build from a config")
+        table); backends override this, with their own optional extras. Default: the
+        constructor, ``cls(cfg, *args, **kwargs)``."""
+        factory: Any = cls  # a subclass constructor taking the config (Driver() takes none)
+        driver: Driver = factory(cfg, *args, **kwargs)
+        return driver
 
     def __init__(self) -> None:
         self.fstate: np.ndarray = np.zeros(0)

@@ -6,11 +6,13 @@ publisher, systemd notification, and the shutdown that leaves the actuator safe.
   service whose loop is stuck even though its Python threads still answer.
 * SIGTERM/SIGINT: mode off (the loop ramps the output to its safe value at the slew
   limit), wait until it is there, stop the loop, make the driver safe, close it, exit 0.
-* Before the loop starts, the loop's margins on the configured trajectory are judged
-  (rtctl.physics.margins.margin_warning: on the sim backend's plant, else on the controller's
-  model) and a delay margin under one sample, or a loop predicted unstable, is logged as a
-  WARNING. It runs in this process before any thread, so nothing competes with the loop
-  and no child outlives the daemon (about 0.2 s with the kernels cached).
+* Once the loop ticks, the loop's margins on the configured trajectory are judged in a
+  background thread at the lowest CPU priority (rtctl.physics.margins.margin_warning: on
+  the sim backend's plant, else on the controller's model), and a delay margin under one
+  sample, or a loop predicted unstable, is logged as a WARNING. Not before READY: on a cold
+  kernel cache the analysis compiles for tens of seconds, which must delay neither the
+  first tick nor systemd's start timeout. A daemon thread, no child process: it never
+  holds up the shutdown.
 * A trip leaves the output safe and the process serving status, so an operator can see
   why and clear it.
 * One daemon per runtime directory. Before anything is bound, the directory of the IPC
@@ -24,6 +26,7 @@ publisher, systemd notification, and the shutdown that leaves the actuator safe.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import logging
 import os
@@ -123,6 +126,7 @@ class Daemon:
         self.notifier = Notifier.from_env()
         self._stop = threading.Event()
         self._locks: list[InstanceLock] = []
+        self._margins: threading.Thread | None = None
         self.exit_code = 0
 
     def request_stop(self, *_: Any) -> None:
@@ -160,7 +164,6 @@ class Daemon:
             self._claim_runtime_dirs()
             if not self.driver.is_open:
                 self.driver.open()  # before any socket: a daemon that cannot drive, binds nothing
-            self._check_margins()
             return self._serve()
         except (AlreadyRunningError, DriverError, EngineError) as exc:
             _log.error("%s", exc)
@@ -169,9 +172,27 @@ class Daemon:
             for lock in self._locks:
                 lock.release()
 
+    def _start_margin_check(self) -> None:
+        self._margins = threading.Thread(
+            target=self._check_margins, name="rtctl-margins", daemon=True
+        )
+        self._margins.start()
+
+    def abandon_margin_check(self) -> bool:
+        """True if the margin check is still running (compiling, on a cold cache) when the
+        daemon is done: the caller then leaves with os._exit, since interpreter shutdown
+        beside a thread inside LLVM is not safe. The output is safe by then, the driver
+        closed and the sockets gone."""
+        if self._margins is None or not self._margins.is_alive():
+            return False
+        _margin_log.info("the margin check was still running at exit: abandoned")
+        return True
+
     def _check_margins(self) -> None:
         """Log the load-time margin warning. Advisory: an analysis that fails is logged
         and the daemon serves anyway (the loop's own trips still guard the beam)."""
+        with contextlib.suppress(OSError):  # nice 19 for this thread only (a Linux task)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
         from rtctl.physics.margins import margin_warning
 
         try:
@@ -207,6 +228,7 @@ class Daemon:
             publisher.start()
             _log.info("serving: commands %s, telemetry %s", self.cmd_endpoint, self.tel_endpoint)
             self.notifier.ready(self.summary())
+            self._start_margin_check()
             self._supervise()
         finally:
             self._shutdown(server, publisher)
