@@ -47,9 +47,12 @@ TABLE3 = (
     (60.0, 2800.0, 3.1),
     (95.0, 2500.0, 4.9),
 )
-# The design study's figures (docs/study/robust-controller/final.txt), 0.3 s runs.
-STUDY_R_EXACT = (0.15, 0.09, 0.27, 0.71, 0.63)
-STUDY_R_DECLARED = (3.33, 2.30, 1.79, 1.32, 1.70)
+# bench/robustness.py --set real_beam, 0.3 s runs, with the resonant term at the
+# fundamental (docs/study/robust-controller/c4-resonant/NOTES.md; the design study's
+# figures without it, docs/study/robust-controller/final.txt, were 0.15 0.09 0.27 0.71 0.63
+# and 3.33 2.30 1.79 1.32 1.70).
+STUDY_R_EXACT = (0.04, 0.08, 0.14, 0.38, 0.60)
+STUDY_R_DECLARED = (2.46, 1.68, 1.32, 1.09, 0.95)
 SECONDS = 0.3
 DISTURBANCE = DisturbanceConfig(amplitude_v=0.5, freq_rad_s=1000.0)
 
@@ -131,7 +134,7 @@ def test_r_exact_reproduces_the_study(plant_r: ModelConfig) -> None:
     peaks = [_peak(cfg, plant_r, a, w, False) for a, w, _ in TABLE3]
     for got, study in zip(peaks, STUDY_R_EXACT, strict=True):
         assert got == pytest.approx(study, abs=0.03)
-    assert max(peaks) < 0.75
+    assert max(peaks[:4]) < 0.5  # 60 um was 0.71 % before the resonant term
 
 
 def test_r_with_the_declared_mismatch_is_within_table_3(plant_r: ModelConfig) -> None:
@@ -140,7 +143,16 @@ def test_r_with_the_declared_mismatch_is_within_table_3(plant_r: ModelConfig) ->
     peaks = [_peak(cfg, plant, a, w, True) for a, w, _ in TABLE3]
     for got, study, (*_, paper) in zip(peaks, STUDY_R_DECLARED, TABLE3, strict=True):
         assert got == pytest.approx(study, abs=0.1)
-        assert got <= paper + 0.02  # row 3 (1.79 against 1.8) has no margin
+        assert got <= paper
+
+
+def test_row_3_worst_mismatch_corner_is_within_table_3(plant_r: ModelConfig) -> None:
+    # The bench grid's worst cell before the resonant term: 2.51 % against 1.8 %, of which
+    # 1.17 % at the fundamental that the online stiffness did not remove (c3-limits).
+    cfg = _controller()
+    mm = Mismatch(k1=0.3, k2=-0.3, mu1=0.3, wn=-0.03, mpi=-0.1)
+    a, w, paper = TABLE3[2]
+    assert _peak(cfg, mismatched_plant(plant_r, mm), a, w, True) < paper - 0.2
 
 
 @pytest.mark.parametrize(

@@ -83,8 +83,11 @@ O_RB_PSK = O_RB_SKV + 1  # ... the sensitivity's mean square, um^2
 O_RB_EPS = O_RB_PSK + 1  # ... its last output error, m
 O_RB_YPREV = O_RB_EPS + 1  # ... the previous corrected sample, m
 O_RB_TICKS = O_RB_YPREV + 1  # ticks since the restart (saturates at C_ID_GATE + 1)
+# The resonant term at the reference's fundamental w0 (q1' = k_r e_m - w0 q2, q2' = w0 q1,
+# e_m the measured tip error), m/s: its share of s is q1 and q2 turned by the loop's phase.
+O_RB_RES = O_RB_TICKS + 1
 O_RB_RING_N = 16  # covers latency + group delay + output delay + 1
-O_RB_ZH = O_RB_TICKS + 1  # the modelled higher-mode tip at the last samples, newest first, m
+O_RB_ZH = O_RB_RES + 2  # the modelled higher-mode tip at the last samples, newest first, m
 O_RB_ZFH = O_RB_ZH + O_RB_RING_N  # the reference shaping's higher-mode tip, newest first, m
 O_RB_YH = O_RB_ZFH + O_RB_RING_N  # the corrected samples, newest first, m
 O_HIST = O_RB_YH + O_RB_RING_N  # the outputs issued by the last O_HIST_N ticks, newest

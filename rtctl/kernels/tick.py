@@ -67,6 +67,7 @@ from rtctl.kernels.layout import (
     O_RB_KHAT,
     O_RB_PSK,
     O_RB_READY,
+    O_RB_RES,
     O_RB_RING_N,
     O_RB_SK,
     O_RB_SKV,
@@ -79,6 +80,12 @@ from rtctl.kernels.layout import (
     O_RB_ZFH,
     O_RB_ZH,
     O_RB_ZS,
+    R_HEADER,
+    R_KIND,
+    R_NCOMP,
+    R_WAVE_PERIOD,
+    REF_SINES,
+    REF_WAVE,
     Params,
 )
 from rtctl.kernels.observer import observer_coast, observer_reset, observer_step
@@ -250,6 +257,16 @@ def degraded_tick(
 
 # --- The real_beam design (design C3 of docs/controller.md) ----------------------------
 
+# The resonant term's gain k_r (1/s): its poles leave +-j w0 at about k_r / (2 |D(j w0)|)
+# 1/s, D(p) = p + lambda + L_i / p (25 1/s at 2700 rad/s with the defaults: 40 ms). Fixed
+# here, not in [controller.real_beam]: a gain-array slot would change C_SIZE, which
+# rtctl/kernels/frozen.py lists entry by entry (docs/controller.md).
+RB_RESONANT_GAIN = 1e5
+# It acts only for a fundamental below this multiple of the model's wn: above, 3 w0 and
+# then w0 itself near the tip's antiresonance between modes 1 and 2 (6.2-9.4 krad/s),
+# where the voltage's effect on the tip is small and of either sign.
+RB_RESONANT_MAX_WN = 2.0
+
 
 @inline_kernel
 def _ring_push(obs: np.ndarray, base: int, value: float) -> None:
@@ -300,6 +317,24 @@ def _shape_step(
         sa += -c[q + 6] * z1n - c[q + 7] * z0n + c[q + 8] * u_ff
     _ring_push(obs, O_RB_ZFH, sx)
     return xd - sx, vd - sv, ad - sa
+
+
+@inline_kernel
+def _fundamental(refs: np.ndarray) -> float:
+    """The current reference's fundamental, rad/s: its largest sine's frequency, the
+    waveform's 2 pi / period, or 0 (hold, step)."""
+    kind = refs[0, R_KIND]
+    if kind == REF_WAVE:
+        return 2.0 * math.pi / refs[0, R_WAVE_PERIOD]
+    w0 = 0.0
+    if kind == REF_SINES:
+        top = 0.0
+        for i in range(int(refs[0, R_NCOMP])):
+            amp = abs(refs[0, R_HEADER + 3 * i])
+            if amp > top:
+                top = amp
+                w0 = refs[0, R_HEADER + 3 * i + 1]
+    return w0
 
 
 @inline_kernel
@@ -414,7 +449,10 @@ def real_beam_tick(
        delay G is added to the predictor's horizon.
     4. A low-gain output-error observer identifies the wn^2 error online; the observer,
        predictor and law use the corrected model.
-    5. The law has an integral term in its sliding surface.
+    5. The law has an integral term in its sliding surface, and a resonant term at the
+       reference's fundamental w0 driven by the measured tip error (sample less the
+       reference at the sample's time): it removes the steady error at w0 that a mode 1
+       mismatch leaves in the prediction, which the law's own error cannot see.
     """
     if not math.isfinite(y):
         observer_reset(obs)
@@ -487,18 +525,41 @@ def real_beam_tick(
         x, v = rk4_step(x, v, _issued(obs, age), period, ma)
         if age == a + delay - g + 1:
             v_sample = v
-    # 5: the law with an integral term.
+    # 5: the law with an integral and a resonant term.
     lam = c[C_LAMBDA]
+    li = c[C_LI]
     e = x - xd
     e_dot = v - vd
-    integral = obs[O_RB_INT] + c[C_LI] * period * e
-    s = e_dot + lam * e + integral
+    integral = obs[O_RB_INT] + li * period * e
+    # The resonator q1' = k_r e_m - w0 q2, q2' = w0 q1 (exact rotation, then the input)
+    # on the measured error e_m, its output turned ahead by the sample's age and the
+    # output delay, and by the phase of D(j w0) = j w0 + lambda + L_i / (j w0), so that
+    # the loop through it is in phase at w0 (e = -out / D(p), e_m = e that long before).
+    q1 = obs[O_RB_RES]
+    q2 = obs[O_RB_RES + 1]
+    res = 0.0
+    d_res = 0.0
+    w0 = _fundamental(refs)
+    if w0 > 0.0 and w0 * w0 < RB_RESONANT_MAX_WN * RB_RESONANT_MAX_WN * wn2:
+        e_m = y - reference_at(t - latency * period, refs)[0]
+        cw = math.cos(w0 * period)
+        sw = math.sin(w0 * period)
+        q1, q2 = cw * q1 - sw * q2 + RB_RESONANT_GAIN * period * e_m, sw * q1 + cw * q2
+        th = w0 * (latency + delay) * period + math.atan2(w0 - li / w0, lam)
+        ct = math.cos(th)
+        st = math.sin(th)
+        res = ct * q1 - st * q2
+        d_res = ct * (RB_RESONANT_GAIN * e_m - w0 * q2) - st * w0 * q1
+    else:
+        q1 = 0.0
+        q2 = 0.0
+    s = e_dot + lam * e + integral + res
     sat = s / c[C_PHI]
     if sat > 1.0:
         sat = 1.0
     elif sat < -1.0:
         sat = -1.0
-    u = (-drift(x, v, ma) + ad - lam * e_dot - c[C_LI] * e - c[C_K] * sat) / c[C_BHAT]
+    u = (-drift(x, v, ma) + ad - lam * e_dot - li * e - d_res - c[C_K] * sat) / c[C_BHAT]
     xd0 = reference_at(t, refs)[0]
     if not (math.isfinite(u) and math.isfinite(v_hat)):
         observer_reset(obs)
@@ -506,4 +567,6 @@ def real_beam_tick(
     volts, flags = limit_voltage(u, u_prev, c)
     if not flags & F_CLAMPED:  # no wind-up against the voltage range
         obs[O_RB_INT] = integral
+        obs[O_RB_RES] = q1
+        obs[O_RB_RES + 1] = q2
     return volts, s, xd0, v_sample, flags
