@@ -3,7 +3,7 @@ bandwidth, an output delay and a sensor that reports late and averages.
 
 Shared by the offline closed loop and the ``sim`` driver backend, so the unpaced study and
 the paced daemon on ``sim`` see the same beam. State layout B_*, parameters X_* (exact
-per-substep maps built by rtctl.simenv.beam_array).
+per-substep maps built by rtctl.physics.simenv.beam_array).
 
 * Mode 1 is the paper's nonlinear equation (21), integrated by RK4 in substeps.
 * Modes 2.. are linear and driven by the same voltage. Their tip contributions add to

@@ -5,7 +5,7 @@ layout (rtctl.kernels.frozen): the kernels index both alike. ``Params`` names th
 
 Numba freezes module-level integers as compile-time constants, so ``m[M_WN2]`` costs the
 same as a local variable. Each array is built in exactly one place (the ``*_array``
-helpers of rtctl.model, rtctl.controller, rtctl.reference) and read only through these
+helpers of rtctl.physics: model, controller, reference) and read only through these
 names.
 """
 
@@ -65,7 +65,7 @@ O_Y2 = 4  # position two samples back, m
 O_PEAK = 5  # largest |position| along the last coast through skipped slots, m
 O_COAST_MISS = 6  # |where that coast ended - the sample found there|, m
 # The real_beam design's state (rtctl.kernels.tick.real_beam_tick), before the output
-# record (rtctl.margins perturbs the slots from O_HIST on as volts, the others by 1e-7).
+# record (rtctl.physics.margins perturbs the slots from O_HIST on as volts, the others by 1e-7).
 # Positions are in m, the identifier's sensitivities scaled to micrometres per unit of
 # the wn^2 fraction and the integral kept as its share of s (m/s), so that every slot is
 # of the order of its own signal.
@@ -179,7 +179,7 @@ S_AVERAGE = 10  # the sensor's moving average, values
 S_SIZE = 11
 
 # The simulated beam's higher modes and amplifier pole, as exact per-substep maps (built
-# by rtctl.simenv.beam_array for one substep length h).
+# by rtctl.physics.simenv.beam_array for one substep length h).
 X_AMP_E = 0  # exp(-a h) of the amplifier's pole a (0: an ideal amplifier)
 X_AMP_EH = 1  # exp(-a h / 2)
 X_N = 2  # number of higher modes
@@ -308,7 +308,7 @@ LV_SIZE = 7
 # Events the loop itself emits, through a small ring of its own (float64 rows).
 EV_TICK = 0  # the exact tick it happened at
 EV_KIND = 1  # EVENT_*
-EV_A = 2  # kind-specific values (rtctl.engine.LoopEvent decodes them)
+EV_A = 2  # kind-specific values (rtctl.engine.engine.LoopEvent decodes them)
 EV_B = 3
 EV_C = 4
 EV_D = 5

@@ -2,7 +2,7 @@
 
 Both sides of each channel run compiled code built on :mod:`rtctl.kernels.atomics`: the RT
 loop calls the ``inline_kernel`` functions inside its tick; the Python threads call the
-others (nogil) through :mod:`rtctl.shm`. Every cross-thread ordering below is an LLVM
+others (nogil) through :mod:`rtctl.engine.shm`. Every cross-thread ordering below is an LLVM
 atomic ordering, so it binds the optimiser (which would otherwise reorder or cache plain
 array accesses) as well as the CPU. Nothing here waits, locks or allocates.
 
