@@ -202,6 +202,13 @@ class RealBeamGains:
     identification_start_s: float = num(
         0.01, unit="s", ge=0, le=10, doc="the stiffness adapts from this long after a (re)start"
     )
+    resonant_gain_per_s: float = num(
+        1e5,
+        unit="1/s",
+        ge=0,
+        le=1e6,
+        doc="k_r of the resonant term at the reference's fundamental (0: none; ~40 ms at 1e5)",
+    )
 
 
 DESIGNS = ("auto", "single_mode", "real_beam")

@@ -253,3 +253,20 @@ def test_a_nan_sample_forgets_the_sample_history_and_keeps_the_stiffness(
         t, trace[:, 1] - trace[:, 4], Trajectory(amplitude_um=40.0, freq_rad_s=2700.0), 0.3
     )
     assert e.peak_pct < 3.0
+
+
+def test_the_resonant_gain_is_a_config_field_and_zero_turns_the_term_off(
+    plant_r: ModelConfig,
+) -> None:
+    """[controller.real_beam] resonant_gain_per_s reaches the gain array; at 0 the row-3
+    worst corner is back above Table 3 (2.51 % before the term existed), at the default
+    it is within it (the test above)."""
+    from rtctl.kernels.layout import C_KRES
+
+    cfg = _controller()
+    assert gain_array(cfg, modal_model(cfg.model))[C_KRES] == 1e5
+    off = replace(cfg, {"controller": {"real_beam": {"resonant_gain_per_s": 0.0}}})
+    assert gain_array(off, modal_model(off.model))[C_KRES] == 0.0
+    mm = Mismatch(k1=0.3, k2=-0.3, mu1=0.3, wn=-0.03, mpi=-0.1)
+    a, w, paper = TABLE3[2]
+    assert _peak(off, mismatched_plant(plant_r, mm), a, w, True) > paper + 0.3

@@ -18,7 +18,7 @@ __all__ = ["freeze_gains", "freeze_model"]
 
 # The literal tuples below must list every index: a new layout entry must be added here.
 assert M_SIZE == 6, "freeze_model lists M_SIZE entries"
-assert C_SIZE == 44, "freeze_gains lists C_SIZE entries"
+assert C_SIZE == 45, "freeze_gains lists C_SIZE entries"
 
 
 @kernel
@@ -75,4 +75,5 @@ def freeze_gains(c: np.ndarray) -> tuple[float, ...]:
         c[41],
         c[42],
         c[43],
+        c[44],
     )

@@ -54,7 +54,8 @@ C_NFIR = C_HM + C_HM_STRIDE * C_HM_MAX  # notch taps (1: none)
 C_GDELAY = C_NFIR + 1  # the notch's group delay, samples (integer)
 C_FIR = C_GDELAY + 1  # the taps (C_FIR_MAX)
 C_FIR_MAX = 5
-C_SIZE = C_FIR + C_FIR_MAX
+C_KRES = C_FIR + C_FIR_MAX  # the resonant term's gain k_r, 1/s (0: no resonant term)
+C_SIZE = C_KRES + 1
 
 # Observer state.
 O_W = 0  # observer internal state w, m/s

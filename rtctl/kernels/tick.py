@@ -44,6 +44,7 @@ from rtctl.kernels.layout import (
     C_ID_L1,
     C_ID_RATE,
     C_K,
+    C_KRES,
     C_LAMBDA,
     C_LATENCY,
     C_LI,
@@ -257,13 +258,11 @@ def degraded_tick(
 
 # --- The real_beam design (design C3 of docs/controller.md) ----------------------------
 
-# The resonant term's gain k_r (1/s): its poles leave +-j w0 at about k_r / (2 |D(j w0)|)
-# 1/s, D(p) = p + lambda + L_i / p (25 1/s at 2700 rad/s with the defaults: 40 ms). Fixed
-# here, not in [controller.real_beam]: a gain-array slot would change C_SIZE, which
-# rtctl/kernels/frozen.py lists entry by entry (docs/controller.md).
-RB_RESONANT_GAIN = 1e5
-# It acts only for a fundamental below this multiple of the model's wn: above, 3 w0 and
-# then w0 itself near the tip's antiresonance between modes 1 and 2 (6.2-9.4 krad/s),
+# The resonant term's gain k_r (1/s, c[C_KRES], [controller.real_beam] resonant_gain_per_s):
+# its poles leave +-j w0 at about k_r / (2 |D(j w0)|) 1/s, D(p) = p + lambda + L_i / p
+# (25 1/s at 2700 rad/s with the defaults: 40 ms). It acts only for a fundamental below
+# this multiple of the model's wn: above, 3 w0 and then w0 itself near the tip's
+# antiresonance between modes 1 and 2 (6.2-9.4 krad/s),
 # where the voltage's effect on the tip is small and of either sign.
 RB_RESONANT_MAX_WN = 2.0
 
@@ -540,16 +539,17 @@ def real_beam_tick(
     res = 0.0
     d_res = 0.0
     w0 = _fundamental(refs)
-    if w0 > 0.0 and w0 * w0 < RB_RESONANT_MAX_WN * RB_RESONANT_MAX_WN * wn2:
+    kr = c[C_KRES]
+    if kr > 0.0 and w0 > 0.0 and w0 * w0 < RB_RESONANT_MAX_WN * RB_RESONANT_MAX_WN * wn2:
         e_m = y - reference_at(t - latency * period, refs)[0]
         cw = math.cos(w0 * period)
         sw = math.sin(w0 * period)
-        q1, q2 = cw * q1 - sw * q2 + RB_RESONANT_GAIN * period * e_m, sw * q1 + cw * q2
+        q1, q2 = cw * q1 - sw * q2 + kr * period * e_m, sw * q1 + cw * q2
         th = w0 * (latency + delay) * period + math.atan2(w0 - li / w0, lam)
         ct = math.cos(th)
         st = math.sin(th)
         res = ct * q1 - st * q2
-        d_res = ct * (RB_RESONANT_GAIN * e_m - w0 * q2) - st * w0 * q1
+        d_res = ct * (kr * e_m - w0 * q2) - st * w0 * q1
     else:
         q1 = 0.0
         q2 = 0.0

@@ -26,6 +26,7 @@ from rtctl.kernels.layout import (
     C_ID_L1,
     C_ID_RATE,
     C_K,
+    C_KRES,
     C_LAMBDA,
     C_LATENCY,
     C_LI,
@@ -90,6 +91,7 @@ def _real_beam(c: np.ndarray, cfg: RtctlConfig, model: ModalModel) -> None:
     wn = model.wn_rad_s
     c[C_DESIGN] = DESIGN_REAL_BEAM
     c[C_LI] = rb.integral_gain_per_s2
+    c[C_KRES] = rb.resonant_gain_per_s
     tau = rb.stiffness_time_constant_s
     c[C_ID_RATE] = dt / tau if tau > 0.0 else 0.0
     c[C_ID_KMAX] = rb.stiffness_bound
