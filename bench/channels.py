@@ -83,9 +83,15 @@ def _start_daemon(tmp: Path) -> tuple[subprocess.Popen[bytes], str, str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    while b"READY=1" not in notify.recv(4096):
-        pass
-    notify.close()
+    try:
+        while b"READY=1" not in notify.recv(4096):
+            pass
+    except BaseException:  # no READY in time (or Ctrl-C): leave no daemon spinning behind
+        proc.kill()
+        proc.wait(30)
+        raise
+    finally:
+        notify.close()
     return proc, f"ipc://{tmp}/run/cmd.sock", f"ipc://{tmp}/run/telemetry.sock"
 
 
