@@ -52,7 +52,6 @@ from rtctl.protocol.endpoints import TELEMETRY_ENV, default_endpoint, runtime_di
 __all__ = [
     "BATCH_TOPICS",
     "COLUMNS",
-    "ENDPOINT_ENV",
     "INT_COLUMNS",
     "PROTOCOL_VERSION",
     "RCVHWM",
@@ -81,7 +80,6 @@ __all__ = [
 PROTOCOL_VERSION = 1
 TOPICS = ("samples", "decimated", "stats", "event")
 BATCH_TOPICS = ("samples", "decimated")
-ENDPOINT_ENV = TELEMETRY_ENV  # overrides the default telemetry endpoint of clients
 
 # Wire name of every TEL_* column of a ring row; COLUMNS is in ring order.
 _COLUMN_INDEX = {
@@ -140,7 +138,7 @@ def telemetry_endpoint(explicit: str | None = None) -> str:
     """The endpoint a client subscribes to: ``explicit``, else $RTCTL_TELEMETRY, else the
     daemon's default (:func:`default_endpoint`), so a client finds a default daemon with
     no option at all."""
-    return explicit or os.environ.get(ENDPOINT_ENV) or default_endpoint("telemetry")
+    return explicit or os.environ.get(TELEMETRY_ENV) or default_endpoint("telemetry")
 
 
 # --- flags ------------------------------------------------------------------------------
