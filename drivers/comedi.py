@@ -21,6 +21,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
+from rtctl.closing import Closeable
 from rtctl.errors import DriverError
 from rtctl.kernels.jit import io_kernel
 
@@ -269,7 +270,7 @@ class InsnList:
         return ctypes.byref(self._list)
 
 
-class ComediDevice:
+class ComediDevice(Closeable):
     """An open comedi device (``/dev/comediN``)."""
 
     def __init__(self, lib: ComediLibrary, path: str) -> None:
@@ -291,12 +292,6 @@ class ComediDevice:
         if self._handle is not None:
             self.lib.lib.comedi_close(self._handle)
             self._handle = None
-
-    def __enter__(self) -> ComediDevice:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- discovery -------------------------------------------------------------------
     @property

@@ -24,9 +24,9 @@ import socket
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from types import TracebackType
 
 from drivers.ild_stream import FrameLayout
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError, DriverError, SensorCommandError
 
 __all__ = [
@@ -83,7 +83,7 @@ class StreamSetup:
     warnings: list[str] = field(default_factory=list)
 
 
-class IldCommandClient:
+class IldCommandClient(Closeable):
     """One command connection to the sensor. Not thread-safe: one command at a time."""
 
     def __init__(self, host: str, port: int = 23, timeout_s: float = 1.0) -> None:
@@ -113,17 +113,8 @@ class IldCommandClient:
             self._sock.close()
             self._sock = None
 
-    def __enter__(self) -> IldCommandClient:
+    def _enter(self) -> None:
         self.connect()
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- protocol ----------------------------------------------------------------------
     def command(self, text: str) -> str:

@@ -47,12 +47,12 @@ import os
 import select
 import termios
 import time
-from types import TracebackType
 from typing import Any
 
 import numpy as np
 
 from drivers.ild_stream import CONN_ERROR, CONN_OK
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns as _clock_ns
 from rtctl.kernels.jit import io_kernel, kernel
@@ -474,7 +474,7 @@ def _check_baud(baud: int, measrate_hz: float) -> None:
         )
 
 
-class Rs422Port:
+class Rs422Port(Closeable):
     """The sensor's RS422 output on a serial port (USB adapter or UART), opened with
     pyserial, with its parse state; the rig's tick calls :func:`rs422_poll` on the same
     arrays and :meth:`fileno`.
@@ -586,14 +586,3 @@ class Rs422Port:
             with contextlib.suppress(OSError):  # a hung-up tty may refuse the final flush
                 self._port.close()
             self._port = None
-
-    def __enter__(self) -> Rs422Port:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -41,10 +41,10 @@ import struct
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from types import TracebackType
 
 import numpy as np
 
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns as _clock_ns
 from rtctl.kernels.jit import inline_kernel, io_kernel, kernel
@@ -672,7 +672,7 @@ _CONNECT_HINT = (
 )
 
 
-class StreamReader:
+class StreamReader(Closeable):
     """A connected measurement stream with its parse state, for tests, benches and
     ``rtctl probe``; the rig's tick calls :func:`stream_poll` on the same arrays."""
 
@@ -754,14 +754,3 @@ class StreamReader:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
-
-    def __enter__(self) -> StreamReader:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import itertools
 import time
-from types import TracebackType
 from typing import Any
 
 import msgpack
 import zmq
 
+from rtctl.closing import Closeable
 from rtctl.errors import CommandError, ConfigError, ServiceUnavailableError
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
 from rtctl.protocol.endpoints import default_endpoint
@@ -65,7 +65,7 @@ def check_request(cmd: str, args: dict[str, Any]) -> None:
             raise ConfigError(f"trajectory.{key}", f"{len(value)} {noun}: allowed at most {limit}")
 
 
-class Client:
+class Client(Closeable):
     """One connection (a DEALER socket, so a lost reply never wedges it)."""
 
     def __init__(
@@ -118,17 +118,6 @@ class Client:
 
     def close(self) -> None:
         self._sock.close(linger=0)
-
-    def __enter__(self) -> Client:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def _no_reply(self, attempts: int = 1) -> ServiceUnavailableError:
         tries = f" ({attempts} attempts)" if attempts > 1 else ""

@@ -1,21 +1,45 @@
-"""The one exception tree of rtctl.
+"""The one exception tree of rtctl: every exception class rtctl raises on purpose is
+defined here and nowhere else.
 
 Every error a user can cause derives from :class:`RtctlError`, so a caller (CLI, service,
-client) can catch one type and print a message that already says what to fix.
+client) can catch one type and print a message that already says what to fix::
+
+    RtctlError
+    |-- ConfigError (also ValueError)   a field out of its range; .field names it
+    |-- DriverError                     a backend cannot open, arm or drive; .hint
+    |   `-- SensorCommandError          the sensor refused a command; .code, .reply
+    |-- EngineError                     the engine used out of order
+    |-- SimulationError                 a run that cannot be evaluated as asked
+    |-- IdentificationError             no trustworthy model from the data
+    |-- CommandError                    a refused command; .code, .field (docs/protocol.md)
+    |-- ServiceUnavailableError         no daemon reply within the timeout
+    |-- AlreadyRunningError             another daemon holds the runtime directory
+    |-- TelemetryError                  a telemetry message off the protocol
+    |-- RecordError                     a record cannot be made, written or read
+    |-- MissingDependencyError          an optional package is needed
+    `-- PlotError                       a record cannot be plotted as asked
+
+Modules raise these and re-export the one they own (``rtctl.protocol.telemetry``
+exports ``TelemetryError``) so that callers import it from where they use the feature.
 """
 
 from __future__ import annotations
 
 __all__ = [
+    "AlreadyRunningError",
     "CommandError",
     "ConfigError",
     "DriverError",
     "EngineError",
     "IdentificationError",
+    "MissingDependencyError",
+    "PlotError",
+    "RecordError",
     "RtctlError",
     "SensorCommandError",
     "ServiceUnavailableError",
     "SimulationError",
+    "TelemetryError",
 ]
 
 
@@ -34,6 +58,11 @@ class ConfigError(RtctlError, ValueError):
         self.field = field
         self.reason = message
         super().__init__(f"{field}: {message}")
+
+
+class TelemetryError(RtctlError):
+    """A telemetry message does not follow docs/protocol.md (version, names, lengths), or
+    telemetry could not be received. The message says which part is wrong."""
 
 
 class SimulationError(RtctlError):
@@ -83,3 +112,19 @@ class IdentificationError(RtctlError):
     """An identification cannot give a trustworthy model: too little data, a response
     that never settled, a grid that cannot separate the parameters, or a safety stop.
     The message names the point or the parameter and what to change."""
+
+
+class RecordError(RtctlError):
+    """A record cannot be made, written or read; the message names the file."""
+
+
+class MissingDependencyError(RtctlError):
+    """An optional package (h5py, matplotlib) is needed and not installed."""
+
+
+class PlotError(RtctlError):
+    """A record cannot be plotted as asked (missing columns, wrong output suffix)."""
+
+
+class AlreadyRunningError(RtctlError):
+    """Another daemon holds the runtime directory's lock."""

@@ -16,9 +16,9 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from types import TracebackType
-from typing import Final, Protocol, Self, SupportsFloat
+from typing import Final, Protocol, SupportsFloat
 
+from rtctl.closing import Closeable
 from rtctl.errors import DriverError
 from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 
@@ -205,7 +205,7 @@ def load_emulator(library: Path) -> ctypes.CDLL:
     return lib
 
 
-class EmulatedDevice:
+class EmulatedDevice(Closeable):
     """One opened emulated card, for tests that need the beam's state or a fault.
 
     ``handle`` is the ``comedi_t *`` as an int, to pass to a binding under test.
@@ -239,14 +239,3 @@ class EmulatedDevice:
         if self._open:
             self._open = False
             self.lib.comedi_close(self.handle)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

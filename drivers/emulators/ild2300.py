@@ -31,10 +31,10 @@ import socket
 import threading
 import time
 from collections.abc import Callable
-from types import TracebackType
 
 from drivers.ild_commands import MEASRATES_KHZ, OUTADD_TOKENS, measrate_token
 from drivers.ild_stream import FrameLayout, encode_packet
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError
 from rtctl.rt.realtime import set_timer_slack
 
@@ -47,7 +47,7 @@ _MAX_SLEEP_S = 0.002  # the stream thread looks at requests at least this often
 _MAX_BATCH = 32  # packets built per pass: a late emulator still sees requests promptly
 
 
-class Ild2300Emulator:
+class Ild2300Emulator(Closeable):
     """An emulated ILD2300; ``start()`` it or use it as a context manager."""
 
     def __init__(
@@ -153,15 +153,10 @@ class Ild2300Emulator:
         for s in (*leftover, self._cmd_listener, self._data_listener, self._wake_r, self._wake_w):
             s.close()
 
-    def __enter__(self) -> Ild2300Emulator:
-        return self.start()
+    def _enter(self) -> None:
+        self.start()
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def close(self) -> None:
         self.stop()
 
     # -- properties --------------------------------------------------------------------

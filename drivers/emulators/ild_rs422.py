@@ -27,9 +27,9 @@ import threading
 import time
 import tty
 from collections.abc import Callable
-from types import TracebackType
 
 from drivers.ild_rs422 import encode_frame, encode_value
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError
 from rtctl.rt.realtime import set_timer_slack
 
@@ -42,7 +42,7 @@ _MAX_VALUES_PER_WRITE = 64  # a late writer still sees requests promptly
 _PEAK_BEFORE, _PEAK_BEHIND, _NOT_CALCULABLE = 262077, 262078, 262080
 
 
-class Ild2300Rs422Emulator:
+class Ild2300Rs422Emulator(Closeable):
     """An emulated ILD2300 sending distances over a pty; ``start()`` it or use it as a
     context manager. ``position_mm(t_s)`` gives the distance from the start of the
     measuring range at ``t_s`` seconds after start (default: mid-range)."""
@@ -106,16 +106,8 @@ class Ild2300Rs422Emulator:
         os.close(self._master)
         os.close(self._slave)
 
-    def __enter__(self) -> Ild2300Rs422Emulator:
-        return self.start()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
+    def _enter(self) -> None:
+        self.start()
 
     # -- properties --------------------------------------------------------------------
     @property

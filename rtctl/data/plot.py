@@ -23,16 +23,12 @@ from typing import Any
 import numpy as np
 
 from rtctl.data.record import load_record, require_optional
-from rtctl.errors import RtctlError
+from rtctl.errors import PlotError, RtctlError
 
 __all__ = ["PlotError", "plot_record"]
 
 ZOOM_PERIODS = 5
 _MIN_SAMPLES_PER_PERIOD = 8  # below this the record cannot show the waveform (decimated)
-
-
-class PlotError(RtctlError):
-    """A record cannot be plotted as asked (missing columns, wrong output suffix)."""
 
 
 @dataclass(frozen=True)

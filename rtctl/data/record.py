@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from rtctl.errors import RtctlError
+from rtctl.errors import MissingDependencyError, RecordError
 from rtctl.protocol.telemetry import (
     BATCH_TOPICS,
     COLUMNS,
@@ -53,14 +53,6 @@ __all__ = [
 RECORD_FORMAT = "rtctl-telemetry-record"
 SUFFIXES = {".npz": "npz", ".h5": "hdf5", ".hdf5": "hdf5"}
 _META_KEY = "meta_json"
-
-
-class RecordError(RtctlError):
-    """A record cannot be made, written or read; the message names the file."""
-
-
-class MissingDependencyError(RtctlError):
-    """An optional package (h5py, matplotlib) is needed and not installed."""
 
 
 def require_optional(module: str, extra: str, purpose: str) -> Any:

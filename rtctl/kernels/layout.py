@@ -278,6 +278,14 @@ TEL_LATE_NS = 8  # wake-up lateness, ns
 TEL_FLAGS = 9  # F_* | status << 8 | trip reason << 16 | mode << 24 | armed << 26
 TEL_SIZE = 10
 
+# The TEL_FLAGS word: F_* in bits 0-7, then these fields (rtctl.protocol.codes unpacks them).
+FW_STATUS_SHIFT = 8  # DS_*, 8 bits
+FW_TRIP_SHIFT = 16  # TRIP_*, 8 bits
+FW_MODE_SHIFT = 24  # MODE_*, 2 bits
+FW_ARMED_SHIFT = 26  # 1 bit
+FW_BYTE_MASK = 0xFF
+FW_MODE_MASK = 0x3
+
 # Operating modes (what the loop outputs while armed and not tripped).
 MODE_OFF = 0  # the safe value; the observer keeps running so a switch is bumpless
 MODE_OPEN_LOOP = 1  # the voltage reference (identification, tests)

@@ -85,6 +85,10 @@ from rtctl.kernels.layout import (
     F_BAD_STATE,
     F_CLAMPED,
     F_SLEWED,
+    FW_ARMED_SHIFT,
+    FW_MODE_SHIFT,
+    FW_STATUS_SHIFT,
+    FW_TRIP_SHIFT,
     LOOP_RUNNING,
     LOOP_STOPPED,
     LOOP_TRIPPED,
@@ -672,10 +676,10 @@ def paced_loop(
             ring_rows[idx, TEL_LATE_NS] = wake_late
             ring_rows[idx, TEL_FLAGS] = (
                 flags
-                | (status << 8)
-                | (ctl[CTL_TRIP_REASON] << 16)
-                | (mode << 24)
-                | ((1 if armed else 0) << 26)
+                | (status << FW_STATUS_SHIFT)
+                | (ctl[CTL_TRIP_REASON] << FW_TRIP_SHIFT)
+                | (mode << FW_MODE_SHIFT)
+                | ((1 if armed else 0) << FW_ARMED_SHIFT)
             )
             ring_commit(ring_ctrl)
         tick += 1

@@ -17,23 +17,21 @@ import os
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Any, NamedTuple
+from typing import Any
 
 import msgpack
 import numpy as np
 import zmq
 
-from rtctl.errors import RtctlError
+from rtctl.closing import Closeable
+from rtctl.errors import TelemetryError
 from rtctl.kernels.layout import (
-    DS_HELD,
-    DS_NO_DATA,
-    DS_OK,
-    DS_SENSOR_ERROR,
-    DS_WRITE_FAILED,
-    MODE_CLOSED_LOOP,
-    MODE_OFF,
-    MODE_OPEN_LOOP,
+    FW_ARMED_SHIFT,
+    FW_BYTE_MASK,
+    FW_MODE_MASK,
+    FW_MODE_SHIFT,
+    FW_STATUS_SHIFT,
+    FW_TRIP_SHIFT,
     TEL_FLAGS,
     TEL_LATE_NS,
     TEL_S,
@@ -45,7 +43,14 @@ from rtctl.kernels.layout import (
     TEL_V_HAT,
     TEL_XD,
     TEL_Y,
-    TRIP_NAMES,
+)
+from rtctl.protocol.codes import (
+    PROTOCOL_VERSION,
+    FlagFields,
+    mode_name,
+    status_name,
+    trip_name,
+    unpack_flags,
 )
 from rtctl.protocol.endpoints import TELEMETRY_ENV, default_endpoint, runtime_dir
 
@@ -77,7 +82,6 @@ __all__ = [
     "unpack_flags",
 ]
 
-PROTOCOL_VERSION = 1
 TOPICS = ("samples", "decimated", "stats", "event")
 BATCH_TOPICS = ("samples", "decimated")
 
@@ -115,70 +119,12 @@ UNITS: dict[str, str] = {
 # enough to ride out a consumer's pause (a redraw, a file write) without a gap.
 RCVHWM = 2000
 
-_STATUS_SHIFT = 8
-_TRIP_SHIFT = 16
-_MODE_SHIFT = 24
-_ARMED_SHIFT = 26
-_MODE_NAMES = {MODE_OFF: "off", MODE_OPEN_LOOP: "open_loop", MODE_CLOSED_LOOP: "closed_loop"}
-_STATUS_NAMES = {
-    DS_OK: "ok",
-    DS_NO_DATA: "no data",
-    DS_SENSOR_ERROR: "sensor error",
-    DS_WRITE_FAILED: "write failed",
-    DS_HELD: "held",
-}
-
-
-class TelemetryError(RtctlError):
-    """A telemetry message does not follow docs/protocol.md (version, names, lengths), or
-    telemetry could not be received. The message says which part is wrong."""
-
 
 def telemetry_endpoint(explicit: str | None = None) -> str:
     """The endpoint a client subscribes to: ``explicit``, else $RTCTL_TELEMETRY, else the
     daemon's default (:func:`default_endpoint`), so a client finds a default daemon with
     no option at all."""
     return explicit or os.environ.get(TELEMETRY_ENV) or default_endpoint("telemetry")
-
-
-# --- flags ------------------------------------------------------------------------------
-
-
-class FlagFields(NamedTuple):
-    """One row's ``flags`` word, unpacked."""
-
-    control: int  # F_* bits
-    status: int  # DS_*
-    trip: int  # TRIP_*
-    mode: int  # MODE_*
-    armed: bool
-
-
-def unpack_flags(flags: int) -> FlagFields:
-    """The fields of one ``flags`` value (see UNITS["flags"])."""
-    f = int(flags)
-    return FlagFields(
-        f & 0xFF,
-        (f >> _STATUS_SHIFT) & 0xFF,
-        (f >> _TRIP_SHIFT) & 0xFF,
-        (f >> _MODE_SHIFT) & 0x3,
-        bool((f >> _ARMED_SHIFT) & 1),
-    )
-
-
-def trip_name(code: int) -> str:
-    """TRIP_NAMES entry of a trip reason code (the code itself if unknown)."""
-    return TRIP_NAMES[code] if 0 <= code < len(TRIP_NAMES) else f"trip {code}"
-
-
-def mode_name(code: int) -> str:
-    """The protocol's name of a MODE_* code (``off``, ``open_loop``, ``closed_loop``)."""
-    return _MODE_NAMES.get(code, f"mode {code}")
-
-
-def status_name(code: int) -> str:
-    """A readable name of a driver status DS_* code."""
-    return _STATUS_NAMES.get(code, f"status {code}")
 
 
 # --- batches ----------------------------------------------------------------------------
@@ -209,23 +155,23 @@ class TelemetryBatch:
 
     def control_flags(self) -> np.ndarray:
         """F_* bits of every row (bad sample, bad state, clamped, slewed)."""
-        return self.flags & 0xFF
+        return self.flags & FW_BYTE_MASK
 
     def driver_status(self) -> np.ndarray:
         """DS_* driver status of every row."""
-        return (self.flags >> _STATUS_SHIFT) & 0xFF
+        return (self.flags >> FW_STATUS_SHIFT) & FW_BYTE_MASK
 
     def trip_reason(self) -> np.ndarray:
         """TRIP_* of every row (0: not tripped); names in TRIP_NAMES."""
-        return (self.flags >> _TRIP_SHIFT) & 0xFF
+        return (self.flags >> FW_TRIP_SHIFT) & FW_BYTE_MASK
 
     def mode(self) -> np.ndarray:
         """MODE_* of every row."""
-        return (self.flags >> _MODE_SHIFT) & 0x3
+        return (self.flags >> FW_MODE_SHIFT) & FW_MODE_MASK
 
     def armed(self) -> np.ndarray:
         """True where the loop was armed."""
-        return ((self.flags >> _ARMED_SHIFT) & 1).astype(bool)
+        return ((self.flags >> FW_ARMED_SHIFT) & 1).astype(bool)
 
     def rows(self) -> np.ndarray:
         """The batch as float64 ring rows (n, TEL_SIZE), the layout the engine writes."""
@@ -414,7 +360,7 @@ class SeqTracker:
 Message = tuple[str, TelemetryBatch | dict[str, Any]]
 
 
-class Subscriber:
+class Subscriber(Closeable):
     """A SUB socket on the daemon's telemetry, decoding and gap-counting what it receives.
 
     Use as a context manager. PUB/SUB has a slow-joiner window: messages published before
@@ -515,14 +461,3 @@ class Subscriber:
         if not self.closed:
             self._sock.close(linger=0)
             self.closed = True
-
-    def __enter__(self) -> Subscriber:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

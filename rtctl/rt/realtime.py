@@ -25,8 +25,8 @@ import resource
 import struct
 import threading
 from dataclasses import dataclass, field
-from types import TracebackType
 
+from rtctl.closing import Closeable
 from rtctl.errors import ConfigError
 from rtctl.schema import flag, int_list, num
 
@@ -224,7 +224,7 @@ def set_timer_slack(ns: int) -> SetupResult:
     return SetupResult("timer_slack", True, f"{got} ns")
 
 
-class CpuDmaLatency:
+class CpuDmaLatency(Closeable):
     """An open /dev/cpu_dma_latency request: deep CPU idle states stay off while it is open.
 
     The kernel drops the request when the file is closed, so this object owns the file:
@@ -242,17 +242,6 @@ class CpuDmaLatency:
     def close(self) -> None:
         """Withdraw the request (idempotent)."""
         self._file.close()
-
-    def __enter__(self) -> CpuDmaLatency:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 def hold_cpu_dma_latency(

@@ -42,7 +42,7 @@ import zmq
 from rtctl.config import RtctlConfig
 from rtctl.driver.base import Driver
 from rtctl.engine.engine import Engine
-from rtctl.errors import ConfigError, DriverError, EngineError, RtctlError
+from rtctl.errors import AlreadyRunningError, ConfigError, DriverError, EngineError
 from rtctl.kernels.layout import LP_SAFE_V
 from rtctl.protocol.endpoints import check_runtime_dir, ipc_path, remove_stale_sockets, runtime_dir
 from rtctl.service.sdnotify import Heartbeat, Notifier
@@ -59,10 +59,6 @@ _log = logging.getLogger("rtctl.daemon")
 _margin_log = logging.getLogger("rtctl.margins")
 _STATUS_PERIOD_S = 1.0
 LOCK_NAME = "rtctl.lock"
-
-
-class AlreadyRunningError(RtctlError):
-    """Another daemon holds the runtime directory's lock."""
 
 
 class InstanceLock:
