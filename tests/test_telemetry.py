@@ -27,23 +27,8 @@ from rtctl.cli.monitor import monitor
 from rtctl.cli.telemetry import HANDLERS, add_parsers, cmd_monitor, cmd_plot, cmd_record
 from rtctl.data.record import RecordError, load_record, record, write_record
 from rtctl.errors import RtctlError
-from rtctl.kernels.layout import (
-    DS_NO_DATA,
-    F_CLAMPED,
-    MODE_CLOSED_LOOP,
-    TEL_FLAGS,
-    TEL_LATE_NS,
-    TEL_S,
-    TEL_SEQ,
-    TEL_SIZE,
-    TEL_SLOT,
-    TEL_T,
-    TEL_U,
-    TEL_V_HAT,
-    TEL_XD,
-    TEL_Y,
-    TRIP_POSITION,
-)
+from rtctl.kernels.layout import TEL_SIZE
+from rtctl.protocol.codes import COLUMN_INDEX, DriverStatus, Flag, Mode, Trip
 from rtctl.protocol.telemetry import (
     COLUMNS,
     INT_COLUMNS,
@@ -67,6 +52,9 @@ from rtctl.protocol.telemetry import (
 DT = 5e-5
 AMP_M = 20e-6
 W = 2500.0
+F_CLAMPED, DS_NO_DATA = int(Flag.CLAMPED), int(DriverStatus.NO_DATA)
+MODE_CLOSED_LOOP, TRIP_POSITION = int(Mode.CLOSED_LOOP), int(Trip.POSITION)
+# The documented layout, written out (rtctl.protocol.codes.pack_flags is checked against it).
 FLAGS = F_CLAMPED | (DS_NO_DATA << 8) | (MODE_CLOSED_LOOP << 24) | (1 << 26)
 TRAJECTORY = {"kind": "sine", "amplitude_um": 20.0, "freq_rad_s": W, "ramp_s": 0.01}
 STATUS = {
@@ -78,6 +66,7 @@ STATUS = {
     "trajectory": TRAJECTORY,
 }
 STATS = {"late_p99_us": 44.8, "late_max_us": 7490.0, "missed": 12, "skipped_slots": 3}
+COUNTERS = {"published_rows": 0, "dropped_messages": 0, "ring_dropped": 0}
 TIMEOUT_S = 5.0
 
 
@@ -86,16 +75,21 @@ def ring_rows(seq0: int, n: int, stride: int = 1) -> np.ndarray:
     rows = np.zeros((n, TEL_SIZE))
     seq = seq0 + stride * np.arange(n)
     t = seq * DT
-    rows[:, TEL_SEQ] = seq
-    rows[:, TEL_SLOT] = seq + 7
-    rows[:, TEL_T] = t
-    rows[:, TEL_XD] = AMP_M * np.sin(W * t)
-    rows[:, TEL_Y] = rows[:, TEL_XD] + 40e-9 * np.sin(3 * W * t)
-    rows[:, TEL_V_HAT] = AMP_M * W * np.cos(W * t)
-    rows[:, TEL_U] = 3.0 * np.sin(W * t + 0.3)
-    rows[:, TEL_S] = 1e-4 * np.cos(5 * W * t)
-    rows[:, TEL_LATE_NS] = 1000.0 + (seq % 17) * 250.0
-    rows[:, TEL_FLAGS] = FLAGS
+    xd = AMP_M * np.sin(W * t)
+    values = {
+        "seq": seq,
+        "slot": seq + 7,
+        "t_s": t,
+        "xd_m": xd,
+        "y_m": xd + 40e-9 * np.sin(3 * W * t),
+        "v_hat_m_s": AMP_M * W * np.cos(W * t),
+        "u_v": 3.0 * np.sin(W * t + 0.3),
+        "s_m_s": 1e-4 * np.cos(5 * W * t),
+        "late_ns": 1000.0 + (seq % 17) * 250.0,
+        "flags": FLAGS,
+    }
+    for name, value in values.items():
+        rows[:, COLUMN_INDEX[name]] = value
     return rows
 
 
@@ -113,11 +107,12 @@ def test_columns_are_the_documented_names_in_ring_order() -> None:
 
 def test_round_trip_is_bit_exact() -> None:
     rows = ring_rows(1000, 257)
-    rows[3, TEL_Y] = np.nan
-    rows[4, TEL_U] = -0.0
-    rows[5, TEL_S] = np.inf
-    rows[6, TEL_V_HAT] = 5e-324  # subnormal
-    rows[7, TEL_Y] = np.frombuffer(np.uint64(0x7FF8_0000_DEAD_BEEF).tobytes(), "<f8")[0]
+    rows[3, COLUMN_INDEX["y_m"]] = np.nan
+    rows[4, COLUMN_INDEX["u_v"]] = -0.0
+    rows[5, COLUMN_INDEX["s_m_s"]] = np.inf
+    rows[6, COLUMN_INDEX["v_hat_m_s"]] = 5e-324  # subnormal
+    payload_nan = np.frombuffer(np.uint64(0x7FF8_0000_DEAD_BEEF).tobytes(), "<f8")[0]
+    rows[7, COLUMN_INDEX["y_m"]] = payload_nan
     body = encode_batch(rows)
     batch = decode_batch(body)
     assert batch.seq0 == 1000 and batch.n == 257
@@ -128,13 +123,13 @@ def test_round_trip_is_bit_exact() -> None:
     # The body is exactly the documented map, columns as raw little-endian bytes.
     doc = msgpack.unpackb(body, raw=False)
     assert set(doc) == {"v", "seq0", "n", "columns"} and doc["v"] == 1
-    assert doc["columns"]["y_m"] == rows[:, TEL_Y].astype("<f8").tobytes()
+    assert doc["columns"]["y_m"] == rows[:, COLUMN_INDEX["y_m"]].astype("<f8").tobytes()
     assert np.frombuffer(doc["columns"]["seq"], "<i8")[0] == 1000
 
 
 def test_flags_unpack_into_their_fields() -> None:
     rows = ring_rows(0, 4)
-    rows[2, TEL_FLAGS] = TRIP_POSITION << 16
+    rows[2, COLUMN_INDEX["flags"]] = TRIP_POSITION << 16
     batch = decode_batch(encode_batch(rows))
     assert batch.control_flags().tolist() == [F_CLAMPED, F_CLAMPED, 0, F_CLAMPED]
     assert batch.driver_status().tolist() == [DS_NO_DATA, DS_NO_DATA, 0, DS_NO_DATA]
@@ -203,12 +198,13 @@ def test_encode_refuses_what_is_not_ring_rows() -> None:
 
 
 def test_stats_and_event_messages() -> None:
-    doc = decode_message("stats", encode_stats(STATUS, STATS))
+    doc = decode_message("stats", encode_stats({**STATUS, "stats": STATS}, COUNTERS))
     assert isinstance(doc, dict)
+    assert list(doc)[:2] == ["v", "state"] and doc["telemetry"] == COUNTERS  # as documented
     st = status_of(doc)
-    assert st["mode"] == "closed_loop" and st["stats"]["missed"] == 12
-    flat = {"v": 1, **STATUS, "stats": STATS}  # status fields at the top level
-    assert status_of(flat)["trip"]["reason"] == "none" and "v" not in status_of(flat)
+    assert st["mode"] == "closed_loop" and st["stats"]["missed"] == 12 and "v" not in st
+    nested = {"v": 1, "status": STATUS, "stats": STATS}  # an older publisher's layout
+    assert status_of(nested)["trip"]["reason"] == "none" and status_of(nested)["stats"] == STATS
     ev = decode_message("event", encode_event("trip", 42, {"reason": "overrun"}))
     assert isinstance(ev, dict) and ev["kind"] == "trip" and ev["tick"] == 42
     with pytest.raises(TelemetryError, match="'kind' must be a string"):
@@ -277,7 +273,7 @@ class FakePublisher:
     def handshake(self) -> None:
         """Repeat a stats message until the subscriber has seen one (at most ~5 s)."""
         for _ in range(500):
-            self.send("stats", encode_stats(STATUS, STATS))
+            self.send("stats", encode_stats({**STATUS, "stats": STATS}, COUNTERS))
             if self.seen.wait(0.01):
                 return
         raise AssertionError("the subscriber never received the handshake")
@@ -287,10 +283,10 @@ class FakePublisher:
         seq = 0
         for i in range(4000):
             if i % 10 == 0:
-                self.send("stats", encode_stats({**STATUS, "tick": seq}, STATS))
+                self.send("stats", encode_stats({**STATUS, "tick": seq, "stats": STATS}, COUNTERS))
             rows = ring_rows(seq, batch_rows)
             self.send("samples", encode_batch(rows))
-            keep = rows[:, TEL_SEQ].astype(np.int64) % decimation == 0
+            keep = rows[:, COLUMN_INDEX["seq"]].astype(np.int64) % decimation == 0
             if keep.any():
                 self.send("decimated", encode_batch(rows[keep]))
             self.sent_batches += 1
@@ -387,8 +383,8 @@ def test_record_writes_every_column_with_metadata(
     seq = columns["seq"]
     assert seq.size == summary.rows and np.all(np.diff(seq) == 1)
     expected = ring_rows(int(seq[0]), seq.size)
-    assert np.array_equal(columns["y_m"], expected[:, TEL_Y])
-    assert np.array_equal(columns["flags"], expected[:, TEL_FLAGS].astype(np.int64))
+    assert np.array_equal(columns["y_m"], expected[:, COLUMN_INDEX["y_m"]])
+    assert np.array_equal(columns["flags"], expected[:, COLUMN_INDEX["flags"]].astype(np.int64))
     assert meta["config"] == meta_in["config"] and meta["note"] == "bench 3"
     assert meta["rows"] == summary.rows and meta["gaps"] == 0 and meta["topic"] == "samples"
     assert meta["units"]["u_v"] == "V" and meta["units"]["v_hat_m_s"] == "m/s"

@@ -1,6 +1,6 @@
 """Every code that crosses the wire, named once: the protocol version, the loop's modes,
-trip reasons, driver status codes, control flags and the layout of the telemetry
-``flags`` word.
+trip reasons, driver status codes, control flags, the layout of the telemetry
+``flags`` word and the columns of a telemetry row.
 
 The compiled loop needs plain integers (rtctl.kernels.layout holds them: numba freezes
 them as constants); everything above the kernels reads them through the enums here, so
@@ -11,11 +11,15 @@ client, the telemetry decoder and the CLI alike. Pure Python: nothing here impor
 from __future__ import annotations
 
 from enum import IntEnum, IntFlag
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from rtctl.kernels import layout
 
 __all__ = [
+    "COLUMNS",
+    "COLUMN_INDEX",
+    "FLAGS_LAYOUT",
+    "INT_COLUMNS",
     "MODE_NAMES",
     "PROTOCOL_VERSION",
     "TRIP_NAMES",
@@ -24,6 +28,11 @@ __all__ = [
     "FlagFields",
     "Mode",
     "Trip",
+    "flags_armed",
+    "flags_control",
+    "flags_mode",
+    "flags_status",
+    "flags_trip",
     "mode_code",
     "mode_name",
     "pack_flags",
@@ -121,16 +130,70 @@ def pack_flags(control: int, status: int, trip: int, mode: int, armed: bool) -> 
     )
 
 
+# The fields of ``flags`` values: each takes an int or an integer numpy array (a
+# telemetry column) and returns the same kind, so a column is unpacked without a loop.
+def flags_control(flags: Any) -> Any:
+    """The Flag bits (bad sample, bad state, clamped, slewed)."""
+    return flags & layout.FW_BYTE_MASK
+
+
+def flags_status(flags: Any) -> Any:
+    """The DriverStatus code."""
+    return (flags >> layout.FW_STATUS_SHIFT) & layout.FW_BYTE_MASK
+
+
+def flags_trip(flags: Any) -> Any:
+    """The Trip code (0: not tripped)."""
+    return (flags >> layout.FW_TRIP_SHIFT) & layout.FW_BYTE_MASK
+
+
+def flags_mode(flags: Any) -> Any:
+    """The Mode code."""
+    return (flags >> layout.FW_MODE_SHIFT) & layout.FW_MODE_MASK
+
+
+def flags_armed(flags: Any) -> Any:
+    """1 where the loop was armed, else 0."""
+    return (flags >> layout.FW_ARMED_SHIFT) & 1
+
+
 def unpack_flags(flags: int) -> FlagFields:
     """The fields of one ``flags`` value (docs/protocol.md, "The flags word")."""
     f = int(flags)
     return FlagFields(
-        f & layout.FW_BYTE_MASK,
-        (f >> layout.FW_STATUS_SHIFT) & layout.FW_BYTE_MASK,
-        (f >> layout.FW_TRIP_SHIFT) & layout.FW_BYTE_MASK,
-        (f >> layout.FW_MODE_SHIFT) & layout.FW_MODE_MASK,
-        bool((f >> layout.FW_ARMED_SHIFT) & 1),
+        flags_control(f), flags_status(f), flags_trip(f), flags_mode(f), bool(flags_armed(f))
     )
+
+
+def _bits(shift: int, mask: int) -> str:
+    top = shift + mask.bit_length() - 1
+    return f"{shift}-{top}" if top > shift else str(shift)
+
+
+FLAGS_LAYOUT = (
+    f"F_* {_bits(0, layout.FW_BYTE_MASK)}, driver status "
+    f"{_bits(layout.FW_STATUS_SHIFT, layout.FW_BYTE_MASK)}, trip reason "
+    f"{_bits(layout.FW_TRIP_SHIFT, layout.FW_BYTE_MASK)}, mode "
+    f"{_bits(layout.FW_MODE_SHIFT, layout.FW_MODE_MASK)}, armed {_bits(layout.FW_ARMED_SHIFT, 1)}"
+)
+"""Where each field of ``flags`` sits, in words (the ``flags`` column's unit)."""
+
+# The wire name of every column of a telemetry row (rtctl.kernels.layout's TEL_*);
+# COLUMNS is in ring order.
+COLUMN_INDEX: dict[str, int] = {
+    "seq": layout.TEL_SEQ,
+    "slot": layout.TEL_SLOT,
+    "t_s": layout.TEL_T,
+    "y_m": layout.TEL_Y,
+    "xd_m": layout.TEL_XD,
+    "v_hat_m_s": layout.TEL_V_HAT,
+    "u_v": layout.TEL_U,
+    "s_m_s": layout.TEL_S,
+    "late_ns": layout.TEL_LATE_NS,
+    "flags": layout.TEL_FLAGS,
+}
+COLUMNS: tuple[str, ...] = tuple(sorted(COLUMN_INDEX, key=COLUMN_INDEX.__getitem__))
+INT_COLUMNS = frozenset({"seq", "slot", "flags"})  # "<i8" on the wire; the rest "<f8"
 
 
 def trip_name(code: int) -> str:

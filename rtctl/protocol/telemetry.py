@@ -3,7 +3,9 @@
 The daemon's publisher turns ring rows into ``samples``/``decimated`` bodies with
 :func:`encode_batch`; every consumer (``rtctl monitor``, ``rtctl record``, tests, user
 scripts) reads them back with :func:`decode_batch` or :class:`Subscriber`. Keeping both
-directions in one module is what keeps them in agreement.
+directions in one module is what keeps them in agreement. The ``stats`` and ``event``
+bodies, the msgpack settings and the version check are rtctl.protocol.codec's (re-exported
+here); the column names and the ``flags`` word are rtctl.protocol.codes'.
 
 Columns travel as raw little-endian bytes, never as msgpack lists: a 10 ms batch at
 20 kHz is 200 rows x 10 columns, and packing 2000 Python floats per batch would cost the
@@ -19,34 +21,32 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-import msgpack
 import numpy as np
 import zmq
 
 from rtctl.closing import Closeable
 from rtctl.errors import TelemetryError
-from rtctl.kernels.layout import (
-    FW_ARMED_SHIFT,
-    FW_BYTE_MASK,
-    FW_MODE_MASK,
-    FW_MODE_SHIFT,
-    FW_STATUS_SHIFT,
-    FW_TRIP_SHIFT,
-    TEL_FLAGS,
-    TEL_LATE_NS,
-    TEL_S,
-    TEL_SEQ,
-    TEL_SIZE,
-    TEL_SLOT,
-    TEL_T,
-    TEL_U,
-    TEL_V_HAT,
-    TEL_XD,
-    TEL_Y,
+from rtctl.kernels.layout import TEL_SEQ, TEL_SIZE
+from rtctl.protocol.codec import (
+    decode_event,
+    decode_map,
+    encode_event,
+    encode_stats,
+    int_field,
+    pack,
 )
 from rtctl.protocol.codes import (
+    COLUMN_INDEX,
+    COLUMNS,
+    FLAGS_LAYOUT,
+    INT_COLUMNS,
     PROTOCOL_VERSION,
     FlagFields,
+    flags_armed,
+    flags_control,
+    flags_mode,
+    flags_status,
+    flags_trip,
     mode_name,
     status_name,
     trip_name,
@@ -85,21 +85,6 @@ __all__ = [
 TOPICS = ("samples", "decimated", "stats", "event")
 BATCH_TOPICS = ("samples", "decimated")
 
-# Wire name of every TEL_* column of a ring row; COLUMNS is in ring order.
-_COLUMN_INDEX = {
-    "seq": TEL_SEQ,
-    "slot": TEL_SLOT,
-    "t_s": TEL_T,
-    "y_m": TEL_Y,
-    "xd_m": TEL_XD,
-    "v_hat_m_s": TEL_V_HAT,
-    "u_v": TEL_U,
-    "s_m_s": TEL_S,
-    "late_ns": TEL_LATE_NS,
-    "flags": TEL_FLAGS,
-}
-COLUMNS: tuple[str, ...] = tuple(sorted(_COLUMN_INDEX, key=_COLUMN_INDEX.__getitem__))
-INT_COLUMNS = frozenset({"seq", "slot", "flags"})  # "<i8" on the wire; the rest "<f8"
 _DTYPES = {name: np.dtype("<i8" if name in INT_COLUMNS else "<f8") for name in COLUMNS}
 UNITS: dict[str, str] = {
     "seq": "tick",
@@ -111,7 +96,7 @@ UNITS: dict[str, str] = {
     "u_v": "V",
     "s_m_s": "m/s",
     "late_ns": "ns",
-    "flags": "bits: F_* 0-7, driver status 8-15, trip reason 16-23, mode 24-25, armed 26",
+    "flags": f"bits: {FLAGS_LAYOUT}",
 }
 
 # A full-rate subscriber gets ~100 samples + ~100 decimated messages a second (about
@@ -154,29 +139,34 @@ class TelemetryBatch:
         return self.columns["flags"]
 
     def control_flags(self) -> np.ndarray:
-        """F_* bits of every row (bad sample, bad state, clamped, slewed)."""
-        return self.flags & FW_BYTE_MASK
+        """Flag bits of every row (bad sample, bad state, clamped, slewed)."""
+        out: np.ndarray = flags_control(self.flags)
+        return out
 
     def driver_status(self) -> np.ndarray:
-        """DS_* driver status of every row."""
-        return (self.flags >> FW_STATUS_SHIFT) & FW_BYTE_MASK
+        """DriverStatus of every row."""
+        out: np.ndarray = flags_status(self.flags)
+        return out
 
     def trip_reason(self) -> np.ndarray:
-        """TRIP_* of every row (0: not tripped); names in TRIP_NAMES."""
-        return (self.flags >> FW_TRIP_SHIFT) & FW_BYTE_MASK
+        """Trip of every row (0: not tripped); names in TRIP_NAMES."""
+        out: np.ndarray = flags_trip(self.flags)
+        return out
 
     def mode(self) -> np.ndarray:
-        """MODE_* of every row."""
-        return (self.flags >> FW_MODE_SHIFT) & FW_MODE_MASK
+        """Mode of every row."""
+        out: np.ndarray = flags_mode(self.flags)
+        return out
 
     def armed(self) -> np.ndarray:
         """True where the loop was armed."""
-        return ((self.flags >> FW_ARMED_SHIFT) & 1).astype(bool)
+        out: np.ndarray = flags_armed(self.flags).astype(bool)
+        return out
 
     def rows(self) -> np.ndarray:
         """The batch as float64 ring rows (n, TEL_SIZE), the layout the engine writes."""
         out = np.empty((self.n, TEL_SIZE))
-        for name, idx in _COLUMN_INDEX.items():
+        for name, idx in COLUMN_INDEX.items():
             out[:, idx] = self.columns[name]
         return out
 
@@ -198,46 +188,18 @@ def encode_batch(rows: np.ndarray) -> bytes:
     by_column = np.array(rows.T, dtype="<f8", order="C")
     cols = {
         name: (by_column[idx].astype("<i8") if name in INT_COLUMNS else by_column[idx]).tobytes()
-        for name, idx in _COLUMN_INDEX.items()
+        for name, idx in COLUMN_INDEX.items()
     }
-    body = {"v": PROTOCOL_VERSION, "seq0": int(rows[0, TEL_SEQ]), "n": n, "columns": cols}
-    out: bytes = msgpack.packb(body, use_bin_type=True)
-    return out
-
-
-def _unpack(body: bytes, what: str) -> dict[str, Any]:
-    if not isinstance(body, bytes | bytearray | memoryview):
-        raise TelemetryError(f"{what}: expected bytes, got {type(body).__name__}")
-    try:
-        doc = msgpack.unpackb(body, raw=False, strict_map_key=True)
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise TelemetryError(f"{what}: not a msgpack body ({type(exc).__name__}: {exc})") from None
-    if not isinstance(doc, dict):
-        raise TelemetryError(f"{what}: expected a msgpack map, got {type(doc).__name__}")
-    v = doc.get("v")
-    if type(v) is not int or v != PROTOCOL_VERSION:
-        raise TelemetryError(
-            f"{what}: protocol version v={v!r}, this client speaks v={PROTOCOL_VERSION}"
-        )
-    return doc
-
-
-def _int_field(doc: Mapping[str, Any], key: str, what: str, minimum: int | None = None) -> int:
-    value = doc.get(key)
-    if type(value) is not int:
-        raise TelemetryError(f"{what}: {key!r} must be an integer, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise TelemetryError(f"{what}: {key!r} must be >= {minimum}, got {value}")
-    return value
+    return pack({"v": PROTOCOL_VERSION, "seq0": int(rows[0, TEL_SEQ]), "n": n, "columns": cols})
 
 
 def decode_batch(body: bytes, topic: str = "samples") -> TelemetryBatch:
     """The columns of a ``samples``/``decimated`` body, validated: v == 1, exactly the
     documented column names, each ``n`` values long, and ``seq[0] == seq0``."""
     what = f"telemetry {topic!r} message"
-    doc = _unpack(body, what)
-    seq0 = _int_field(doc, "seq0", what)
-    n = _int_field(doc, "n", what, minimum=0)
+    doc = decode_map(body, what)
+    seq0 = int_field(doc, "seq0", what)
+    n = int_field(doc, "n", what, minimum=0)
     raw = doc.get("columns")
     if not isinstance(raw, dict):
         raise TelemetryError(f"{what}: 'columns' must be a map, got {type(raw).__name__}")
@@ -274,22 +236,15 @@ def decode_message(topic: str, body: bytes) -> TelemetryBatch | dict[str, Any]:
     if topic not in TOPICS:
         raise TelemetryError(f"unknown telemetry topic {topic!r}; expected one of {list(TOPICS)}")
     what = f"telemetry {topic!r} message"
-    doc = _unpack(body, what)
-    if topic == "event":
-        if not isinstance(doc.get("kind"), str):
-            raise TelemetryError(f"{what}: 'kind' must be a string, got {doc.get('kind')!r}")
-        _int_field(doc, "tick", what)
-        if not isinstance(doc.setdefault("detail", {}), dict):
-            raise TelemetryError(f"{what}: 'detail' must be a map")
-    return doc
+    return decode_event(body, what) if topic == "event" else decode_map(body, what)
 
 
 def status_of(stats_body: Mapping[str, Any]) -> dict[str, Any]:
     """The status map of a ``stats`` message.
 
-    docs/protocol.md nests it (``{"v", "status": {...}, "stats": {...}}``); a publisher
-    may also put the status fields at the top level with ``stats`` beside them. Both read
-    the same here, so consumers need not care.
+    docs/protocol.md (and encode_stats) put the status fields at the top level, with the
+    publisher's ``telemetry`` counters beside them; a map nesting them as ``status`` (with
+    ``stats`` beside it) reads the same here, so consumers need not care.
     """
     inner = stats_body.get("status")
     status = dict(inner) if isinstance(inner, Mapping) else dict(stats_body)
@@ -297,20 +252,6 @@ def status_of(stats_body: Mapping[str, Any]) -> dict[str, Any]:
         status["stats"] = stats_body["stats"]
     status.pop("v", None)
     return status
-
-
-def encode_stats(status: Mapping[str, Any], stats: Mapping[str, Any]) -> bytes:
-    """A ``stats`` body as docs/protocol.md writes it."""
-    body = {"v": PROTOCOL_VERSION, "status": dict(status), "stats": dict(stats)}
-    out: bytes = msgpack.packb(body, use_bin_type=True)
-    return out
-
-
-def encode_event(kind: str, tick: int, detail: Mapping[str, Any] | None = None) -> bytes:
-    """An ``event`` body."""
-    body = {"v": PROTOCOL_VERSION, "kind": kind, "tick": int(tick), "detail": dict(detail or {})}
-    out: bytes = msgpack.packb(body, use_bin_type=True)
-    return out
 
 
 # --- gaps -------------------------------------------------------------------------------
