@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import ctypes.util
 import errno
 import fcntl
 import importlib
@@ -56,6 +55,7 @@ from rtctl.closing import Closeable
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns as _clock_ns
 from rtctl.kernels.jit import io_kernel, kernel
+from rtctl.kernels.libc import errno_location, function
 from rtctl.kernels.rawmem import peek_i32
 
 __all__ = [
@@ -370,13 +370,8 @@ def rs422_feed(buf: np.ndarray, rs: np.ndarray, n_new: int, now_ns: int) -> int:
 
 
 # --- compiled tty reader --------------------------------------------------------------
-_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-_read = _libc.read  # ssize_t read(int fd, void *buf, size_t count)
-_read.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64)
-_read.restype = ctypes.c_int64
-_errno_location = getattr(_libc, "__errno_location")  # int *__errno_location(void)
-_errno_location.argtypes = ()
-_errno_location.restype = ctypes.c_int64
+# ssize_t read(int fd, void *buf, size_t count)
+_read = function("read", ctypes.c_int64, ctypes.c_int, ctypes.c_int64, ctypes.c_int64)
 _EAGAIN, _EWOULDBLOCK, _EINTR = errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR
 
 
@@ -420,7 +415,7 @@ def rs422_poll(fd: int, buf: np.ndarray, rs: np.ndarray, now_ns: int) -> int:
         if n == 0:
             limited = 0
             break
-        err = peek_i32(_errno_location())
+        err = peek_i32(errno_location())
         if err == _EINTR:
             continue
         limited = 0

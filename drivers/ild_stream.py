@@ -33,7 +33,6 @@ bounded work. Everything the tick needs lives in one int64 array (``PS_*`` indic
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import errno
 import select
 import socket
@@ -48,6 +47,7 @@ from rtctl.closing import Closeable
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns as _clock_ns
 from rtctl.kernels.jit import inline_kernel, io_kernel, kernel
+from rtctl.kernels.libc import errno_location, function
 from rtctl.kernels.rawmem import peek_i32
 
 __all__ = [
@@ -601,13 +601,8 @@ def stream_feed(buf: np.ndarray, ps: np.ndarray, n_new: int, now_ns: int, log: n
 
 
 # --- compiled socket reader -----------------------------------------------------------
-_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-_recv = _libc.recv  # ssize_t recv(int fd, void *buf, size_t len, int flags)
-_recv.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_int)
-_recv.restype = ctypes.c_int64
-_errno_location = getattr(_libc, "__errno_location")  # int *__errno_location(void)
-_errno_location.argtypes = ()
-_errno_location.restype = ctypes.c_int64
+# ssize_t recv(int fd, void *buf, size_t len, int flags)
+_recv = function("recv", ctypes.c_int64, ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_int)
 _MSG_DONTWAIT = socket.MSG_DONTWAIT
 _EAGAIN, _EWOULDBLOCK, _EINTR = errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR
 
@@ -653,7 +648,7 @@ def stream_poll(fd: int, buf: np.ndarray, ps: np.ndarray, now_ns: int, log: np.n
             ps[PS_CONN] = CONN_EOF
             limited = 0
             break
-        err = peek_i32(_errno_location())
+        err = peek_i32(errno_location())
         if err == _EINTR:
             continue
         limited = 0

@@ -21,6 +21,7 @@ from typing import Any, TypeVar
 import pytest
 
 from rtctl.errors import ConfigError
+from rtctl.kernels.libc import function
 from rtctl.rt.realtime import (
     CpuDmaLatency,
     RealtimeConfig,
@@ -38,7 +39,7 @@ REPO = Path(__file__).resolve().parents[1]
 IS_ROOT = os.geteuid() == 0
 T = TypeVar("T")
 
-_libc = ctypes.CDLL(None, use_errno=True)
+_prctl = function("prctl", ctypes.c_int, ctypes.c_int, *(ctypes.c_ulong,) * 4)
 _PR_GET_TIMERSLACK = 30
 
 
@@ -75,11 +76,11 @@ def _assert_reported(result: SetupResult, name: str) -> None:
 @pytest.fixture(autouse=True)
 def _main_thread_untouched() -> Any:
     policy, affinity = os.sched_getscheduler(0), os.sched_getaffinity(0)
-    slack = _libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    slack = _prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
     yield
     assert os.sched_getscheduler(0) == policy
     assert os.sched_getaffinity(0) == affinity
-    assert _libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) == slack
+    assert _prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) == slack
 
 
 def test_config_defaults_and_validation() -> None:
@@ -162,7 +163,7 @@ def test_affinity_pins_the_calling_thread_and_refuses_missing_cpus() -> None:
 def test_timer_slack_is_per_thread_and_read_back() -> None:
     def body() -> tuple[SetupResult, int, SetupResult]:
         result = set_timer_slack(1)
-        got = _libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        got = _prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
         return result, got, set_timer_slack(0)
 
     result, got, reset = in_thread(body)
@@ -257,6 +258,7 @@ def test_release_from_another_thread_restores_sched_other() -> None:
 _CHILD = textwrap.dedent(
     """
     import ctypes, dataclasses, json, os, resource
+    from rtctl.kernels.libc import function
     from rtctl.rt.realtime import (RealtimeConfig, apply_realtime, configure_sched_fifo,
                                 hold_cpu_dma_latency, lock_memory, set_timer_slack)
 
@@ -264,7 +266,7 @@ _CHILD = textwrap.dedent(
         return dataclasses.asdict(r)
 
     out = {"privileged": [row(lock_memory())]}
-    ctypes.CDLL(None).munlockall()
+    function("munlockall", ctypes.c_int)()
     resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
     resource.setrlimit(resource.RLIMIT_MEMLOCK, (0, 65536))
     if os.geteuid() == 0:

@@ -9,10 +9,11 @@ any loop the call is inlined into), so a call allocates nothing and creates no o
 ``clock_gettime(CLOCK_MONOTONIC)`` goes through the vDSO: about 20 ns, no system call.
 
 The symbols are declared under private names (``rtctl_clock_gettime``...) bound to libc's
-addresses with ``llvmlite.binding.add_symbol`` at import, before anything is compiled or
-loaded from numba's cache. That resolves them in a fresh process that loads cached machine
-code without relying on LLVM finding libc symbols in the process by itself, and cannot
-collide with another declaration of the libc names carrying a different signature.
+addresses (the one handle of :mod:`rtctl.kernels.libc`) with ``llvmlite.binding.add_symbol``
+at import, before anything is compiled or loaded from numba's cache. That resolves them in
+a fresh process that loads cached machine code without relying on LLVM finding libc
+symbols in the process by itself, and cannot collide with another declaration of the libc
+names carrying a different signature.
 
 Under ``NUMBA_DISABLE_JIT=1`` (the JIT equivalence test, debugging) the same functions run
 as plain Python: the intrinsics sit behind ``numba.extending.overload`` on Python functions
@@ -28,7 +29,6 @@ Linux on a 64-bit ABI only (``struct timespec`` is two 64-bit integers there).
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 import errno
 import importlib
 import time
@@ -38,6 +38,7 @@ from typing import Any
 from numba import types
 
 from rtctl.kernels.jit import kernel
+from rtctl.kernels.libc import address, function
 
 # Untyped for mypy (llvmlite has no stubs; numba's partial annotations get in the way).
 llvm_binding: Any = importlib.import_module("llvmlite.binding")
@@ -62,23 +63,20 @@ class _Timespec(ctypes.Structure):
     _fields_ = (("tv_sec", ctypes.c_int64), ("tv_nsec", ctypes.c_int64))
 
 
-_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-_c_clock_nanosleep = _libc.clock_nanosleep
-_c_clock_nanosleep.argtypes = (
+_c_clock_gettime = function("clock_gettime", ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec))
+_c_clock_nanosleep = function(
+    "clock_nanosleep",
+    ctypes.c_int,
     ctypes.c_int,
     ctypes.c_int,
     ctypes.POINTER(_Timespec),
     ctypes.POINTER(_Timespec),
 )
-_c_clock_nanosleep.restype = ctypes.c_int
 
 _SYM_GETTIME = "rtctl_clock_gettime"
 _SYM_NANOSLEEP = "rtctl_clock_nanosleep"
-for _sym, _fn in ((_SYM_GETTIME, _libc.clock_gettime), (_SYM_NANOSLEEP, _c_clock_nanosleep)):
-    _addr = ctypes.cast(_fn, ctypes.c_void_p).value
-    if not _addr:  # pragma: no cover - every glibc/musl since 2012 has both
-        raise ImportError(f"libc has no {_sym.removeprefix('rtctl_')}")
-    llvm_binding.add_symbol(_sym, _addr)
+llvm_binding.add_symbol(_SYM_GETTIME, address(_c_clock_gettime))
+llvm_binding.add_symbol(_SYM_NANOSLEEP, address(_c_clock_nanosleep))
 
 _I32 = ir.IntType(32)
 _I64 = ir.IntType(64)

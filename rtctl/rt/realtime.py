@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import ctypes.util
 import errno
 import io
 import os
@@ -28,6 +27,7 @@ from dataclasses import dataclass, field
 
 from rtctl.closing import Closeable
 from rtctl.errors import ConfigError
+from rtctl.kernels.libc import errno_name, function, last_error
 from rtctl.schema import flag, int_list, num
 
 _PR_SET_NAME = 15
@@ -56,12 +56,11 @@ _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
 
-_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-_libc.mlockall.argtypes = (ctypes.c_int,)
-_libc.mlockall.restype = ctypes.c_int
+_mlockall = function("mlockall", ctypes.c_int, ctypes.c_int, checked=True)
 # prctl is variadic: declare all five as unsigned long so no register carries garbage.
-_libc.prctl.argtypes = (ctypes.c_int,) + (ctypes.c_ulong,) * 4
-_libc.prctl.restype = ctypes.c_int
+# Unchecked: naming a thread or asking for a death signal must not raise where a sandbox
+# (seccomp) refuses prctl; set_timer_slack reads the errno itself.
+_prctl = function("prctl", ctypes.c_int, ctypes.c_int, *(ctypes.c_ulong,) * 4)
 
 
 @dataclass(frozen=True)
@@ -94,8 +93,7 @@ def _is_cpu_index(value: object) -> bool:
 
 
 def _errno_name(exc: OSError) -> str:
-    code = exc.errno or 0
-    return f"{errno.errorcode.get(code, str(code))} ({os.strerror(code)})"
+    return errno_name(exc.errno)
 
 
 def _cpu_list(cpus: set[int] | frozenset[int]) -> str:
@@ -176,18 +174,19 @@ def lock_memory() -> SetupResult:
 
     Applies to the whole process; MCL_FUTURE also locks what is allocated later.
     """
-    if _libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
-        code = ctypes.get_errno()
+    try:
+        _mlockall(_MCL_CURRENT | _MCL_FUTURE)
+    except OSError as exc:
         soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-        if code == errno.ENOMEM:
+        if exc.errno == errno.ENOMEM:
             hint = (
                 f"ENOMEM: RLIMIT_MEMLOCK ({soft} bytes) is smaller than the process: "
                 "LimitMEMLOCK=infinity in the unit, or CAP_IPC_LOCK"
             )
-        elif code == errno.EPERM:
+        elif exc.errno == errno.EPERM:
             hint = "EPERM: needs CAP_IPC_LOCK or LimitMEMLOCK=infinity in the unit"
         else:
-            hint = _errno_name(OSError(code, os.strerror(code)))
+            hint = _errno_name(exc)
         return SetupResult("lock_memory", False, hint)
     return SetupResult("lock_memory", True, f"current and future pages locked ({_vm_lck()})")
 
@@ -211,10 +210,9 @@ def set_timer_slack(ns: int) -> SetupResult:
     SCHED_FIFO thread has no slack at all and ignores this call (the read-back says 0).
     """
     _require_slack(ns)
-    if _libc.prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
-        code = ctypes.get_errno()
-        return SetupResult("timer_slack", False, _errno_name(OSError(code, os.strerror(code))))
-    got = _libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    if _prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0) != 0:
+        return SetupResult("timer_slack", False, _errno_name(last_error()))
+    got = _prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
     if ns == 0:
         return SetupResult("timer_slack", True, f"default slack restored: {got} ns")
     if got == 0:
@@ -346,11 +344,11 @@ def die_with_parent() -> None:
     a helper process must not outlive the daemon it serves."""
     import signal
 
-    _libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
 
 
 def name_thread(name: str) -> None:
     """Give the calling OS thread a name (15 bytes at most), so top, ps -L and
     /proc/PID/task/*/comm show which of the daemon's threads is which."""
     buf = ctypes.create_string_buffer(name.encode()[:15])
-    _libc.prctl(_PR_SET_NAME, ctypes.addressof(buf), 0, 0, 0)
+    _prctl(_PR_SET_NAME, ctypes.addressof(buf), 0, 0, 0)
