@@ -2,11 +2,13 @@
 
     with Client() as c:                 # the default endpoint of this machine
         c.set_trajectory(kind="sine", amplitude_um=30, freq_rad_s=2630)
-        c.set_mode("closed_loop"); c.arm()
+        c.set_mode(Mode.CLOSED_LOOP); c.arm()   # or set_mode("closed_loop")
         print(c.status()["stats"]["late_p99_us"])
 
 Every call returns the reply's ``result`` (and the tick it took effect at, as
 ``last_tick``); an error reply raises :class:`rtctl.errors.CommandError` with its code and field.
+Requests and replies go through rtctl.protocol.codec, the daemon's own codec; ``Mode`` is
+rtctl.protocol.codes'.
 
 Every call is bounded:
 
@@ -30,12 +32,13 @@ import itertools
 import time
 from typing import Any
 
-import msgpack
 import zmq
 
 from rtctl.closing import Closeable
 from rtctl.errors import CommandError, ConfigError, ServiceUnavailableError
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
+from rtctl.protocol.codec import encode_request, unpack
+from rtctl.protocol.codes import Mode
 from rtctl.protocol.endpoints import default_endpoint
 
 __all__ = [
@@ -131,7 +134,7 @@ class Client(Closeable):
         if not self._send(body) or not self._sock.poll(self.timeout_ms):
             self._reconnect()
             raise self._no_reply()
-        reply: dict[str, Any] = msgpack.unpackb(self._sock.recv_multipart()[-1], raw=False)
+        reply: dict[str, Any] = unpack(self._sock.recv_multipart()[-1])
         return reply
 
     def _await(self, req_id: int) -> dict[str, Any] | None:
@@ -144,7 +147,7 @@ class Client(Closeable):
             if remaining_ms <= 0 or not self._sock.poll(max(1, int(remaining_ms))):
                 return None
             try:
-                reply = msgpack.unpackb(self._sock.recv_multipart()[-1], raw=False)
+                reply = unpack(self._sock.recv_multipart()[-1])
             except Exception:  # not a reply of this protocol: counted as stale
                 reply = None
             if isinstance(reply, dict) and reply.get("id") in (req_id, None):
@@ -162,7 +165,7 @@ class Client(Closeable):
         timeout, any other is sent once."""
         check_request(cmd, args)
         req_id = next(self._ids)
-        body = msgpack.packb({"v": 1, "id": req_id, "cmd": cmd, "args": args}, use_bin_type=True)
+        body = encode_request(req_id, cmd, args)
         if len(body) > self.max_message_bytes:
             raise ConfigError(
                 "request",
@@ -205,7 +208,11 @@ class Client(Closeable):
     def set_voltage(self, **wave: Any) -> dict[str, Any]:
         return self.call("set_voltage", **wave)
 
-    def set_mode(self, mode: str) -> dict[str, Any]:
+    def set_mode(self, mode: str | Mode) -> dict[str, Any]:
+        """``mode``: a Mode or its wire name (``"closed_loop"``); a name the protocol does
+        not know is sent as given, for the daemon to refuse (bad_field)."""
+        if isinstance(mode, Mode):
+            mode = mode.wire
         return self.call("set_mode", mode=mode)
 
     def arm(self) -> dict[str, Any]:

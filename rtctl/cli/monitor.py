@@ -13,7 +13,7 @@ from typing import Any, TextIO
 import numpy as np
 import zmq
 
-from rtctl.kernels.layout import MODE_CLOSED_LOOP
+from rtctl.protocol.codes import Mode, Trip, flags_mode, flags_trip
 from rtctl.protocol.telemetry import (
     Subscriber,
     TelemetryBatch,
@@ -139,7 +139,7 @@ class _MonitorView:
             recent = cols["t_s"] >= cols["t_s"][-1] - ERROR_WINDOW_S
             flags = cols["flags"]
             tracking = (
-                recent & (((flags >> 24) & 0x3) == MODE_CLOSED_LOOP) & ((flags >> 16) & 0xFF == 0)
+                recent & (flags_mode(flags) == Mode.CLOSED_LOOP) & (flags_trip(flags) == Trip.NONE)
             )
             f["u_peak_v"] = float(np.max(np.abs(cols["u_v"][recent])))
             if np.any(tracking):

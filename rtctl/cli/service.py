@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 from rtctl.client import Client
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import R_WAVE_MAX
+from rtctl.protocol.codes import MODE_NAMES
 
 if TYPE_CHECKING:
     from rtctl.config import RtctlConfig
@@ -96,9 +97,9 @@ def add_parsers(sub: Any) -> None:
     v = sub.add_parser("voltage", help="set the open-loop voltage reference")
     _client_args(v)
     _fields(v, _VOLTAGE_FIELDS)
-    m = sub.add_parser("mode", help="off, open_loop or closed_loop")
+    m = sub.add_parser("mode", help=f"{', '.join(MODE_NAMES[:-1])} or {MODE_NAMES[-1]}")
     _client_args(m)
-    m.add_argument("mode", choices=("off", "open_loop", "closed_loop"))
+    m.add_argument("mode", choices=MODE_NAMES)
     for name, text in _SIMPLE.items():
         _client_args(sub.add_parser(name, help=text))
     so = sub.add_parser("safe-off", help="mode off and disarm (--direct: without the daemon)")

@@ -27,10 +27,9 @@ import numpy as np
 import zmq
 
 from rtctl.errors import MissingDependencyError, RecordError
+from rtctl.protocol.codes import COLUMNS, PROTOCOL_VERSION
 from rtctl.protocol.telemetry import (
     BATCH_TOPICS,
-    COLUMNS,
-    PROTOCOL_VERSION,
     UNITS,
     Subscriber,
     TelemetryBatch,

@@ -33,6 +33,7 @@ from rtctl.ident.sweep import MODE1, MODE2, MeasuredPoint, SweepResult, check_gr
 from rtctl.ident.target import SweepTarget
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
+from rtctl.protocol.codes import Mode
 from rtctl.rt.realtime import RealtimeConfig
 from rtctl.schema import to_dict
 
@@ -80,7 +81,7 @@ def identify(
     say = progress or (lambda _: None)
     check_grid(cfg, icfg)
     out_dir.mkdir(parents=True, exist_ok=True)
-    engine = Engine(cfg, driver, Trajectory(kind="hold"), realtime, mode="off", armed=False)
+    engine = Engine(cfg, driver, Trajectory(kind="hold"), realtime, mode=Mode.OFF.wire, armed=False)
     say(f"compiling and starting the loop on {driver.backend} ...")
     result = SweepResult(points=[])
     engine.start()
@@ -221,20 +222,17 @@ def _latency_report(fit: FitResult, delay: int) -> dict[str, Any]:
     }
 
 
+# The second mode's report fields, each with its standard deviation's key in FitResult.std.
+_MODE2_FIELDS = {"freq_rad_s": "w2", "damping_ratio": "xi2", "static_tip_ratio": "r2"}
+
+
 def _mode2_report(fit: FitResult) -> dict[str, Any] | None:
     m = fit.mode2
     if m is None:
         return None
-    std = fit.std
-    return {
-        "fitted": fit.mode2_fitted,
-        "freq_rad_s": m.freq_rad_s,
-        "damping_ratio": m.damping_ratio,
-        "static_tip_ratio": m.static_tip_ratio,
-        "std": {"freq_rad_s": std["w2"], "damping_ratio": std["xi2"], "static_tip_ratio": std["r2"]}
-        if fit.mode2_fitted
-        else None,
-    }
+    values = {name: getattr(m, name) for name in _MODE2_FIELDS}
+    std = {name: fit.std[key] for name, key in _MODE2_FIELDS.items()} if fit.mode2_fitted else None
+    return {"fitted": fit.mode2_fitted, **values, "std": std}
 
 
 def _plots(

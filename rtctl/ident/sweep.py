@@ -34,6 +34,7 @@ from rtctl.ident.target import EngineTarget, SweepTarget
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_Y
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import VoltageWave
+from rtctl.protocol.codes import Mode
 from rtctl.schema import replace as schema_replace
 
 __all__ = [
@@ -252,6 +253,7 @@ class _Sweep:
         # measures it (the total latency).
         self.delay_s = 0.5 * self.dt
         self.ramp_s = ramp_time_s(cfg, icfg)
+        self.quiet_s = _quiet_s(cfg)  # at 0 V after a guard hit, for mode 1 to ring down
         self.rows = _Rows(target)
         self._from_tick = 0
         self.playing = _Playing()
@@ -479,6 +481,29 @@ def _skip_rest(result: SweepResult, say: Progress, note: str) -> None:
     say(note)
 
 
+def _guarded_point(
+    sw: _Sweep,
+    result: SweepResult,
+    say: Progress,
+    skipped: str,
+    w: float,
+    volts: float,
+    mode: int = MODE1,
+    window_periods: int | None = None,
+) -> MeasuredPoint | None:
+    """One point, kept in ``result``; None when the guard stopped it: the note
+    ``skipped`` (its ``{}`` the guard's reason) is kept, and the beam left at 0 V until
+    it is quiet, before the caller skips the rest of its run."""
+    try:
+        pt = sw.point(w, volts, mode, window_periods)
+    except _GuardError as hit:
+        _skip_rest(result, say, skipped.format(hit))
+        sw.wait_quiet(sw.quiet_s)
+        return None
+    result.points.append(pt)
+    return pt
+
+
 def _quiet_s(cfg: RtctlConfig) -> float:
     """Long enough at 0 V for the prior's mode 1 to ring down by e^-5."""
     m = modal_model(cfg.model)
@@ -494,7 +519,7 @@ def _leave_safe(target: SweepTarget, sw: _Sweep) -> None:
         if not target.tripped:
             sw.safe_off()
     finally:
-        target.set_mode("off")
+        target.set_mode(Mode.OFF.wire)
         target.set_armed(False)
 
 
@@ -529,7 +554,7 @@ def sweep(
     result = into if into is not None else SweepResult(points=[])
     t0 = time.monotonic()
     sw.safe_off()  # from whatever it played: a held 0 V first, then open loop, armed
-    target.set_mode("open_loop")
+    target.set_mode(Mode.OPEN_LOOP.wire)
     target.set_armed(True)
     n_total = icfg.points
     done = 0
@@ -544,13 +569,11 @@ def sweep(
             # mode 1 (which it barely moves), so the beam stays linear.
             n_total += len(freqs2)
             for w in freqs2:
-                try:
-                    pt = sw.point(w, icfg.mode2_amplitude_v, MODE2, icfg.mode2_window_periods)
-                except _GuardError as hit:
-                    _skip_rest(result, say, f"mode 2 at {w:.0f} rad/s: {hit}, rest skipped")
-                    sw.wait_quiet(_quiet_s(cfg))
+                note = f"mode 2 at {w:.0f} rad/s: {{}}, rest skipped"
+                volts2, periods2 = icfg.mode2_amplitude_v, icfg.mode2_window_periods
+                pt = _guarded_point(sw, result, say, note, w, volts2, MODE2, periods2)
+                if pt is None:
                     break
-                result.points.append(pt)
                 done += 1
                 say(
                     f"[{done}/{n_total}] mode 2: {w:.0f} rad/s {icfg.mode2_amplitude_v:g} V: "
@@ -573,15 +596,12 @@ def sweep(
                         say(note)
                         done += rest
                         break
-                try:
-                    last = sw.point(w, volts)
-                except _GuardError as hit:
-                    rest = len(icfg.amplitudes_v) - k
-                    _skip_rest(result, say, f"{w:g} rad/s: {hit}; skipped {rest} amplitude(s)")
+                rest = len(icfg.amplitudes_v) - k
+                note = f"{w:g} rad/s: {{}}; skipped {rest} amplitude(s)"
+                last = _guarded_point(sw, result, say, note, w, volts)
+                if last is None:
                     done += rest
-                    sw.wait_quiet(_quiet_s(cfg))
                     break
-                result.points.append(last)
                 done += 1
                 say(
                     f"[{done}/{n_total}] {w:g} rad/s {volts:g} V: {last.amplitude_um:.2f} um "

@@ -22,6 +22,7 @@ from rtctl.engine.engine import MIN_BLEND_S, Engine
 from rtctl.errors import CommandError, ConfigError, IdentificationError
 from rtctl.kernels.layout import R_T0, TEL_FLAGS, TEL_SEQ, TEL_SIZE
 from rtctl.physics.reference import VoltageWave, voltage_reference_array
+from rtctl.protocol.codes import flags_trip
 from rtctl.protocol.telemetry import Subscriber, TelemetryBatch, trip_name
 from rtctl.schema import to_dict
 
@@ -164,7 +165,7 @@ class DaemonTarget:
                 if rows.shape[0]:
                     chunks.append(rows)
                     self._last_seq = int(rows[-1, TEL_SEQ])
-                    self._trip = int(rows[-1, TEL_FLAGS]) >> 16 & 0xFF
+                    self._trip = flags_trip(int(rows[-1, TEL_FLAGS]))
         return np.concatenate(chunks) if chunks else np.zeros((0, TEL_SIZE))
 
     def wait_tick(self, tick: int, timeout_s: float) -> None:

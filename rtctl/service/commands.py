@@ -19,14 +19,14 @@ from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
-import msgpack
-
 from rtctl import __version__
 from rtctl.config import ControllerConfig
 from rtctl.engine.engine import MIN_BLEND_S, Engine, EngineStatus
 from rtctl.errors import CommandError, ConfigError
 from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
 from rtctl.physics.reference import Trajectory, VoltageWave
+from rtctl.protocol.codec import REQUEST_KEYS, check_version, encode_error, encode_ok, unpack
+from rtctl.protocol.codes import MODE_NAMES, PROTOCOL_VERSION, Mode
 from rtctl.schema import build, describe, to_dict
 
 __all__ = [
@@ -39,12 +39,10 @@ __all__ = [
     "error_reply",
 ]
 
-PROTOCOL_VERSION = 1
 # MIN_BLEND_S (rtctl.engine.engine): the shortest blend that cannot jump the output
 MAX_BLEND_S = 60.0
 MAX_COMPONENTS = R_MAX_COMPONENTS  # sine components of a multisine
 MAX_WAVE_SAMPLES = R_WAVE_MAX  # samples of an uploaded waveform period
-REQUEST_KEYS = ("v", "id", "cmd", "args")
 _APPLY_TIMEOUT_S = 1.0
 _log = logging.getLogger("rtctl.commands")
 
@@ -69,20 +67,8 @@ _COUNT_LIMITS = {
 Result = tuple[int | None, dict[str, Any]]
 
 
-def error_reply(req_id: Any, code: str, message: str, field: str | None = None) -> bytes:
-    body = {
-        "v": PROTOCOL_VERSION,
-        "id": req_id,
-        "ok": False,
-        "error": {"code": code, "field": field, "message": message},
-    }
-    return pack(body)
-
-
-def pack(obj: Any) -> bytes:
-    """msgpack with binary types (telemetry columns stay bytes on the wire)."""
-    out: bytes = msgpack.packb(obj, use_bin_type=True)
-    return out
+error_reply = encode_error  # the name this module exported before rtctl.protocol.codec
+_OFF, _OPEN, _CLOSED = (m.wire for m in (Mode.OFF, Mode.OPEN_LOOP, Mode.CLOSED_LOOP))
 
 
 class CommandHandler:
@@ -125,14 +111,13 @@ class CommandHandler:
                 )
             tick, result = self._commands[cmd](args)
         except CommandError as exc:
-            return error_reply(req_id, exc.code, exc.message, exc.field)
+            return encode_error(req_id, exc.code, exc.message, exc.field)
         except ConfigError as exc:
-            return error_reply(req_id, "bad_field", exc.reason, exc.field)
+            return encode_error(req_id, "bad_field", exc.reason, exc.field)
         except Exception as exc:  # the server must answer, and the loop is not affected
             _log.exception("command failed")
-            return error_reply(req_id, "internal", f"{type(exc).__name__}: {exc}")
-        body = {"v": PROTOCOL_VERSION, "id": req_id, "ok": True, "tick": tick, "result": result}
-        return pack(body)
+            return encode_error(req_id, "internal", f"{type(exc).__name__}: {exc}")
+        return encode_ok(req_id, tick, result)
 
     # -- commands that read -------------------------------------------------------------
     def _ping(self, args: dict[str, Any]) -> Result:
@@ -166,15 +151,15 @@ class CommandHandler:
         traj = build(Trajectory, fields, "trajectory")
         if traj == self.engine.trajectory:  # the one in use: republishing would restart it
             result = {"trajectory": to_dict(traj), "unchanged": True}
-            return self.engine.status().tick, {**result, **self._loop("closed_loop", _TRAJ)}
+            return self.engine.status().tick, {**result, **self._loop(_CLOSED, _TRAJ)}
         tick = self._apply(self.engine.publish(traj, blend))  # default max(ramp_s, MIN_BLEND_S)
-        return tick, {"trajectory": to_dict(traj), **self._loop("closed_loop", _TRAJ)}
+        return tick, {"trajectory": to_dict(traj), **self._loop(_CLOSED, _TRAJ)}
 
     def _set_gains(self, args: dict[str, Any]) -> Result:
         current = to_dict(self.engine.cfg.controller)
         gains = build(ControllerConfig, {**current, **args}, "controller")
         tick = self._apply(self.engine.publish_gains(gains))
-        return tick, {"gains": to_dict(gains), **self._loop("closed_loop", "the gains are stored")}
+        return tick, {"gains": to_dict(gains), **self._loop(_CLOSED, "the gains are stored")}
 
     def _set_voltage(self, args: dict[str, Any]) -> Result:
         _require_kind(VoltageWave, args, "voltage")
@@ -182,19 +167,19 @@ class CommandHandler:
         tick = self._apply(
             self.engine.publish_voltage(wave)
         )  # blended over max(ramp_s, MIN_BLEND_S)
-        return tick, {"voltage": to_dict(wave), **self._loop("open_loop", "the voltage is stored")}
+        return tick, {"voltage": to_dict(wave), **self._loop(_OPEN, "the voltage is stored")}
 
     def _set_mode(self, args: dict[str, Any]) -> Result:
         unknown = sorted(set(args) - {"mode"})
         if unknown:
             raise ConfigError(unknown[0], "unknown field: set_mode takes one field, mode")
         if "mode" not in args:
-            raise ConfigError("mode", "required: one of 'off', 'open_loop', 'closed_loop'")
+            raise ConfigError("mode", f"required: one of {', '.join(map(repr, MODE_NAMES))}")
         mode = args["mode"]
         if not isinstance(mode, str):
             raise ConfigError("mode", f"expected a string, got {mode!r}")
         tick = self._apply(self.engine.set_mode(mode))
-        acts_in = None if mode == "off" else mode
+        acts_in = None if mode == _OFF else mode
         return tick, {"mode": mode, **self._loop(acts_in, f"mode {mode} is set")}
 
     def _arm(self, args: dict[str, Any]) -> Result:
@@ -215,7 +200,7 @@ class CommandHandler:
 
     def _safe_off(self, args: dict[str, Any]) -> Result:
         _no_args("safe_off", args)
-        self.engine.set_mode("off")
+        self.engine.set_mode(_OFF)
         return self._apply(self.engine.set_armed(False)), self._loop(None, "")
 
     def _loop(self, acts_in: str | None, what: str) -> dict[str, Any]:
@@ -224,13 +209,8 @@ class CommandHandler:
         ("any": any mode but off; None: a change meant to stop the output, never warned)."""
         st = self.engine.status()
         follows = _drives(st) and acts_in in ("any", None, st.mode)
-        loop = {
-            "state": st.state,
-            "mode": st.mode,
-            "armed": st.armed,
-            "trip": {"reason": st.trip_reason, "tick": st.trip_tick},
-            "output_follows": follows,
-        }
+        trip = {"reason": st.trip_reason, "tick": st.trip_tick}
+        loop = {**_state(st), "trip": trip, "output_follows": follows}
         out: dict[str, Any] = {"loop": loop}
         if acts_in is not None and not follows:
             out["warning"] = _warning(st, acts_in, what)
@@ -242,7 +222,7 @@ _TRAJ = "the trajectory is stored"
 
 def _drives(st: EngineStatus) -> bool:
     """The loop drives the output from a reference (not held at its safe value)."""
-    return st.state == "running" and st.trip_reason == "none" and st.armed and st.mode != "off"
+    return st.state == "running" and st.trip_reason == "none" and st.armed and st.mode != _OFF
 
 
 def _warning(st: EngineStatus, acts_in: str, what: str) -> str:
@@ -254,8 +234,8 @@ def _warning(st: EngineStatus, acts_in: str, what: str) -> str:
         return f"loop {st.state}: {what}, but the loop does not drive the output"
     if not st.armed:
         return f"loop disarmed: {what}, but the output stays at its safe value until arm"
-    if st.mode == "off":
-        return f"mode off: {what}, but the output stays at its safe value until set_mode"
+    if st.mode == _OFF:
+        return f"mode {_OFF}: {what}, but the output stays at its safe value until set_mode"
     return (
         f"mode {st.mode}: {what}, but the output follows it only in {acts_in} (set_mode {acts_in})"
     )
@@ -266,9 +246,7 @@ def status_dict(engine: Engine) -> dict[str, Any]:
     st = engine.status()
     setup = engine.setup
     return {
-        "state": st.state,
-        "mode": st.mode,
-        "armed": st.armed,
+        **_state(st),
         "tick": st.tick,
         "trip": _trip_dict(st),
         "param": {"seq": st.param_seq, "tick": st.param_tick},
@@ -279,6 +257,11 @@ def status_dict(engine: Engine) -> dict[str, Any]:
         "driver": engine.driver.backend,
         "driver_health": engine.driver.health(),
     }
+
+
+def _state(st: EngineStatus) -> dict[str, Any]:
+    """What the loop is doing: the first fields of the status reply and of ``loop``."""
+    return {"state": st.state, "mode": st.mode, "armed": st.armed}
 
 
 def _trip_dict(st: EngineStatus) -> dict[str, Any]:
@@ -299,9 +282,7 @@ def _envelope(req: dict[str, Any]) -> tuple[int | None, str, dict[str, Any]]:
     raw_id = req.get("id")
     good_id = raw_id is None or (isinstance(raw_id, int) and not isinstance(raw_id, bool))
     req_id = raw_id if good_id else None
-    v = req.get("v")
-    if type(v) is not int or v != PROTOCOL_VERSION:  # True and 1.0 compare equal to 1
-        raise CommandError("bad_version", f"v={v!r}: allowed the integer 1", "v")
+    check_version(req, "command")
     unknown = sorted(set(req) - set(REQUEST_KEYS))
     if unknown:
         raise CommandError(
@@ -399,10 +380,8 @@ def decode_request(data: bytes | memoryview) -> dict[str, Any]:
     data = bytes(data)
     budget = _Budget()
     try:
-        req = msgpack.unpackb(
+        req = unpack(
             data,
-            raw=False,
-            strict_map_key=True,
             object_pairs_hook=budget.on_map,
             list_hook=budget.on_list,
             ext_hook=_no_ext,

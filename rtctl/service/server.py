@@ -21,10 +21,11 @@ from rtctl.engine.engine import Engine, LoopEvent
 from rtctl.errors import ConfigError
 from rtctl.kernels.layout import TEL_SEQ
 from rtctl.kernels.shm import RING_OVERFLOW
+from rtctl.protocol.codec import encode_event, encode_stats
 from rtctl.protocol.endpoints import default_endpoint, needs_curve
 from rtctl.protocol.telemetry import encode_batch
 from rtctl.rt.realtime import name_thread
-from rtctl.service.commands import CommandHandler, pack, status_dict
+from rtctl.service.commands import CommandHandler, status_dict
 
 __all__ = [
     "CommandServer",
@@ -266,8 +267,7 @@ class TelemetryPublisher(_Worker):
             self.dropped_messages += 1
 
     def _event(self, kind: str, tick: int, detail: dict[str, Any]) -> None:
-        body = {"v": 1, "kind": kind, "tick": tick, "detail": detail}
-        self._send(b"event", pack(body))
+        self._send(b"event", encode_event(kind, tick, detail))
         self.events_published += 1
 
     def _publish_rows(self) -> None:
@@ -292,16 +292,12 @@ class TelemetryPublisher(_Worker):
         self.event_log.flush(now)
 
     def stats_body(self) -> bytes:
-        body = {
-            "v": 1,
-            **status_dict(self.engine),
-            "telemetry": {
-                "published_rows": self.published_rows,
-                "dropped_messages": self.dropped_messages,
-                "ring_dropped": self.engine.ring.overflow,
-            },
+        counters = {
+            "published_rows": self.published_rows,
+            "dropped_messages": self.dropped_messages,
+            "ring_dropped": self.engine.ring.overflow,
         }
-        return pack(body)
+        return encode_stats(status_dict(self.engine), counters)
 
     def _run(self) -> None:
         next_stats = time.monotonic()
