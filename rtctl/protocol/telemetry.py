@@ -140,28 +140,23 @@ class TelemetryBatch:
 
     def control_flags(self) -> np.ndarray:
         """Flag bits of every row (bad sample, bad state, clamped, slewed)."""
-        out: np.ndarray = flags_control(self.flags)
-        return out
+        return np.asarray(flags_control(self.flags))
 
     def driver_status(self) -> np.ndarray:
         """DriverStatus of every row."""
-        out: np.ndarray = flags_status(self.flags)
-        return out
+        return np.asarray(flags_status(self.flags))
 
     def trip_reason(self) -> np.ndarray:
         """Trip of every row (0: not tripped); names in TRIP_NAMES."""
-        out: np.ndarray = flags_trip(self.flags)
-        return out
+        return np.asarray(flags_trip(self.flags))
 
     def mode(self) -> np.ndarray:
         """Mode of every row."""
-        out: np.ndarray = flags_mode(self.flags)
-        return out
+        return np.asarray(flags_mode(self.flags))
 
     def armed(self) -> np.ndarray:
         """True where the loop was armed."""
-        out: np.ndarray = flags_armed(self.flags).astype(bool)
-        return out
+        return np.asarray(flags_armed(self.flags), dtype=bool)
 
     def rows(self) -> np.ndarray:
         """The batch as float64 ring rows (n, TEL_SIZE), the layout the engine writes."""
