@@ -3,9 +3,10 @@
 Two listening sockets on 127.0.0.1 (ephemeral ports): ``command_port`` answers the
 protocol of :mod:`drivers.ild_commands` (GETINFO, MEASRATE, OUTPUT, OUTADD_ETH,
 MEASTRANSFER, ECHO, LOGIN); ``data_port`` streams measurement blocks to one client at a
-time in real time. The sensor's clock runs from :meth:`start`: frame k is due at
-t0 + k / rate on CLOCK_MONOTONIC (re-anchored when MEASRATE changes), and a packet is
-sent once its last frame is due, so a client sees the pacing and bursts of a real link.
+time in real time. The sensor's clock (:mod:`drivers.emulators.sensor_clock`) runs from
+:meth:`start`: frame k is due at t0 + k / rate on CLOCK_MONOTONIC (re-anchored when
+MEASRATE changes), and a packet is sent once its last frame is due, so a client sees the
+pacing and bursts of a real link.
 A client that connects gets the frames due from then on; its first counter is wherever
 the sensor's counter stands.
 
@@ -24,17 +25,16 @@ Fault injection (thread-safe, effective from the next packet): :meth:`inject_err
 from __future__ import annotations
 
 import contextlib
-import math
 import random
 import select
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
+from drivers.emulators.sensor_clock import SensorClock, locked, stat
 from drivers.ild_commands import MEASRATES_KHZ, OUTADD_TOKENS, measrate_token
 from drivers.ild_stream import FrameLayout, encode_packet
-from rtctl.closing import Closeable
 from rtctl.errors import ConfigError
 from rtctl.rt.realtime import set_timer_slack
 
@@ -43,11 +43,10 @@ __all__ = ["Ild2300Emulator"]
 _WRONG_COMMAND = "E32 Wrong command"
 _WRONG_PARAMETER = "E33 Wrong parameter"
 _TOKEN_FIELDS = {token: name for name, token in OUTADD_TOKENS.items()}
-_MAX_SLEEP_S = 0.002  # the stream thread looks at requests at least this often
 _MAX_BATCH = 32  # packets built per pass: a late emulator still sees requests promptly
 
 
-class Ild2300Emulator(Closeable):
+class Ild2300Emulator(SensorClock):
     """An emulated ILD2300; ``start()`` it or use it as a context manager."""
 
     def __init__(
@@ -64,42 +63,32 @@ class Ild2300Emulator(Closeable):
         echo_input: bool = False,
         send_timeout_s: float | None = None,
     ) -> None:
-        if not measrate_hz > 0.0:
-            raise ConfigError("emulator.measrate_hz", f"must be > 0, got {measrate_hz!r}")
+        super().__init__(  # any rate here; MEASRATE offers the sensor's
+            measrate_hz=measrate_hz,
+            measuring_range_mm=measuring_range_mm,
+            position=position_nm,
+            mid_range=int(measuring_range_mm * 1e6 / 2),
+        )
         if not 1 <= frames_per_packet <= 0xFFFF:
             raise ConfigError("emulator.frames_per_packet", f"1..65535, got {frames_per_packet}")
-        mid_nm = int(measuring_range_mm * 1e6 / 2)
-        self._position_nm = position_nm or (lambda t_s: mid_nm)
         self._layout = layout or FrameLayout(("counter", "distance"))
-        self._rate_hz = float(measrate_hz)  # any rate here; MEASRATE offers the sensor's
         self._fpp = frames_per_packet
         self._serial, self._article = serial, article
-        self._range_mm = measuring_range_mm
         self._counter_start = counter_start
         self._echo_input = echo_input  # echo each command line back, as a terminal would
         self._send_timeout_s = send_timeout_s
         self._ack = True  # ECHO ON: acknowledge a setting with "<command> ok"
         self._output = "ETHERNET"
         self._meastransfer = ""
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
         self._wake_r, self._wake_w = socket.socketpair()
         self._cmd_listener = self._listen()
         self._data_listener = self._listen()
-        self._threads: list[threading.Thread] = []
         self._clients: list[socket.socket] = []
         self._data_client: socket.socket | None = None
         self._commands: list[str] = []
-        # stream clock: frame k is due at _t0_ns + (k - _k0) / rate
-        self._start_ns = self._t0_ns = time.monotonic_ns()
-        self._k0 = 0
-        self._next_k = 0
         # faults
-        self._error_raw = 0
-        self._error_left = 0
         self._split: int | None = None
         self._join = 1
-        self._stall_until_ns = 0
         self._garbage = bytearray()
         self._repeat_left = 0
         self._last_packet = b""
@@ -110,9 +99,7 @@ class Ild2300Emulator(Closeable):
         self._frames_sent = 0
         self._packets_sent = 0
         self._sends = 0
-        self._frames_skipped = 0
         self._packets_repeated = 0
-        self._started = False
 
     @staticmethod
     def _listen() -> socket.socket:
@@ -123,41 +110,26 @@ class Ild2300Emulator(Closeable):
         return s
 
     # -- lifecycle ---------------------------------------------------------------------
-    def start(self) -> Ild2300Emulator:
-        if self._started:
-            return self
-        self._started = True
-        with self._lock:
-            self._start_ns = self._t0_ns = time.monotonic_ns()
-        for target, name in ((self._serve_commands, "ild-cmd"), (self._serve_data, "ild-data")):
-            t = threading.Thread(target=target, name=name, daemon=True)
-            t.start()
-            self._threads.append(t)
-        return self
+    def _workers(self) -> Iterable[tuple[Callable[[], None], str]]:
+        return ((self._serve_commands, "ild-cmd"), (self._serve_data, "ild-data"))
 
-    def stop(self) -> None:
-        """Stop both threads and close every socket. Idempotent."""
-        if self._stop.is_set():
-            return
-        self._stop.set()
+    def _interrupt(self) -> None:
         self._wake_w.send(b"x")
         with self._lock:
             clients = list(self._clients)
         for c in clients:  # unblocks a send or recv in progress
             with contextlib.suppress(OSError):
                 c.shutdown(socket.SHUT_RDWR)
-        for t in self._threads:
-            t.join(timeout=5.0)
+
+    def _release(self) -> None:
         with self._lock:
             leftover, self._clients = self._clients, []
         for s in (*leftover, self._cmd_listener, self._data_listener, self._wake_r, self._wake_w):
             s.close()
 
-    def _enter(self) -> None:
-        self.start()
-
-    def close(self) -> None:
-        self.stop()
+    def stop(self) -> None:
+        """Stop both threads and close every socket. Idempotent."""
+        self.close()
 
     # -- properties --------------------------------------------------------------------
     @property
@@ -168,63 +140,28 @@ class Ild2300Emulator(Closeable):
     def data_port(self) -> int:
         return int(self._data_listener.getsockname()[1])
 
-    @property
-    def frames_sent(self) -> int:
-        with self._lock:
-            return self._frames_sent
-
-    @property
-    def packets_sent(self) -> int:
-        with self._lock:
-            return self._packets_sent
-
-    @property
-    def sends(self) -> int:
-        """send calls on the data connection (packets split or joined change it)."""
-        with self._lock:
-            return self._sends
-
-    @property
-    def frames_skipped(self) -> int:
-        """Frames the sensor measured during stalls but never sent."""
-        with self._lock:
-            return self._frames_skipped
-
-    @property
-    def packets_repeated(self) -> int:
-        """Packets sent as a copy of the one before (:meth:`repeat_packets`)."""
-        with self._lock:
-            return self._packets_repeated
+    frames_sent = stat("_frames_sent")
+    packets_sent = stat("_packets_sent")
+    sends = stat("_sends", "send calls on the data connection (split or joined packets).")
+    frames_skipped = stat("_skipped", "Frames the sensor measured during stalls, never sent.")
+    packets_repeated = stat("_packets_repeated", "Copies of the packet before (repeat_packets).")
+    frame_due_ns = SensorClock.due_ns
 
     @property
     def commands_received(self) -> list[str]:
         with self._lock:
             return list(self._commands)
 
-    @property
-    def layout(self) -> FrameLayout:
-        with self._lock:
-            return self._layout
-
-    @property
-    def measrate_hz(self) -> float:
-        with self._lock:
-            return self._rate_hz
+    layout = locked[FrameLayout]("_layout", "The values a frame carries (OUTADD_ETH).")
 
     @property
     def counter_start(self) -> int:
         return self._counter_start
 
-    def frame_due_ns(self, k: int) -> int:
-        """When frame k is measured (CLOCK_MONOTONIC ns), at the current rate."""
-        with self._lock:
-            return self._due_ns(k)
-
     # -- fault injection ---------------------------------------------------------------
     def inject_error(self, raw_value: int, n_frames: int) -> None:
         """The next ``n_frames`` frames carry ``raw_value`` instead of a distance."""
-        with self._lock:
-            self._error_raw, self._error_left = raw_value, n_frames
+        self._inject(raw_value, n_frames)
 
     def split_packets(self, chunk_bytes: int | None) -> None:
         """Send each packet in pieces of ``chunk_bytes`` (separate sends); None: whole."""
@@ -239,11 +176,6 @@ class Ild2300Emulator(Closeable):
             raise ValueError("n must be >= 1")
         with self._lock:
             self._join = n
-
-    def stall(self, seconds: float) -> None:
-        """Send nothing for ``seconds``; the frames due meanwhile are lost (counter jumps)."""
-        with self._lock:
-            self._stall_until_ns = time.monotonic_ns() + int(seconds * 1e9)
 
     def repeat_packets(self, n_packets: int) -> None:
         """The next ``n_packets`` packets, sent on time, are copies of the last one sent
@@ -274,13 +206,6 @@ class Ild2300Emulator(Closeable):
             self._garbage += noise
 
     # -- the stream --------------------------------------------------------------------
-    def _due_ns(self, k: int) -> int:
-        return self._t0_ns + math.ceil((k - self._k0) * 1e9 / self._rate_hz)
-
-    def _frames_due(self, now_ns: int) -> int:
-        """How many frames (from k=0) are due by ``now_ns``."""
-        return self._k0 + math.floor((now_ns - self._t0_ns) * self._rate_hz / 1e9) + 1
-
     def _serve_data(self) -> None:
         set_timer_slack(1)
         pending: list[bytes] = []
@@ -304,7 +229,7 @@ class Ild2300Emulator(Closeable):
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(self._send_timeout_s)
         with self._lock:
-            self._next_k = max(self._next_k, self._frames_due(time.monotonic_ns()))
+            self._next_k = max(self._next_k, self._values_due(time.monotonic_ns()))
             self._clients.append(conn)
             self._data_client = conn
         return True
@@ -325,17 +250,11 @@ class Ild2300Emulator(Closeable):
         with self._lock:
             if self._drop_client:
                 return False
-            if now < self._stall_until_ns:
+            due = self._due_unless_stalled(now, self._fpp)
+            packets: list[bytes] = []
+            if due is None:
                 wake_ns = self._stall_until_ns
-                packets: list[bytes] = []
             else:
-                due = self._frames_due(now)
-                if self._stall_until_ns:  # a stall just ended: its frames are lost
-                    skip = (due - self._next_k) // self._fpp * self._fpp
-                    self._next_k += skip
-                    self._frames_skipped += skip
-                    self._stall_until_ns = 0
-                packets = []
                 while self._next_k + self._fpp <= due and len(packets) < _MAX_BATCH:
                     packets.append(self._packet(self._next_k))
                     self._next_k += self._fpp
@@ -358,9 +277,7 @@ class Ild2300Emulator(Closeable):
                     self._frames_sent += len(group) * self._fpp
         except OSError:
             return False
-        delay_s = (wake_ns - time.monotonic_ns()) / 1e9
-        if delay_s > 0:
-            time.sleep(min(delay_s, _MAX_SLEEP_S))
+        self._sleep_until(wake_ns)
         return True
 
     @staticmethod
@@ -380,12 +297,8 @@ class Ild2300Emulator(Closeable):
             return self._last_packet
         distances = []
         for i in range(k, k + self._fpp):
-            if self._error_left > 0:
-                self._error_left -= 1
-                distances.append(self._error_raw)
-            else:
-                t_s = (self._due_ns(i) - self._start_ns) / 1e9
-                distances.append(int(self._position_nm(t_s)))
+            error = self._take_error()
+            distances.append(int(self._position_at(i)) if error is None else error)
         self._last_packet = encode_packet(
             self._layout,
             self._counter_start + k,
@@ -482,10 +395,7 @@ class Ild2300Emulator(Closeable):
         tokens = {measrate_token(r): r for r in MEASRATES_KHZ}
         if len(args) != 1 or args[0] not in tokens:
             return [_WRONG_PARAMETER]
-        now = time.monotonic_ns()
-        with self._lock:  # re-anchor the clock: the next frame is due one new period on
-            self._k0, self._t0_ns = self._next_k, now
-            self._rate_hz = tokens[args[0]] * 1e3
+        self._retime(tokens[args[0]] * 1e3)
         return ["W01 Measuring range reduced at 49 kHz"] if args[0] == "49" else []
 
     def _cmd_output(self, args: list[str]) -> list[str]:
