@@ -7,13 +7,13 @@ wait polls the socket with a deadline.
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
+from sensor_support import DEADLINE_S, compile_stream_kernels, poll_until
 
 from drivers.emulators.ild2300 import Ild2300Emulator
 from drivers.ild_stream import (
@@ -24,14 +24,10 @@ from drivers.ild_stream import (
     LOG_VALUE_NM,
     FrameLayout,
     StreamReader,
-    parse_state,
-    stream_poll,
 )
 
 RATE_KHZ = 20.0
 LAYOUT = FrameLayout(("counter", "distance"))
-DEADLINE_S = 20.0
-_NO_LOG = np.zeros(0, dtype=np.int64)
 
 
 def _by_frame(t_s: float) -> int:
@@ -43,26 +39,13 @@ def _open(emu: Ild2300Emulator, log_rows: int = 16384) -> StreamReader:
     return StreamReader("127.0.0.1", emu.data_port, emu.layout, RATE_KHZ * 1e3, log_rows=log_rows)
 
 
-def _poll_until(reader: StreamReader, done: Callable[[], bool], what: str) -> None:
-    deadline = time.monotonic() + DEADLINE_S
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"gave up waiting for {what}: {reader.stats()}")
-        reader.wait_readable(0.05)
-        reader.poll()
-
-
 def _frames_at_least(reader: StreamReader, n: int) -> Callable[[], bool]:
     return lambda: reader.stats()["frames"] >= n
 
 
 @pytest.fixture(scope="module", autouse=True)
 def _compiled() -> None:
-    """Compile the stream kernels before an emulator runs, so no test starts with a
-    backlog that piled up during compilation."""
-    a, b = socket.socketpair()
-    with a, b:
-        stream_poll(a.fileno(), np.zeros(64, np.uint8), parse_state(LAYOUT, 1e3, 64), 0, _NO_LOG)
+    compile_stream_kernels(LAYOUT)
 
 
 @pytest.fixture
@@ -73,9 +56,9 @@ def emulator() -> Iterator[Ild2300Emulator]:
 
 def test_every_frame_arrives_in_order(emulator: Ild2300Emulator) -> None:
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 4000), "0.2 s of frames")
+        poll_until(reader, _frames_at_least(reader, 4000), "0.2 s of frames")
         sent = emulator.frames_sent  # counted once its send returned: may lag the reader
-        _poll_until(reader, _frames_at_least(reader, sent), "every frame sent")
+        poll_until(reader, _frames_at_least(reader, sent), "every frame sent")
         rows = reader.log_rows()
         stats = reader.stats()
     assert stats["lost"] == stats["resyncs"] == stats["error_frames"] == 0
@@ -87,7 +70,7 @@ def test_every_frame_arrives_in_order(emulator: Ild2300Emulator) -> None:
 def _sends_per_packet(emu: Ild2300Emulator, reader: StreamReader, packets: int) -> float:
     """Sends per packet while the emulator sends ``packets`` more (the reader drains)."""
     sends0, packets0 = emu.sends, emu.packets_sent
-    _poll_until(reader, lambda: emu.packets_sent >= packets0 + packets, f"{packets} packets")
+    poll_until(reader, lambda: emu.packets_sent >= packets0 + packets, f"{packets} packets")
     return (emu.sends - sends0) / (emu.packets_sent - packets0)
 
 
@@ -105,7 +88,7 @@ def test_split_and_joined_packets_carry_the_same_values(emulator: Ild2300Emulato
         emulator.split_packets(50)
         assert 0.7 < _sends_per_packet(emulator, reader, 350) < 1.0
         sent = emulator.frames_sent
-        _poll_until(reader, _frames_at_least(reader, sent), "every frame sent")
+        poll_until(reader, _frames_at_least(reader, sent), "every frame sent")
         rows = reader.log_rows()
         stats = reader.stats()
     assert stats["lost"] == stats["resyncs"] == 0
@@ -115,10 +98,10 @@ def test_split_and_joined_packets_carry_the_same_values(emulator: Ild2300Emulato
 
 def test_injected_error_values_arrive_flagged(emulator: Ild2300Emulator) -> None:
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 100), "the stream")
+        poll_until(reader, _frames_at_least(reader, 100), "the stream")
         emulator.inject_error(0x7FFFFFF5, 5)  # laser off
-        _poll_until(reader, lambda: reader.stats()["error_frames"] >= 5, "the errors")
-        _poll_until(reader, lambda: not reader.newest()[1], "a good value after them")
+        poll_until(reader, lambda: reader.stats()["error_frames"] >= 5, "the errors")
+        poll_until(reader, lambda: not reader.newest()[1], "a good value after them")
         rows = reader.log_rows()
     flagged = rows[rows[:, LOG_ERROR] == 1]
     assert len(flagged) == 5
@@ -130,11 +113,11 @@ def test_injected_error_values_arrive_flagged(emulator: Ild2300Emulator) -> None
 
 def test_a_stall_loses_exactly_the_frames_it_skipped(emulator: Ild2300Emulator) -> None:
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 100), "the stream")
+        poll_until(reader, _frames_at_least(reader, 100), "the stream")
         emulator.stall(0.05)
-        _poll_until(reader, lambda: reader.stats()["lost"] > 0, "the gap")
+        poll_until(reader, lambda: reader.stats()["lost"] > 0, "the gap")
         n = reader.stats()["frames"]
-        _poll_until(reader, _frames_at_least(reader, n + 20), "frames after the gap")
+        poll_until(reader, _frames_at_least(reader, n + 20), "frames after the gap")
         stats = reader.stats()
     assert emulator.frames_skipped > 0
     assert stats["lost"] == emulator.frames_skipped
@@ -146,7 +129,7 @@ def test_a_backlog_shows_as_late_values(emulator: Ild2300Emulator) -> None:
     at most 4 buffer-fulls (about 900 frames), so its newest value is >= 1100 frames
     (55 ms) old, although it has just arrived."""
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 200), "the stream")
+        poll_until(reader, _frames_at_least(reader, 200), "the stream")
         sent = emulator.frames_sent
         idle = threading.Event()  # never set: a timed wait between looks at the count
         deadline = time.monotonic() + DEADLINE_S
@@ -162,20 +145,20 @@ def test_a_backlog_shows_as_late_values(emulator: Ild2300Emulator) -> None:
 
 def test_disconnect_is_seen_as_end_of_stream(emulator: Ild2300Emulator) -> None:
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 10), "the stream")
+        poll_until(reader, _frames_at_least(reader, 10), "the stream")
         assert emulator.disconnect()
-        _poll_until(reader, lambda: reader.stats()["conn"] == CONN_EOF, "end of stream")
+        poll_until(reader, lambda: reader.stats()["conn"] == CONN_EOF, "end of stream")
     with _open(emulator) as again:  # the emulator takes the next client
-        _poll_until(again, _frames_at_least(again, 10), "the stream after reconnecting")
+        poll_until(again, _frames_at_least(again, 10), "the stream after reconnecting")
 
 
 def test_garbage_is_skipped_exactly(emulator: Ild2300Emulator) -> None:
     with _open(emulator) as reader:
-        _poll_until(reader, _frames_at_least(reader, 50), "the stream")
+        poll_until(reader, _frames_at_least(reader, 50), "the stream")
         emulator.send_garbage(123)
-        _poll_until(reader, lambda: reader.stats()["resyncs"] == 1, "the resync")
+        poll_until(reader, lambda: reader.stats()["resyncs"] == 1, "the resync")
         n = reader.stats()["frames"]
-        _poll_until(reader, _frames_at_least(reader, n + 10), "frames after the garbage")
+        poll_until(reader, _frames_at_least(reader, n + 10), "frames after the garbage")
         stats = reader.stats()
     assert (stats["skipped_bytes"], stats["lost"]) == (123, 0)
 
@@ -185,7 +168,7 @@ def test_multi_frame_packets_give_older_frames_older_times() -> None:
         Ild2300Emulator(layout=LAYOUT, frames_per_packet=4, position_nm=_by_frame) as emu,
         _open(emu) as reader,
     ):
-        _poll_until(reader, _frames_at_least(reader, 400), "the stream")
+        poll_until(reader, _frames_at_least(reader, 400), "the stream")
         rows = reader.log_rows()
         stats = reader.stats()
     assert (stats["packet_frames"], stats["lost"]) == (4, 0)
@@ -198,7 +181,7 @@ def test_multi_frame_packets_give_older_frames_older_times() -> None:
 def test_stop_is_idempotent_and_closes_the_stream() -> None:
     emu = Ild2300Emulator(layout=LAYOUT).start()
     with _open(emu) as reader:
-        _poll_until(reader, _frames_at_least(reader, 10), "the stream")
+        poll_until(reader, _frames_at_least(reader, 10), "the stream")
         emu.stop()
         emu.stop()
-        _poll_until(reader, lambda: reader.stats()["conn"] == CONN_EOF, "end of stream")
+        poll_until(reader, lambda: reader.stats()["conn"] == CONN_EOF, "end of stream")

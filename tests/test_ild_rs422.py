@@ -14,11 +14,12 @@ import os
 import random
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
+from sensor_support import DEADLINE_S, poll_until
 
 from drivers.emulators.ild_rs422 import Ild2300Rs422Emulator
 from drivers.ild_rs422 import (
@@ -54,7 +55,6 @@ from rtctl.errors import ConfigError, DriverError
 
 RATE_HZ = 20_000.0
 MR_MM = 20.0
-DEADLINE_S = 20.0
 RAMP = EMR_DIGIT - SMR_DIGIT  # the ramp's period in values
 
 
@@ -352,20 +352,11 @@ def rig() -> Iterator[tuple[Ild2300Rs422Emulator, Rs422Port]]:
         emu.close()
 
 
-def _poll_until(port: Rs422Port, done: Callable[[], bool], what: str) -> None:
-    deadline = time.monotonic() + DEADLINE_S
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"gave up waiting for {what}: {port.stats()}")
-        port.wait_readable(0.05)
-        port.poll()
-
-
 def _stop_and_drain(emu: Ild2300Rs422Emulator, port: Rs422Port) -> dict[str, int]:
     """Stall the emulator and read every byte it wrote; the port's counters then."""
     emu.stall(60.0)
     assert emu.wait_stalled(DEADLINE_S)
-    _poll_until(port, lambda: port.stats()["bytes"] >= emu.bytes_sent, "every byte sent")
+    poll_until(port, lambda: port.stats()["bytes"] >= emu.bytes_sent, "every byte sent")
     return port.stats()
 
 
@@ -395,12 +386,12 @@ def test_every_value_arrives_in_order_through_the_pty(
 
 def test_a_stall_brings_no_new_values(rig: tuple[Ild2300Rs422Emulator, Rs422Port]) -> None:
     emu, port = rig
-    _poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
+    poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
     before = _stop_and_drain(emu, port)["values"]
     assert not port.wait_readable(0.05)
     assert port.poll() == 0 and port.stats()["values"] == before
     emu.stall(0.0)
-    _poll_until(port, lambda: port.stats()["values"] >= before + 100, "values after the stall")
+    poll_until(port, lambda: port.stats()["values"] >= before + 100, "values after the stall")
     assert emu.values_skipped > 0
     assert port.stats()["lost_sync"] == 0  # a stall falls between values
 
@@ -409,9 +400,9 @@ def test_a_dropped_byte_costs_one_value_through_the_pty(
     rig: tuple[Ild2300Rs422Emulator, Rs422Port],
 ) -> None:
     emu, port = rig
-    _poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
+    poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
     emu.drop_byte(1)
-    _poll_until(port, lambda: not emu.drop_pending, "the byte dropped")
+    poll_until(port, lambda: not emu.drop_pending, "the byte dropped")
     stats = _stop_and_drain(emu, port)
     assert stats["values"] == emu.values_sent - 1
     assert stats["bytes"] == 3 * emu.values_sent - 1
@@ -422,9 +413,9 @@ def test_injected_error_values_arrive_flagged(
     rig: tuple[Ild2300Rs422Emulator, Rs422Port],
 ) -> None:
     emu, port = rig
-    _poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
+    poll_until(port, lambda: port.stats()["values"] >= 100, "the stream")
     emu.inject_error(262076, 5)  # no peak
-    _poll_until(
+    poll_until(
         port,
         lambda: port.stats()["error_values"] >= 5 and not port.newest()[1],
         "the errors, then a distance",
@@ -432,14 +423,14 @@ def test_injected_error_values_arrive_flagged(
     assert _stop_and_drain(emu, port)["error_values"] == 5
     emu.inject_error(262082, 10**9)  # laser off, until further notice
     emu.stall(0.0)
-    _poll_until(port, lambda: port.newest()[1], "an error as the newest value")
+    poll_until(port, lambda: port.newest()[1], "an error as the newest value")
     assert port.newest()[0] == 262082
     assert error_name(port.newest()[0]) == "laser off"
 
 
 def test_a_closed_emulator_hangs_the_port_up(rig: tuple[Ild2300Rs422Emulator, Rs422Port]) -> None:
     emu, port = rig
-    _poll_until(port, lambda: port.stats()["values"] >= 10, "the stream")
+    poll_until(port, lambda: port.stats()["values"] >= 10, "the stream")
     assert port.link_ok()
     emu.close()
     port.poll()

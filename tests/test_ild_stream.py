@@ -14,12 +14,14 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import pytest
+from sensor_support import CNT, DIST, PERIOD_NS, RATE_HZ, Parser
 
 from drivers.ild_stream import (
     CONN_EOF,
     CONN_ERROR,
     CONN_OK,
     ERROR_VALUES,
+    FIELD_ORDER,
     HEADER_BYTES,
     LOG_ARRIVAL_NS,
     LOG_COLS,
@@ -47,51 +49,8 @@ from drivers.ild_stream import (
 )
 from rtctl.errors import ConfigError, DriverError
 
-RATE_HZ = 20_000.0
-PERIOD_NS = 50_000
 RISE_NS = PERIOD_NS * 200 // 1_000_000  # the default drift allowance, per frame
-DIST = FrameLayout(("distance",))
-CNT = FrameLayout(("counter", "distance"))
-ALL = FrameLayout(
-    (
-        "exposure",
-        "counter",
-        "timestamp",
-        "temperature",
-        "intensity",
-        "distance",
-        "status",
-        "trigger_count",
-    )
-)
-
-
-class Parser:
-    """A parse state, its buffer and a log ring; feeds bytes as a socket would."""
-
-    def __init__(self, layout: FrameLayout, capacity: int = 4096, log_rows: int = 4096) -> None:
-        self.ps = parse_state(layout, RATE_HZ, capacity)
-        self.buf = np.zeros(capacity, dtype=np.uint8)
-        self.log = np.zeros(log_rows * LOG_COLS, dtype=np.int64)
-
-    def feed(self, data: bytes, now_ns: int = 0, chunk: int | None = None) -> int:
-        """Copy ``data`` into the free tail in pieces of at most ``chunk``; frames decoded."""
-        frames, pos = 0, 0
-        while pos < len(data):
-            fill = int(self.ps[PS_FILL])
-            n = min(len(data) - pos, int(self.buf.size) - fill, chunk or len(data))
-            self.buf[fill : fill + n] = np.frombuffer(data[pos : pos + n], dtype=np.uint8)
-            frames += stream_feed(self.buf, self.ps, n, now_ns, self.log)
-            pos += n
-        return frames
-
-    @property
-    def stats(self) -> dict[str, int]:
-        return stream_stats(self.ps)
-
-    def rows(self) -> np.ndarray:
-        n = min(int(self.stats["log_count"]), self.log.size // LOG_COLS)
-        return self.log.reshape(-1, LOG_COLS)[:n]
+ALL = FrameLayout(tuple(f for f in FIELD_ORDER if f != "video"))  # all a 2300 sends
 
 
 def packets(

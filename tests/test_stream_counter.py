@@ -8,54 +8,22 @@ The parser tests build byte streams with encode_packet and check exact counts.
 
 from __future__ import annotations
 
-import socket
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
+from sensor_support import CNT, DIST, PERIOD_NS, RATE_HZ, Parser, compile_stream_kernels, poll_until
 
 from drivers.emulators.ild2300 import Ild2300Emulator
 from drivers.ild_stream import (
-    LOG_COLS,
     LOG_COUNTER,
-    PS_FILL,
     PS_LAST_COUNTER,
     PS_NEW,
     PS_REPEAT_RUN,
-    PS_VALUE_LATE_NS,
-    PS_VALUE_NM,
-    PS_VALUE_NS,
     FrameLayout,
     StreamReader,
     encode_packet,
-    parse_state,
-    stream_feed,
-    stream_poll,
-    stream_stats,
 )
-
-RATE_HZ = 20_000.0
-PERIOD_NS = 50_000
-DIST = FrameLayout(("distance",))  # the header's counter
-CNT = FrameLayout(("counter", "distance"))  # the frame's counter field (24 bits)
-DEADLINE_S = 20.0
-
-
-class Parser:
-    def __init__(self, layout: FrameLayout, capacity: int = 4096) -> None:
-        self.ps = parse_state(layout, RATE_HZ, capacity)
-        self.buf = np.zeros(capacity, dtype=np.uint8)
-        self.log = np.zeros(4096 * LOG_COLS, dtype=np.int64)
-
-    def feed(self, data: bytes, now_ns: int = 0) -> int:
-        fill = int(self.ps[PS_FILL])
-        self.buf[fill : fill + len(data)] = np.frombuffer(data, dtype=np.uint8)
-        return int(stream_feed(self.buf, self.ps, len(data), now_ns, self.log))
-
-    def counters(self) -> list[int]:
-        n = int(stream_stats(self.ps)["log_count"])
-        return [int(c) for c in self.log.reshape(-1, LOG_COLS)[:n, LOG_COUNTER]]
 
 
 def frame(layout: FrameLayout, counter: int, value: int | None = None) -> bytes:
@@ -67,22 +35,21 @@ def test_a_frame_that_repeats_the_counter_is_no_new_value(layout: FrameLayout) -
     p = Parser(layout)
     for k, counter in enumerate((5, 6, 7)):
         p.feed(frame(layout, counter), now_ns=(k + 1) * PERIOD_NS)
-    assert (p.ps[PS_NEW], p.ps[PS_REPEAT_RUN], p.ps[PS_VALUE_NM]) == (3, 0, 1007)
+    assert (p.ps[PS_NEW], p.ps[PS_REPEAT_RUN], p.newest()[0]) == (3, 0, 1007)
     # The sensor goes on sending counter 7, on time, even with another value: repeats.
     for k in range(3, 6):
         p.feed(frame(layout, 7, value=55), now_ns=(k + 1) * PERIOD_NS)
-    s = stream_stats(p.ps)
+    s = p.stats
     assert (s["frames"], s["frames_repeated"], s["repeat_run"]) == (6, 3, 3)
     assert (s["lost"], s["counter_resets"], s["last_counter"]) == (0, 0, 7)
     assert p.ps[PS_NEW] == 3  # only the advancing frames are new
-    assert (p.ps[PS_VALUE_NM], p.ps[PS_VALUE_NS]) == (1007, 3 * PERIOD_NS)  # counter 7's
-    assert p.ps[PS_VALUE_LATE_NS] == 0
+    assert p.newest() == (1007, 3 * PERIOD_NS, 0)  # counter 7's, on time
     assert p.counters() == [5, 6, 7, 7, 7, 7]  # the log shows every frame decoded
     # The counter advances again, past the 3 frames the sensor did not send meanwhile.
     p.feed(frame(layout, 11), now_ns=7 * PERIOD_NS)
-    s = stream_stats(p.ps)
+    s = p.stats
     assert (s["repeat_run"], s["frames_repeated"], s["lost"], s["last_counter"]) == (0, 3, 3, 11)
-    assert (p.ps[PS_VALUE_NM], p.ps[PS_VALUE_NS], p.ps[PS_VALUE_LATE_NS]) == (
+    assert p.newest() == (
         1011,
         7 * PERIOD_NS,
         0,  # on time: counter 11 was due at 7 periods
@@ -95,18 +62,18 @@ def test_a_resent_multi_frame_packet_is_a_repeat_not_a_reset(layout: FrameLayout
     block = encode_packet(layout, 10, [1, 2, 3])  # counters 10, 11, 12
     p.feed(block, now_ns=PERIOD_NS)
     p.feed(block, now_ns=4 * PERIOD_NS)
-    s = stream_stats(p.ps)
+    s = p.stats
     assert (s["frames"], s["frames_repeated"], s["repeat_run"]) == (6, 3, 3)
     assert (s["counter_resets"], s["lost"], s["last_counter"]) == (0, 0, 12)
-    assert (p.ps[PS_VALUE_NM], p.ps[PS_VALUE_NS]) == (3, PERIOD_NS)
+    assert p.newest()[:2] == (3, PERIOD_NS)
 
 
 def test_a_counter_far_behind_is_still_a_reset() -> None:
     p = Parser(CNT)
     p.feed(encode_packet(CNT, 5000, [1, 2, 3]) + encode_packet(CNT, 4, [4, 5, 6]))
-    s = stream_stats(p.ps)
+    s = p.stats
     assert (s["counter_resets"], s["frames_repeated"], s["repeat_run"]) == (1, 0, 0)
-    assert (p.ps[PS_LAST_COUNTER], p.ps[PS_VALUE_NM]) == (6, 6)
+    assert (p.ps[PS_LAST_COUNTER], p.newest()[0]) == (6, 6)
 
 
 def test_narrow_counters_advancing_or_wrapping_are_never_repeats() -> None:
@@ -114,20 +81,16 @@ def test_narrow_counters_advancing_or_wrapping_are_never_repeats() -> None:
     p = Parser(narrow)
     p.feed(b"".join(encode_packet(narrow, 4 * j, [1, 2, 3, 4]) for j in range(3)))
     p.feed(encode_packet(narrow, 13, [5]))  # counter 1 after 3: one frame (0) lost
-    s = stream_stats(p.ps)
+    s = p.stats
     assert (s["frames"], s["frames_repeated"], s["lost"], s["counter_resets"]) == (13, 0, 1, 0)
     p.feed(encode_packet(narrow, 13, [6]))  # counter 1 again
-    assert stream_stats(p.ps)["frames_repeated"] == 1
+    assert p.stats["frames_repeated"] == 1
 
 
 # -- the emulator's frozen sensor -------------------------------------------------------
 @pytest.fixture(scope="module", autouse=True)
 def _compiled() -> None:
-    """Compile the stream kernels before an emulator runs (no backlog from compiling)."""
-    a, b = socket.socketpair()
-    with a, b:
-        empty = np.zeros(0, dtype=np.int64)
-        stream_poll(a.fileno(), np.zeros(64, np.uint8), parse_state(CNT, 1e3, 64), 0, empty)
+    compile_stream_kernels(CNT)
 
 
 @pytest.fixture
@@ -136,21 +99,12 @@ def emulator() -> Iterator[Ild2300Emulator]:
         yield emu
 
 
-def _poll_until(reader: StreamReader, done: Callable[[], bool], what: str) -> None:
-    deadline = time.monotonic() + DEADLINE_S
-    while not done():
-        if time.monotonic() > deadline:
-            pytest.fail(f"gave up waiting for {what}: {reader.stats()}")
-        reader.wait_readable(0.05)
-        reader.poll()
-
-
 def test_the_emulator_repeats_its_last_packet_on_time(emulator: Ild2300Emulator) -> None:
     with StreamReader("127.0.0.1", emulator.data_port, CNT, RATE_HZ, log_rows=16384) as reader:
-        _poll_until(reader, lambda: reader.stats()["frames"] >= 100, "the stream")
+        poll_until(reader, lambda: reader.stats()["frames"] >= 100, "the stream")
         emulator.repeat_packets(40)
-        _poll_until(reader, lambda: reader.stats()["frames_repeated"] >= 40, "the repeats")
-        _poll_until(reader, lambda: reader.stats()["repeat_run"] == 0, "an advancing frame")
+        poll_until(reader, lambda: reader.stats()["frames_repeated"] >= 40, "the repeats")
+        poll_until(reader, lambda: reader.stats()["repeat_run"] == 0, "an advancing frame")
         stats = reader.stats()
         rows = reader.log_rows()
     assert emulator.packets_repeated == 40
