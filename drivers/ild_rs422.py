@@ -43,20 +43,17 @@ import errno
 import fcntl
 import importlib
 import os
-import select
 import termios
 import time
 from typing import Any
 
 import numpy as np
 
-from drivers.ild_stream import CONN_ERROR, CONN_OK
-from rtctl.closing import Closeable
+from drivers.ild_stream import CONN_ERROR, CONN_OK, SensorReader, read_failed
 from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels.clock import now_ns as _clock_ns
 from rtctl.kernels.jit import io_kernel, kernel
-from rtctl.kernels.libc import errno_location, function
-from rtctl.kernels.rawmem import peek_i32
+from rtctl.kernels.libc import function
 
 __all__ = [
     "BAUD_RATES",
@@ -372,7 +369,6 @@ def rs422_feed(buf: np.ndarray, rs: np.ndarray, n_new: int, now_ns: int) -> int:
 # --- compiled tty reader --------------------------------------------------------------
 # ssize_t read(int fd, void *buf, size_t count)
 _read = function("read", ctypes.c_int64, ctypes.c_int, ctypes.c_int64, ctypes.c_int64)
-_EAGAIN, _EWOULDBLOCK, _EINTR = errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR
 
 
 @io_kernel
@@ -412,17 +408,9 @@ def rs422_poll(fd: int, buf: np.ndarray, rs: np.ndarray, now_ns: int) -> int:
             if received >= rs[RS_POLL_MAX_BYTES]:
                 break
             continue
-        if n == 0:
+        if n == 0 or read_failed(rs, RS_CONN, RS_ERRNO):
             limited = 0
             break
-        err = peek_i32(errno_location())
-        if err == _EINTR:
-            continue
-        limited = 0
-        if err != _EAGAIN and err != _EWOULDBLOCK:
-            rs[RS_CONN] = CONN_ERROR
-            rs[RS_ERRNO] = err
-        break
     rs[RS_POLL_LIMITED] += limited
     return decoded
 
@@ -469,7 +457,7 @@ def _check_baud(baud: int, measrate_hz: float) -> None:
         )
 
 
-class Rs422Port(Closeable):
+class Rs422Port(SensorReader):
     """The sensor's RS422 output on a serial port (USB adapter or UART), opened with
     pyserial, with its parse state; the rig's tick calls :func:`rs422_poll` on the same
     arrays and :meth:`fileno`.
@@ -478,6 +466,9 @@ class Rs422Port(Closeable):
     bytes up to their 16 ms latency timer); a port that refuses it (a pty) still works,
     :attr:`low_latency` says whether it took.
     """
+
+    NEW = RS_NEW
+    STATS = STAT_INDICES
 
     def __init__(
         self,
@@ -539,11 +530,6 @@ class Rs422Port(Closeable):
         stamp = -1 if now_ns is None else now_ns
         return int(rs422_poll(self.fileno(), self.buf, self.state, stamp))
 
-    def wait_readable(self, timeout_s: float) -> bool:
-        """Block (GIL released) until bytes are waiting or ``timeout_s`` passed."""
-        readable, _, _ = select.select([self.fileno()], [], [], timeout_s)
-        return bool(readable)
-
     def newest(self, now_ns: int | None = None) -> tuple[int, bool, int]:
         """(raw, is_error, age_ns) of the newest first value; (-1, False, -1) before one.
 
@@ -555,15 +541,6 @@ class Rs422Port(Closeable):
             return -1, False, -1
         now = time.monotonic_ns() if now_ns is None else now_ns
         return raw, bool(rs[RS_ERROR]), now - int(rs[RS_VALUE_NS])
-
-    def take_new(self) -> int:
-        """First values decoded since the last call (clears RS_NEW)."""
-        n = int(self.state[RS_NEW])
-        self.state[RS_NEW] = 0
-        return n
-
-    def stats(self) -> dict[str, int]:
-        return rs422_stats(self.state)
 
     def link_ok(self) -> bool:
         """False once the tty hung up (adapter unplugged, pty master closed): it then

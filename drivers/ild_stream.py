@@ -111,10 +111,12 @@ __all__ = [
     "PS_VALUE_NS",
     "STAT_INDICES",
     "FrameLayout",
+    "SensorReader",
     "StreamReader",
     "encode_packet",
     "error_name",
     "parse_state",
+    "read_failed",
     "reset_connection",
     "stream_feed",
     "stream_poll",
@@ -608,6 +610,20 @@ _EAGAIN, _EWOULDBLOCK, _EINTR = errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR
 
 
 @io_kernel
+def read_failed(state: np.ndarray, conn_index: int, errno_index: int) -> bool:
+    """After a read or recv returned -1 (both readers): False for EINTR, read again;
+    otherwise True, the poll ends, and an error that is not EAGAIN (nothing waiting)
+    sets ``state[conn_index]`` to CONN_ERROR and ``state[errno_index]`` to its errno."""
+    err = peek_i32(errno_location())
+    if err == _EINTR:
+        return False
+    if err != _EAGAIN and err != _EWOULDBLOCK:
+        state[conn_index] = CONN_ERROR
+        state[errno_index] = err
+    return True
+
+
+@io_kernel
 def stream_poll(fd: int, buf: np.ndarray, ps: np.ndarray, now_ns: int, log: np.ndarray) -> int:
     """Receive what the socket holds (non-blocking) and parse it; the frames decoded.
 
@@ -648,14 +664,9 @@ def stream_poll(fd: int, buf: np.ndarray, ps: np.ndarray, now_ns: int, log: np.n
             ps[PS_CONN] = CONN_EOF
             limited = 0
             break
-        err = peek_i32(errno_location())
-        if err == _EINTR:
-            continue
-        limited = 0
-        if err != _EAGAIN and err != _EWOULDBLOCK:
-            ps[PS_CONN] = CONN_ERROR
-            ps[PS_ERRNO] = err
-        break
+        if read_failed(ps, PS_CONN, PS_ERRNO):
+            limited = 0
+            break
     ps[PS_POLL_LIMITED] += limited
     return decoded
 
@@ -667,9 +678,41 @@ _CONNECT_HINT = (
 )
 
 
-class StreamReader(Closeable):
+class SensorReader(Closeable):
+    """What both optoNCDT readers (this stream's and :class:`drivers.ild_rs422.Rs422Port`)
+    offer over their non-blocking file descriptor and parse state: a subclass sets
+    ``state``, :attr:`NEW` (the index of its new-values count) and :attr:`STATS` (its
+    named counters), and gives :meth:`fileno`."""
+
+    NEW: int
+    STATS: Mapping[str, int]
+    state: np.ndarray
+
+    def fileno(self) -> int:
+        raise NotImplementedError
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        """Block (GIL released) until bytes are waiting or ``timeout_s`` passed."""
+        readable, _, _ = select.select([self.fileno()], [], [], timeout_s)
+        return bool(readable)
+
+    def take_new(self) -> int:
+        """New values decoded since the last call (clears the count)."""
+        n = int(self.state[self.NEW])
+        self.state[self.NEW] = 0
+        return n
+
+    def stats(self) -> dict[str, int]:
+        """The named counters of the parse state."""
+        return {name: int(self.state[i]) for name, i in self.STATS.items()}
+
+
+class StreamReader(SensorReader):
     """A connected measurement stream with its parse state, for tests, benches and
     ``rtctl probe``; the rig's tick calls :func:`stream_poll` on the same arrays."""
+
+    NEW = PS_NEW
+    STATS = STAT_INDICES
 
     def __init__(
         self,
@@ -709,11 +752,6 @@ class StreamReader(Closeable):
         stamp = -1 if now_ns is None else now_ns
         return int(stream_poll(self.fileno(), self.buf, self.state, stamp, self.log))
 
-    def wait_readable(self, timeout_s: float) -> bool:
-        """Block (GIL released) until bytes are waiting or ``timeout_s`` passed."""
-        readable, _, _ = select.select([self.fileno()], [], [], timeout_s)
-        return bool(readable)
-
     def newest(self, now_ns: int | None = None) -> tuple[int, bool, int, int]:
         """(value_nm or raw error, is_error, counter, age_ns) of the newest frame;
         counter and age are -1 before the first frame. The age counts from when the
@@ -725,15 +763,6 @@ class StreamReader(Closeable):
         now = time.monotonic_ns() if now_ns is None else now_ns
         age_ns = now - int(ps[PS_VALUE_NS]) + int(ps[PS_VALUE_LATE_NS])
         return int(ps[PS_VALUE_NM]), bool(ps[PS_VALUE_ERROR]), counter, age_ns
-
-    def take_new(self) -> int:
-        """Frames decoded since the last call (clears PS_NEW)."""
-        n = int(self.state[PS_NEW])
-        self.state[PS_NEW] = 0
-        return n
-
-    def stats(self) -> dict[str, int]:
-        return stream_stats(self.state)
 
     def log_rows(self) -> np.ndarray:
         """The log ring's rows, oldest first: shape (n, LOG_COLS)."""

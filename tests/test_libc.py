@@ -78,8 +78,12 @@ def test_compiled_readers_carry_errno_out() -> None:
     ends the connection with EBADF recorded."""
     from drivers import ild_rs422, ild_stream
 
-    assert ild_stream.errno_location is ild_rs422.errno_location is libc.errno_location
+    assert vars(ild_stream)["errno_location"] is libc.errno_location
     rs = ild_rs422.rs422_state(20_000.0, 64)
     assert ild_rs422.rs422_poll(-1, np.zeros(64, dtype=np.uint8), rs, 0) == 0
-    assert rs[ild_rs422.RS_CONN] == ild_rs422.CONN_ERROR
-    assert rs[ild_rs422.RS_ERRNO] == errno.EBADF
+    assert (rs[ild_rs422.RS_CONN], rs[ild_rs422.RS_ERRNO]) == (ild_stream.CONN_ERROR, errno.EBADF)
+    layout = ild_stream.FrameLayout(("distance",))
+    ps = ild_stream.parse_state(layout, 20_000.0, 64)
+    empty = np.zeros(0, dtype=np.int64)
+    assert ild_stream.stream_poll(-1, np.zeros(64, dtype=np.uint8), ps, 0, empty) == 0
+    assert (ps[ild_stream.PS_CONN], ps[ild_stream.PS_ERRNO]) == (ild_stream.CONN_ERROR, errno.EBADF)
