@@ -28,8 +28,9 @@ splits the position peak at a tick (before / from a fault on). One compare per s
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -37,6 +38,7 @@ from rtctl.config import ModelConfig, RtctlConfig, load_model
 from rtctl.driver.base import Driver, DriverInfo
 from rtctl.driver.registry import register_backend
 from rtctl.errors import ConfigError, DriverError
+from rtctl.kernels import layout
 from rtctl.kernels.beam import beam_period, beam_tip, output_delay, sensor_push, sensor_value
 from rtctl.kernels.clock import now_ns, spin_until_ns
 from rtctl.kernels.jit import kernel
@@ -52,18 +54,6 @@ from rtctl.kernels.layout import (
     DS_SENSOR_ERROR,
     DS_WRITE_FAILED,
     M_SIZE,
-    S_AVERAGE,
-    S_DELAY,
-    S_DIST_AMP,
-    S_DIST_FREQ,
-    S_DIST_OFFSET,
-    S_GAIN_RATIO,
-    S_LATENCY,
-    S_NOISE,
-    S_OUT_LIMIT,
-    S_RESOLUTION,
-    S_SIZE,
-    S_SUBSTEPS,
     X_N,
     X_SIZE,
 )
@@ -78,6 +68,8 @@ from rtctl.physics.simenv import (
 )
 
 __all__ = ["FAULT_KINDS", "FaultSpec", "SimDriver", "SimDriverConfig", "parse_fault"]
+
+_N = TypeVar("_N", int, float)
 
 FAULT_KINDS = ("dropout", "error_value", "nan", "stuck", "write_fail", "stall")
 _DROPOUT, _ERROR, _NAN, _STUCK, _WRITE_FAIL, _STALL = range(len(FAULT_KINDS))
@@ -95,7 +87,7 @@ F_MARK_TICK = 9  # mark_peak's tick (-1: none)
 F_PEAK_X_BEFORE = 10  # true peak |x| before the mark tick's read, m
 F_PEAK_X_AFTER = 11  # true peak |x| from the mark tick's read on (its integration too), m
 F_ENV = 12
-F_MODEL = F_ENV + S_SIZE
+F_MODEL = F_ENV + layout.S_SIZE
 F_FAULTS = F_MODEL + M_SIZE
 F_BEAM = F_FAULTS + 3 * len(FAULT_KINDS)
 F_XM = F_BEAM + B_SIZE
@@ -161,25 +153,23 @@ def parse_fault(text: str) -> FaultSpec:
     kind = parts[0].strip()
     if kind not in FAULT_KINDS:
         raise ConfigError("fault.kind", f"{kind!r} in {text!r}; allowed: {', '.join(FAULT_KINDS)}")
-    ints: list[int] = []
-    for name, part in (("at_tick", parts[1]), ("length", parts[2])):
-        try:
-            ints.append(int(part.strip()))
-        except ValueError:
-            raise ConfigError(
-                f"fault.{name}", f"{part!r} in {text!r}: expected an integer ({_SPEC})"
-            ) from None
+    integer = f"an integer ({_SPEC})"
+    at_tick = _fault_field("at_tick", parts[1], text, int, integer)
+    length = _fault_field("length", parts[2], text, int, integer)
     value = 0.0
     if len(parts) == 4:
-        try:
-            value = float(parts[3].strip())
-        except ValueError:
-            raise ConfigError(
-                "fault.value_us", f"{parts[3]!r} in {text!r}: expected a number of microseconds"
-            ) from None
+        value = _fault_field("value_us", parts[3], text, float, "a number of microseconds")
         if not math.isfinite(value):
             raise ConfigError("fault.value_us", f"{parts[3]!r} in {text!r}: must be finite")
-    return FaultSpec(kind, ints[0], ints[1], value)
+    return FaultSpec(kind, at_tick, length, value)
+
+
+def _fault_field(name: str, part: str, text: str, convert: Callable[[str], _N], what: str) -> _N:
+    """One number of a fault spec, or ConfigError naming ``fault.<name>``."""
+    try:
+        return convert(part.strip())
+    except ValueError:
+        raise ConfigError(f"fault.{name}", f"{part!r} in {text!r}: expected {what}") from None
 
 
 @kernel
@@ -195,8 +185,8 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
     output delay makes act then, keeping the sensor's history (one tip per slot) and the
     true peaks (|tip| at every substep, |commanded volts| per period)."""
     dt = fs[F_DT]
-    substeps = int(fs[F_ENV + S_SUBSTEPS])
-    delay = int(fs[F_ENV + S_DELAY])
+    substeps = int(fs[F_ENV + layout.S_SUBSTEPS])
+    delay = int(fs[F_ENV + layout.S_DELAY])
     m = (
         fs[F_MODEL],
         fs[F_MODEL + 1],
@@ -216,11 +206,13 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
             peak_v = abs(commanded)
         beam_period(
             beam,
-            amplifier_target(commanded, fs[F_ENV + S_GAIN_RATIO], fs[F_ENV + S_OUT_LIMIT]),
+            amplifier_target(
+                commanded, fs[F_ENV + layout.S_GAIN_RATIO], fs[F_ENV + layout.S_OUT_LIMIT]
+            ),
             disturbance(
-                fs[F_ENV + S_DIST_AMP],
-                fs[F_ENV + S_DIST_FREQ],
-                fs[F_ENV + S_DIST_OFFSET],
+                fs[F_ENV + layout.S_DIST_AMP],
+                fs[F_ENV + layout.S_DIST_FREQ],
+                fs[F_ENV + layout.S_DIST_OFFSET],
                 (s + 0.5) * dt,
             ),
             dt,
@@ -261,8 +253,8 @@ def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float
     if _fault_active(fs, _ERROR, tick):
         return math.nan, DS_SENSOR_ERROR
     beam = fs[F_BEAM : F_BEAM + B_SIZE]
-    reported = sensor_value(beam, fs[F_ENV + S_LATENCY], int(fs[F_ENV + S_AVERAGE]))
-    y = sensor_sample(reported, fs[F_ENV + S_NOISE], fs[F_ENV + S_RESOLUTION])
+    reported = sensor_value(beam, fs[F_ENV + layout.S_LATENCY], int(fs[F_ENV + layout.S_AVERAGE]))
+    y = sensor_sample(reported, fs[F_ENV + layout.S_NOISE], fs[F_ENV + layout.S_RESOLUTION])
     if _fault_active(fs, _NAN, tick):
         y = math.nan
     if _fault_active(fs, _STUCK, tick):
@@ -329,7 +321,7 @@ class SimDriver(Driver):
         fs[F_DT] = dt
         fs[F_PEAK_X] = abs(start_m)
         fs[F_MARK_TICK] = _NEVER
-        fs[F_ENV : F_ENV + S_SIZE] = environment_array(self._cfg, self._options, plant)
+        fs[F_ENV : F_ENV + layout.S_SIZE] = environment_array(self._cfg, self._options, plant)
         fs[F_MODEL : F_MODEL + M_SIZE] = plant.kernel_array()
         fs[F_BEAM : F_BEAM + B_SIZE] = beam_state(plant, start_m)
         fs[F_XM : F_XM + X_SIZE] = beam_array(plant, dt, self._options)
@@ -444,7 +436,7 @@ class SimDriver(Driver):
     def output_v(self) -> float:
         """The commanded voltage the simulated amplifier holds now: the last one written,
         or with an output delay the one whose turn comes next."""
-        if self.fstate[F_ENV + S_DELAY] == 0.0:
+        if self.fstate[F_ENV + layout.S_DELAY] == 0.0:
             return float(self.fstate[F_WRITTEN])
         return float(self.fstate[F_BEAM + B_QUEUE])
 
