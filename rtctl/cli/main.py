@@ -36,6 +36,17 @@ class _VersionAction(argparse.Action):
         parser.exit()
 
 
+def _add_run_inputs(p: argparse.ArgumentParser, plant_help: str) -> None:
+    """What ``sim`` and ``run`` both read: the config, scenario, plant and controller model
+    files, and the SIM_OPTIONS overrides."""
+    p.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
+    p.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
+    p.add_argument("--plant", type=Path, help=plant_help)
+    p.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
+    for opt, (path, typ) in SIM_OPTIONS.items():
+        p.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action=_VersionAction)
@@ -48,23 +59,13 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--json", action="store_true", help="machine-readable output")
 
     s = sub.add_parser("sim", help="offline closed-loop simulation on the compiled kernels")
-    s.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
-    s.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
-    s.add_argument("--plant", type=Path, help="plant TOML in the model schema (mismatch)")
-    s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
-    for opt, (path, typ) in SIM_OPTIONS.items():
-        s.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    _add_run_inputs(s, plant_help="plant TOML in the model schema (mismatch)")
     s.add_argument("--json", action="store_true", help="machine-readable output")
     s.add_argument("--save", type=Path, help="write the trace to this .npz file")
 
     r = sub.add_parser("run", help="the paced 20 kHz loop in the foreground on a driver")
     r.add_argument("--driver", help="driver backend (default: the config's driver.backend)")
-    r.add_argument("--config", type=Path, help="rtctl TOML config (controller and model)")
-    r.add_argument("--scenario", type=Path, help="TOML with [trajectory], [sim], [plant]")
-    r.add_argument("--plant", type=Path, help="sim driver: plant TOML in the model schema")
-    r.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
-    for opt, (path, typ) in SIM_OPTIONS.items():
-        r.add_argument("--" + opt.replace("_", "-"), dest=opt, type=typ, help=path)
+    _add_run_inputs(r, plant_help="sim driver: plant TOML in the model schema")
     r.add_argument("--no-realtime", action="store_true", help="ask for no RT privileges")
     r.add_argument("--cpu", type=int, action="append", help="pin the loop thread (repeatable)")
     r.add_argument(
@@ -107,6 +108,15 @@ def _option_for(field: str) -> str:
     return f" ({opt})" if opt else ""
 
 
+def _failure(exc: RtctlError) -> tuple[str, int]:
+    """What to say of an error, and the exit code: 4 when no daemon answered, else 2."""
+    if isinstance(exc, ConfigError):
+        return f"invalid {exc.field}{_option_for(exc.field)}: {exc.reason}", 2
+    if isinstance(exc, CommandError):
+        return f"the daemon refused: {exc}", 2
+    return str(exc), 4 if isinstance(exc, ServiceUnavailableError) else 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the process exit code."""
     args = _parser().parse_args(argv)
@@ -115,18 +125,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         module = importlib.import_module(args.handler_module)
         handler: Callable[[argparse.Namespace], int] = module.HANDLERS[args.command]
         return handler(args)
-    except ConfigError as exc:
-        print(f"rtctl: invalid {exc.field}{_option_for(exc.field)}: {exc.reason}", file=sys.stderr)
-        return 2
-    except CommandError as exc:
-        print(f"rtctl: the daemon refused: {exc}", file=sys.stderr)
-        return 2
-    except ServiceUnavailableError as exc:
-        print(f"rtctl: {exc}", file=sys.stderr)
-        return 4
     except RtctlError as exc:
-        print(f"rtctl: {exc}", file=sys.stderr)
-        return 2
+        message, code = _failure(exc)
+        print(f"rtctl: {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

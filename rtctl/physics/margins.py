@@ -32,34 +32,10 @@ import numpy as np
 
 from rtctl.config import ModelConfig, RtctlConfig
 from rtctl.errors import RtctlError, SimulationError
+from rtctl.kernels import layout
 from rtctl.kernels.beam import sensor_value
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.kernels.jit import kernel
-from rtctl.kernels.layout import (
-    B_COUNT,
-    B_RING,
-    B_RING_N,
-    B_SIZE,
-    B_V,
-    B_X,
-    C_DELAY,
-    C_DESIGN,
-    M_B,
-    M_K1,
-    M_K2,
-    M_MU,
-    M_MU1,
-    M_WN2,
-    O_COAST_MISS,
-    O_HIST,
-    O_PEAK,
-    O_RB,
-    O_RB_KHAT,
-    O_RB_READY,
-    O_RB_TICKS,
-    O_READY,
-    O_SIZE,
-)
 from rtctl.kernels.tick import control_tick, push_output
 from rtctl.physics.controller import gain_array
 from rtctl.physics.model import ModalModel, modal_model
@@ -130,9 +106,9 @@ def _controller_step(
 ) -> float:
     """One tick of the controller as the closed loop runs it: returns the output and
     leaves ``obs`` in its next state."""
-    delay = int(c[C_DELAY])
-    applied = obs[O_HIST + delay]  # what acted on the beam since the last sample
-    u, _, _, _, _ = control_tick(t, dt, y, applied, obs[O_HIST], obs, refs, c, m)
+    delay = int(c[layout.C_DELAY])
+    applied = obs[layout.O_HIST + delay]  # what acted on the beam since the last sample
+    u, _, _, _, _ = control_tick(t, dt, y, applied, obs[layout.O_HIST], obs, refs, c, m)
     push_output(obs, u)
     return float(u)
 
@@ -140,9 +116,9 @@ def _controller_step(
 @kernel
 def _sensor_weight(lag: int, latency: float, n_average: int) -> float:
     """The weight of the tip ``lag`` samples back in what the sensor reports."""
-    b = np.zeros(B_SIZE)
-    b[B_COUNT] = B_RING_N
-    b[B_RING + (B_RING_N - 1 - lag) % B_RING_N] = 1.0
+    b = np.zeros(layout.B_SIZE)
+    b[layout.B_COUNT] = layout.B_RING_N
+    b[layout.B_RING + (layout.B_RING_N - 1 - lag) % layout.B_RING_N] = 1.0
     return float(sensor_value(b, latency, n_average))
 
 
@@ -151,10 +127,11 @@ def _state_indices(c: np.ndarray) -> list[int]:
     coast's records (never read by a tick on time), not the real-beam design's identified
     stiffness (a parameter estimate adapting over 10 ms, frozen like the beam's own
     coefficients), and none of that design's slots when the tick does not use them."""
-    skip = {O_READY, O_PEAK, O_COAST_MISS, O_RB_KHAT, O_RB_READY, O_RB_TICKS}
-    if c[C_DESIGN] == 0.0:
-        skip.update(range(O_RB, O_HIST))
-    return [i for i in range(O_SIZE) if i not in skip]
+    skip = {layout.O_READY, layout.O_PEAK, layout.O_COAST_MISS}
+    skip |= {layout.O_RB_KHAT, layout.O_RB_READY, layout.O_RB_TICKS}
+    if c[layout.C_DESIGN] == 0.0:
+        skip.update(range(layout.O_RB, layout.O_HIST))
+    return [i for i in range(layout.O_SIZE) if i not in skip]
 
 
 def _controller_jacobian(
@@ -165,7 +142,7 @@ def _controller_jacobian(
     n = len(idx)
     # Central differences, each slot by a millionth of its value or a floor in its unit
     # (volts for the output record, metres or m/s elsewhere).
-    floors = np.array([1e-5 if i >= O_HIST else 1e-10 for i in idx])
+    floors = np.array([1e-5 if i >= layout.O_HIST else 1e-10 for i in idx])
     steps = np.maximum(1e-6 * np.abs(obs[idx]), floors)
     ac = np.zeros((n, n))
     cc = np.zeros(n)
@@ -194,9 +171,11 @@ def _beam_linear(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C) of the beam linearised about its state, discretised over one period for
     a held output: x_{k+1} = A x_k + B u_k, tip_k = C x_k."""
-    x, v = beam[B_X], beam[B_V]
-    dfdx = -2.0 * pm[M_MU1] * x * v - pm[M_WN2] - 3.0 * pm[M_K1] * x**2 - 5.0 * pm[M_K2] * x**4
-    dfdv = -(pm[M_MU] + pm[M_MU1] * x**2)
+    x, v = beam[layout.B_X], beam[layout.B_V]
+    mu, mu1, wn2 = pm[layout.M_MU], pm[layout.M_MU1], pm[layout.M_WN2]
+    k1, k2 = pm[layout.M_K1], pm[layout.M_K2]
+    dfdx = -2.0 * mu1 * x * v - wn2 - 3.0 * k1 * x**2 - 5.0 * k2 * x**4
+    dfdv = -(mu + mu1 * x**2)
     modes = plant.higher_modes
     amp = 2.0 * math.pi * sim.amplifier_bandwidth_hz
     n = 2 + 2 * len(modes) + (1 if amp > 0 else 0)
@@ -204,7 +183,7 @@ def _beam_linear(
     b_in = np.zeros(n)  # where the commanded voltage enters (x gain ratio)
     a[0, 1] = 1.0
     a[1, 0], a[1, 1] = dfdx, dfdv
-    drive = [(1, pm[M_B])]
+    drive = [(1, pm[layout.M_B])]
     for j, mode in enumerate(modes):
         w = mode.freq_rad_s
         k = 2 + 2 * j
@@ -326,7 +305,7 @@ def _point(
     p_resp = _freq_response(ap, bp, cp, 0.0, z)
     c_resp = _freq_response(ac, bc, cc, dc, z)
     loop = -c_resp * p_resp
-    return _margins_of(t, float(beam[B_X]), theta, loop, dt, radius)
+    return _margins_of(t, float(beam[layout.B_X]), theta, loop, dt, radius)
 
 
 def _margins_of(
@@ -426,14 +405,13 @@ def _state_at(
     pm, xm = model.kernel_array(), beam_array(model, cfg.loop.dt_s, quiet)
     env = environment_array(cfg, quiet, model)
     start_m = traj.offset_um * 1e-6
-    obs = np.zeros(O_SIZE)
+    obs = np.zeros(layout.O_SIZE)
     beam = beam_state(model, start_m)
     trace = np.zeros((k, len(TRACE_COLUMNS)))
     closed_loop(k, beam, pm, xm, pm, c, refs, env, obs, 0, trace)
     probe = np.zeros((k + 1, len(TRACE_COLUMNS)))
-    closed_loop(
-        k + 1, beam_state(model, start_m), pm, xm, pm, c, refs, env, np.zeros(O_SIZE), 0, probe
-    )
+    spare = np.zeros(layout.O_SIZE)
+    closed_loop(k + 1, beam_state(model, start_m), pm, xm, pm, c, refs, env, spare, 0, probe)
     if not np.all(np.isfinite(probe[:, 1])):
         raise SimulationError(
             "the controller does not hold its own model's trajectory: no operating point"

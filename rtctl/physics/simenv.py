@@ -13,32 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from rtctl.errors import ConfigError
-from rtctl.kernels.layout import (
-    B_COUNT,
-    B_RING,
-    B_RING_N,
-    B_SIZE,
-    B_X,
-    S_AVERAGE,
-    S_DELAY,
-    S_DIST_AMP,
-    S_DIST_FREQ,
-    S_DIST_OFFSET,
-    S_GAIN_RATIO,
-    S_LATENCY,
-    S_NOISE,
-    S_OUT_LIMIT,
-    S_RESOLUTION,
-    S_SIZE,
-    S_SUBSTEPS,
-    X_AMP_E,
-    X_AMP_EH,
-    X_MAX_MODES,
-    X_MODE_STRIDE,
-    X_MODES,
-    X_N,
-    X_SIZE,
-)
+from rtctl.kernels import layout
 from rtctl.schema import num, text
 
 if TYPE_CHECKING:  # the model module imports the configuration, which imports this
@@ -94,42 +69,42 @@ class PlantEnvironment:
 def environment_array(cfg: Any, sim: PlantEnvironment, plant: ModalModel) -> np.ndarray:
     """The sensor/amplifier/disturbance/delay settings as the closed_loop kernel reads them;
     the sensor's timing is the plant's ([sensor] of its description)."""
-    env = np.zeros(S_SIZE)
-    env[S_RESOLUTION] = sim.sensor.resolution_nm * 1e-9
-    env[S_NOISE] = sim.sensor.noise_nm_rms * 1e-9
-    env[S_GAIN_RATIO] = sim.amplifier_gain_ratio
-    env[S_OUT_LIMIT] = cfg.amplifier.output_limit_v
-    env[S_DIST_AMP] = sim.disturbance.amplitude_v
-    env[S_DIST_FREQ] = sim.disturbance.freq_rad_s
-    env[S_DIST_OFFSET] = sim.disturbance.offset_v
-    env[S_DELAY] = cfg.loop.computation_delay_samples
-    env[S_SUBSTEPS] = sim.substeps
-    env[S_LATENCY] = plant.sensor_latency_samples
-    env[S_AVERAGE] = plant.moving_average_values
+    env = np.zeros(layout.S_SIZE)
+    env[layout.S_RESOLUTION] = sim.sensor.resolution_nm * 1e-9
+    env[layout.S_NOISE] = sim.sensor.noise_nm_rms * 1e-9
+    env[layout.S_GAIN_RATIO] = sim.amplifier_gain_ratio
+    env[layout.S_OUT_LIMIT] = cfg.amplifier.output_limit_v
+    env[layout.S_DIST_AMP] = sim.disturbance.amplitude_v
+    env[layout.S_DIST_FREQ] = sim.disturbance.freq_rad_s
+    env[layout.S_DIST_OFFSET] = sim.disturbance.offset_v
+    env[layout.S_DELAY] = cfg.loop.computation_delay_samples
+    env[layout.S_SUBSTEPS] = sim.substeps
+    env[layout.S_LATENCY] = plant.sensor_latency_samples
+    env[layout.S_AVERAGE] = plant.moving_average_values
     return env
 
 
 def beam_state(plant: ModalModel, tip_m: float) -> np.ndarray:
     """A beam at rest with its tip at ``tip_m`` (layout B_*): mode 1 holds the offset,
     the higher modes are at rest, and the sensor's past is that position."""
-    b = np.zeros(B_SIZE)
-    b[B_X] = tip_m
-    b[B_RING : B_RING + B_RING_N] = tip_m
-    b[B_COUNT] = 1.0
+    b = np.zeros(layout.B_SIZE)
+    b[layout.B_X] = tip_m
+    b[layout.B_RING : layout.B_RING + layout.B_RING_N] = tip_m
+    b[layout.B_COUNT] = 1.0
     return b
 
 
 def beam_array(plant: ModalModel, dt_s: float, sim: PlantEnvironment) -> np.ndarray:
     """The higher modes and the amplifier's pole as exact maps over one RK4 substep
     (layout X_*, read by rtctl.kernels.beam)."""
-    x = np.zeros(X_SIZE)
+    x = np.zeros(layout.X_SIZE)
     h = dt_s / sim.substeps
     a = 2.0 * math.pi * sim.amplifier_bandwidth_hz
     if a > 0.0:
-        x[X_AMP_E] = math.exp(-a * h)
-        x[X_AMP_EH] = math.exp(-0.5 * a * h)
-    modes = plant.higher_modes[:X_MAX_MODES]
-    x[X_N] = len(modes)
+        x[layout.X_AMP_E] = math.exp(-a * h)
+        x[layout.X_AMP_EH] = math.exp(-0.5 * a * h)
+    modes = plant.higher_modes[: layout.X_MAX_MODES]
+    x[layout.X_N] = len(modes)
     for j, mode in enumerate(modes):
         w = mode.freq_rad_s
         # State (x, v, gap, held): the input is held + gap, the gap decaying at the pole.
@@ -143,7 +118,7 @@ def beam_array(plant: ModalModel, dt_s: float, sim: PlantEnvironment) -> np.ndar
         )
         aug[1, 2:] *= mode.b_tip_m_s2_per_v
         phi = expm(aug * h)
-        k = X_MODES + X_MODE_STRIDE * j
+        k = layout.X_MODES + layout.X_MODE_STRIDE * j
         x[k : k + 4] = phi[:2, :2].ravel()
         x[k + 4 : k + 6] = phi[:2, 3]
         x[k + 6 : k + 8] = phi[:2, 2]
