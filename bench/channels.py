@@ -16,7 +16,6 @@ jitter with the service within 1.1x of without.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import socket
@@ -33,17 +32,15 @@ import zmq
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from common import LENIENT_LOOP_TOML, bench_args
 from machine import format_machine, machine_info
 
 from rtctl.client import Client
 
 REPO = Path(__file__).resolve().parents[1]
-CONFIG = """
-[loop]
-trip_consecutive_misses = 0
-max_miss_fraction = 1.0
-max_late_fraction = 1.0
-[service]
+CONFIG = (
+    LENIENT_LOOP_TOML
+    + """[service]
 start_mode = "closed_loop"
 start_armed = true
 [trajectory]
@@ -51,6 +48,7 @@ kind = "sine"
 amplitude_um = 20.0
 freq_rad_s = 2500.0
 """
+)
 _TICK_S = 1.0 / 20000.0
 
 
@@ -199,11 +197,7 @@ def met(ok: bool) -> str:
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=60.0)
-    p.add_argument("--commands", type=int, default=500)
-    p.add_argument("--json", action="store_true")
-    args = p.parse_args()
+    args = bench_args(__doc__, seconds=60.0, commands=500)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         proc, cmd, tel = _start_daemon(tmp)

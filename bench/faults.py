@@ -329,6 +329,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+@dataclass(frozen=True)
+class _Run:
+    """What main() settled, for the mode that runs: the options, the configuration and
+    the real-time request, the machine, and where progress lines go."""
+
+    args: argparse.Namespace
+    cfg: RtctlConfig
+    rt: RealtimeConfig
+    info: dict[str, str]
+    say: Callable[[str], None]
+
+
 def main() -> int:
     args = _parser().parse_args()
     cfg = RtctlConfig()
@@ -349,22 +361,16 @@ def main() -> int:
         f"{loop.innovation_limit_um:g} um; "
         f"realtime requested: sched_fifo {rt.sched_fifo}, lock_memory {rt.lock_memory}"
     )
+    run = _Run(args, cfg, rt, info, say)
     try:
-        if args.soak is not None:
-            return _main_soak(args, cfg, rt, info, say)
-        return _main_faults(args, cfg, rt, info, say)
+        return _main_faults(run) if args.soak is None else _main_soak(run)
     except RtctlError as exc:
         print(f"faults: {exc}", file=sys.stderr)
         return 2
 
 
-def _main_faults(
-    args: argparse.Namespace,
-    cfg: RtctlConfig,
-    rt: RealtimeConfig,
-    info: dict[str, str],
-    say: Callable[[str], None],
-) -> int:
+def _main_faults(run: _Run) -> int:
+    args, cfg, rt, info, say = run.args, run.cfg, run.rt, run.info, run.say
     fault_tick = round(args.fault_at_s * cfg.loop.rate_hz)
     if not 0 < args.fault_at_s < args.seconds:
         print("faults: need 0 < --fault-at-s < --seconds", file=sys.stderr)
@@ -413,13 +419,8 @@ def _main_faults(
     return 0
 
 
-def _main_soak(
-    args: argparse.Namespace,
-    cfg: RtctlConfig,
-    rt: RealtimeConfig,
-    info: dict[str, str],
-    say: Callable[[str], None],
-) -> int:
+def _main_soak(run: _Run) -> int:
+    args, cfg, rt, info, say = run.args, run.cfg, run.rt, run.info, run.say
     say(f"soak: each Table 3 trajectory for {args.soak:g} s, no fault (stops at a trip)")
     outcomes = []
     for traj in _trajectories(args):

@@ -122,6 +122,11 @@ class KernelInputs:
     env: np.ndarray
     seed: int
 
+    def fixed(self, ref: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The arrays both closed loops read and never write, in their argument order
+        (plant, beam modes, controller model, gains, the reference given, environment)."""
+        return self.plant_m, self.plant_x, self.model_m, self.gains, ref, self.env
+
 
 def build_inputs(cfg: RtctlConfig, sim: SimConfig) -> KernelInputs:
     """Mirror rtctl.physics.sim.simulate's array construction (plant = the controller's model)."""
@@ -188,20 +193,9 @@ Runner = Callable[[KernelInputs], tuple[int, np.ndarray]]
 def run_numba(inputs: KernelInputs) -> tuple[int, np.ndarray]:
     """One closed_loop call over the whole run; (elapsed ns, trace)."""
     buf = fresh_buffers(inputs)
+    fixed = inputs.fixed(inputs.ref)
     t0 = time.perf_counter_ns()
-    closed_loop(
-        inputs.n_ticks,
-        buf.beam,
-        inputs.plant_m,
-        inputs.plant_x,
-        inputs.model_m,
-        inputs.gains,
-        inputs.ref,
-        inputs.env,
-        buf.obs,
-        inputs.seed,
-        buf.trace,
-    )
+    closed_loop(inputs.n_ticks, buf.beam, *fixed, buf.obs, inputs.seed, buf.trace)
     return time.perf_counter_ns() - t0, buf.trace
 
 
@@ -237,20 +231,9 @@ def load_c_runner(lib_path: Path) -> Runner:
 
     def run(inputs: KernelInputs) -> tuple[int, np.ndarray]:
         buf = fresh_buffers(inputs)
-        ref = np.ascontiguousarray(inputs.ref[0])  # the current reference (no blend offline)
+        fixed = inputs.fixed(np.ascontiguousarray(inputs.ref[0]))  # no blend offline
         t0 = time.perf_counter_ns()
-        rc = fn(
-            inputs.n_ticks,
-            buf.beam,
-            inputs.plant_m,
-            inputs.plant_x,
-            inputs.model_m,
-            inputs.gains,
-            ref,
-            inputs.env,
-            buf.obs,
-            buf.trace,
-        )
+        rc = fn(inputs.n_ticks, buf.beam, *fixed, buf.obs, buf.trace)
         elapsed = time.perf_counter_ns() - t0
         if rc != 0:
             why = "sensor noise" if rc == -1 else "higher modes, amplifier pole or latency"

@@ -29,7 +29,6 @@ slots, wake-up lateness p50, and the tick's I/O time (mean, max) from the driver
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import json
 import sys
@@ -43,6 +42,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from common import bench_args
 from machine import format_machine, machine_info
 
 from drivers.comedi import load_library
@@ -169,11 +169,7 @@ def _run(case: Case, seconds: float) -> dict[str, Any]:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=1.0)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--json", action="store_true")
-    args = ap.parse_args()
+    args = bench_args(__doc__, seconds=1.0, repeats=3)
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(Path(tmp))
         cases: dict[str, Case] = {
