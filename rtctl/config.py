@@ -15,19 +15,22 @@ from pathlib import Path
 from typing import Any
 
 from rtctl.errors import ConfigError
-from rtctl.ident.config import IdentifyConfig
-from rtctl.physics.reference import Trajectory
+from rtctl.protocol.codes import MODE_NAMES
 from rtctl.rt.realtime import RealtimeConfig
-from rtctl.schema import build, choice, flag, num, sections, text
+from rtctl.schema import build, choice, count, flag, float_list, num, sections, text
+from rtctl.trajectory import Trajectory
 
 __all__ = [
     "NO_TIMING_TRIPS",
+    "PAPER_AMPLITUDES_V",
+    "PAPER_FREQS_RAD_S",
     "Actuator",
     "AmplifierConfig",
     "ControllerConfig",
     "DriverConfig",
     "Dynamics",
     "HigherMode",
+    "IdentifyConfig",
     "LimitsConfig",
     "LoopConfig",
     "ModelConfig",
@@ -123,8 +126,8 @@ class SensorTiming:
     latency_samples: float = num(
         0.0, unit="samples", ge=0, le=8, doc="age of a value when reported (fractional allowed)"
     )
-    moving_average_values: int = num(
-        1, integer=True, ge=1, le=128, doc="moving average over this many values (1, 2, 4..128)"
+    moving_average_values: int = count(
+        1, ge=1, le=128, doc="moving average over this many values (1, 2, 4..128)"
     )
 
     def __post_init__(self) -> None:
@@ -156,7 +159,7 @@ class ModelConfig:
 
     actuator: Actuator = field(default_factory=Actuator)
     dynamics: Dynamics = field(default_factory=Dynamics)
-    modes: int = num(1, integer=True, ge=1, le=MAX_MODES, doc="bending modes in the plant")
+    modes: int = count(1, ge=1, le=MAX_MODES, doc="bending modes in the plant")
     higher_modes: tuple[HigherMode, ...] = ()
     sensor: SensorTiming = field(default_factory=SensorTiming)
 
@@ -242,9 +245,7 @@ class ControllerConfig:
         1.0, ge=1, le=100, doc="upper bound of b as a multiple of the model's; b_hat=sqrt(min*max)"
     )
     design: str = choice(
-        "auto",
-        DESIGNS,
-        doc="auto: real_beam when the model has 2 or more modes, else single_mode",
+        "auto", DESIGNS, doc="auto: real_beam when the model has 2 or more modes, else single_mode"
     )
     real_beam: RealBeamGains = field(default_factory=RealBeamGains)
 
@@ -295,12 +296,8 @@ class LoopConfig:
     """The control loop's timing."""
 
     rate_hz: float = num(20000.0, unit="Hz", ge=100, le=200000, doc="sample rate")
-    computation_delay_samples: int = num(
-        0,
-        integer=True,
-        ge=0,
-        le=3,
-        doc="output delay: the new voltage applies this many samples later (0: at once)",
+    computation_delay_samples: int = count(
+        0, le=3, doc="output delay: the new voltage applies this many samples later (0: at once)"
     )
     spin_margin_us: float = num(
         20.0, unit="us", ge=0, le=1000, doc="sleep until this long before a deadline, then spin"
@@ -308,12 +305,8 @@ class LoopConfig:
     # 10 ms: long enough that a shared VM's 7.5 ms stalls do not end a run, short enough
     # that a loop which has stopped controlling is caught; the position limit guards the
     # beam meanwhile (held voltage: at most ~2x its static deflection, Q = 50 ringing).
-    trip_consecutive_misses: int = num(
-        200,
-        integer=True,
-        ge=0,
-        le=10**9,
-        doc="trip after this many missed slots in a row (0: never)",
+    trip_consecutive_misses: int = count(
+        200, le=10**9, doc="trip after this many missed slots in a row (0: never)"
     )
     miss_window_s: float = num(1.0, unit="s", gt=0, le=3600, doc="miss-rate window")
     max_miss_fraction: float = num(
@@ -322,16 +315,12 @@ class LoopConfig:
         le=1,
         doc="trip when more than this fraction of a window's ticks miss (1: never)",
     )
-    sensor_fault_ticks: int = num(
-        1, integer=True, ge=1, le=10**6, doc="trip after this many consecutive sensor faults"
+    sensor_fault_ticks: int = count(
+        1, ge=1, le=10**6, doc="trip after this many consecutive sensor faults"
     )
     # The guards of docs/safety.md: what the samples alone cannot show.
-    frozen_min_ticks: int = num(
-        3,
-        integer=True,
-        ge=0,
-        le=10**6,
-        doc="a still sample trips after at least this many ticks (0: never)",
+    frozen_min_ticks: int = count(
+        3, le=10**6, doc="a still sample trips after at least this many ticks (0: never)"
     )
     frozen_band_um: float = num(
         0.01, unit="um", ge=0, le=100, doc="a sample within this of its run's first counts as still"
@@ -359,15 +348,11 @@ class LoopConfig:
     max_late_fraction: float = num(
         0.6, ge=0, le=1, doc="trip when the missed-slot density exceeds this (1: never)"
     )
-    burst_event_slots: int = num(
-        20,
-        integer=True,
-        ge=0,
-        le=10**9,
-        doc="a run of this many missed slots is an overrun_burst event (0: none)",
+    burst_event_slots: int = count(
+        20, le=10**9, doc="a run of this many missed slots is an overrun_burst event (0: none)"
     )
-    telemetry_ring_rows: int = num(
-        65536, integer=True, ge=16, le=2**24, doc="telemetry ring capacity (a power of two)"
+    telemetry_ring_rows: int = count(
+        65536, ge=16, le=2**24, doc="telemetry ring capacity (a power of two)"
     )
 
     def __post_init__(self) -> None:
@@ -391,16 +376,131 @@ class ServiceConfig:
     telemetry_endpoint: str = text("", doc="empty: ipc://<runtime dir>/telemetry.sock")
     curve_secret_key_file: str = text("", doc="server key pair (needed for non-loopback TCP)")
     curve_clients_dir: str = text("", doc="public keys of allowed clients (non-loopback TCP)")
-    max_message_bytes: int = num(
-        1 << 20, integer=True, ge=1024, le=1 << 26, doc="larger commands get 'too_large'"
+    max_message_bytes: int = count(
+        1 << 20, ge=1024, le=1 << 26, doc="larger commands get 'too_large'"
     )
-    decimation: int = num(20, integer=True, ge=1, le=100000, doc="every n-th tick, decimated")
+    decimation: int = count(20, ge=1, le=100000, doc="every n-th tick, decimated")
     stats_hz: float = num(4.0, unit="Hz", gt=0, le=100, doc="stats messages per second")
-    start_mode: str = choice("off", ("off", "open_loop", "closed_loop"), doc="mode at start")
+    start_mode: str = choice("off", MODE_NAMES, doc="mode at start")
     start_armed: bool = flag(False, doc="arm at start (else: an explicit arm command)")
     shutdown_timeout_s: float = num(
         2.0, unit="s", gt=0, le=60, doc="SIGTERM: longest wait for the output to reach safe"
     )
+
+
+PAPER_FREQS_RAD_S = (2512.0, 2580.0, 2637.0, 2680.0, 2736.0)  # section 4.2
+# Nine levels (the paper's count; it gives only Figure 2's 3 V): 3 V drives the default
+# beam to 60-90 um near resonance, inside the position limit and the model's valid range.
+PAPER_AMPLITUDES_V = (0.2, 0.4, 0.6, 0.8, 1.0, 1.5, 2.0, 2.5, 3.0)
+
+
+@dataclass(frozen=True)
+class IdentifyConfig:
+    """How ``rtctl identify`` sweeps and fits (PAPER.md section 4.2)."""
+
+    freqs_rad_s: tuple[float, ...] = float_list(
+        PAPER_FREQS_RAD_S,
+        lo=1.0,
+        hi=1e5,
+        min_len=1,
+        max_len=200,
+        unit="rad/s",
+        doc="drive frequencies",
+    )
+    amplitudes_v: tuple[float, ...] = float_list(
+        PAPER_AMPLITUDES_V,
+        lo=1e-3,
+        hi=1e4,
+        min_len=1,
+        max_len=100,
+        unit="V",
+        doc="voltage amplitudes at the actuator, swept upwards at each frequency",
+    )
+    window_periods: int = count(10, ge=2, le=1000, doc="drive periods in one steady-state window")
+    settle_windows: int = count(
+        3, ge=2, le=100, doc="windows in each of the three blocks that must agree"
+    )
+    settle_tol: float = num(
+        0.002,
+        gt=0,
+        le=0.5,
+        doc="block agreement: relative amplitude, and radians of phase (or their scatter)",
+    )
+    settle_timeout_s: float = num(
+        3.0, unit="s", gt=0, le=600, doc="a point that has not settled by then fails"
+    )
+    measure_periods: int = count(80, ge=4, le=100000, doc="periods averaged once settled")
+    blend_s: float = num(0.02, unit="s", gt=0, le=10, doc="voltage blend between points")
+    remeasure_spread: float = num(
+        0.005,
+        gt=0,
+        le=1,
+        doc="a measurement whose windows scatter more (relative amplitude s.e., or rad of "
+        "phase) is taken again (stalls during it), up to remeasure_times",
+    )
+    remeasure_times: int = count(3, le=100, doc="extra measurements of a scattered point at most")
+    max_response_um: float = num(
+        100.0,
+        unit="um",
+        gt=0,
+        le=5000,
+        doc="a response beyond this stops the sweep (safe off); <= limits.position_limit_um",
+    )
+    fit_latency: bool = flag(
+        True,
+        doc="fit the total sensor-plus-output latency from the phase (written as "
+        "[sensor] latency_samples); false: hold it at the output delay + sensor_delay_us",
+    )
+    sensor_delay_us: float = num(
+        0.0,
+        unit="us",
+        ge=0,
+        le=1e5,
+        doc="the sensor's latency when fit_latency = false (else only a start of the scan)",
+    )
+    mode2: bool = flag(
+        True, doc="sweep around the second mode first and fit its frequency, damping, ratio"
+    )
+    mode2_span: float = num(
+        0.05, gt=0, le=0.5, doc="mode-2 sweep: +- this fraction around the prior's mode 2"
+    )
+    mode2_points: int = count(11, ge=4, le=101, doc="mode-2 sweep: frequencies")
+    mode2_amplitude_v: float = num(
+        1.0, unit="V", gt=0, le=1e4, doc="mode-2 sweep: voltage (small: the beam stays linear)"
+    )
+    mode2_window_periods: int = count(
+        40, ge=2, le=10000, doc="mode-2 sweep: drive periods in one window"
+    )
+    ramp_time_constants: float = num(
+        4.0,
+        ge=0,
+        le=100,
+        doc="each new point ramps in over this many of the prior's 1/(xi wn) (at least blend_s)",
+    )
+    fit_k2: str = choice(
+        "fit",
+        ("auto", "fit", "hold"),
+        doc="fit (default), hold the configured value, or auto: hold it when the data "
+        "cannot tell its sign (standard error over 100 %)",
+    )
+    fit_gain: bool = flag(
+        True,
+        doc="fit the input gain b (amplifier gain x mpi), written as a scaled e31; false: "
+        "hold the [actuator]'s",
+    )
+    max_rel_std: float = num(
+        0.1, gt=0, le=10, doc="a fitted wn, xi, k1 or mu1 less certain than this fails"
+    )
+
+    def __post_init__(self) -> None:
+        if len(set(self.freqs_rad_s)) != len(self.freqs_rad_s):
+            raise ConfigError("identify.freqs_rad_s", "frequencies must be distinct")
+        if len(set(self.amplitudes_v)) != len(self.amplitudes_v):
+            raise ConfigError("identify.amplitudes_v", "amplitudes must be distinct")
+
+    @property
+    def points(self) -> int:
+        return len(self.freqs_rad_s) * len(self.amplitudes_v)
 
 
 def _backend_section_type(name: str, path: str) -> type:

@@ -25,6 +25,7 @@ __all__ = [
     "build",
     "check_field",
     "choice",
+    "count",
     "describe",
     "flag",
     "float_list",
@@ -279,6 +280,12 @@ def num(
     )
     spec.check("<default>", default)
     return dataclasses.field(default=default, metadata={_META: spec})
+
+
+def count(default: int, *, le: int, ge: int = 0, unit: str = "", doc: str = "") -> Any:
+    """An integer field in [``ge``, ``le``]: :func:`num` with ``integer=True``, from 0
+    unless ``ge`` says otherwise."""
+    return num(default, unit=unit, doc=doc, ge=ge, le=le, integer=True)
 
 
 def choice(default: str, options: tuple[str, ...], *, doc: str = "") -> Any:
