@@ -23,19 +23,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import format_machine, machine_info
 
 from rtctl.config import RtctlConfig
+from rtctl.physics.metrics import TABLE3
 from rtctl.physics.mismatch import DECLARED, Mismatch, corners, mismatched_plant
 from rtctl.physics.reference import Trajectory
 from rtctl.physics.sim import DisturbanceConfig, SimConfig, simulate
 from rtctl.schema import replace
 
-# (amplitude um, frequency rad/s, the paper's steady-state error %)
-TABLE3 = (
-    (20.0, 2500.0, 5.6),
-    (30.0, 2630.0, 4.3),
-    (40.0, 2700.0, 1.8),
-    (60.0, 2800.0, 3.1),
-    (95.0, 2500.0, 4.9),
-)
 GAIN_SETS: dict[str, dict[str, float]] = {
     "rtctl defaults": {},
     "paper Table 2 (K 75000, h 2800; lambda 4000, Phi 7.5 ours)": {

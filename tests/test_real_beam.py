@@ -32,7 +32,7 @@ from rtctl.kernels.layout import (
 )
 from rtctl.kernels.tick import control_tick
 from rtctl.physics.controller import gain_array
-from rtctl.physics.metrics import error_figures
+from rtctl.physics.metrics import TABLE3, error_figures
 from rtctl.physics.mismatch import DECLARED, Mismatch, mismatched_plant
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory, reference_array, reference_pair
@@ -40,13 +40,6 @@ from rtctl.physics.sim import DisturbanceConfig, SimConfig, simulate
 from rtctl.physics.simenv import beam_array, beam_state, environment_array
 from rtctl.schema import replace
 
-TABLE3 = (
-    (20.0, 2500.0, 5.6),
-    (30.0, 2630.0, 4.3),
-    (40.0, 2700.0, 1.8),
-    (60.0, 2800.0, 3.1),
-    (95.0, 2500.0, 4.9),
-)
 # bench/robustness.py --set real_beam, 0.3 s runs, with the resonant term at the
 # fundamental (docs/study/robust-controller/c4-resonant/NOTES.md; the design study's
 # figures without it, docs/study/robust-controller/final.txt, were 0.15 0.09 0.27 0.71 0.63

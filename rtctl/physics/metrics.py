@@ -17,7 +17,23 @@ from rtctl.kernels.closedloop import TRACE_COLUMNS
 from rtctl.kernels.layout import F_BAD_SAMPLE, F_BAD_STATE, F_CLAMPED, F_SLEWED
 from rtctl.physics.reference import Trajectory
 
-__all__ = ["ErrorFigures", "Metrics", "error_figures", "steady_window", "tracking_metrics"]
+__all__ = [
+    "TABLE3",
+    "ErrorFigures",
+    "Metrics",
+    "error_figures",
+    "steady_window",
+    "tracking_metrics",
+]
+
+# The paper's Table 3: (amplitude um, frequency rad/s, its steady-state peak error %).
+TABLE3 = (
+    (20.0, 2500.0, 5.6),
+    (30.0, 2630.0, 4.3),
+    (40.0, 2700.0, 1.8),
+    (60.0, 2800.0, 3.1),
+    (95.0, 2500.0, 4.9),
+)
 
 MIN_STEADY_PERIODS = 10
 MAX_STEADY_PERIODS = 40
