@@ -8,11 +8,9 @@ decoder), throws bad input at it, and stops it with SIGTERM.
 
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -22,7 +20,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from support import LENIENT_TOML
+from support import LENIENT_TOML, curve_keys, serve
 
 from rtctl.client import Client
 from rtctl.errors import CommandError, ServiceUnavailableError
@@ -30,13 +28,9 @@ from rtctl.errors import CommandError, ServiceUnavailableError
 # A daemon here may judge its margins: their kernels are compiled first (conftest.py).
 pytestmark = pytest.mark.usefixtures("margin_kernels")
 
-REPO = Path(__file__).resolve().parents[1]
-CONFIG = """
-[loop]
-trip_consecutive_misses = 0
-max_miss_fraction = 1.0
-max_late_fraction = 1.0
-
+CONFIG = (
+    LENIENT_TOML
+    + """
 [service]
 decimation = 20
 
@@ -44,6 +38,7 @@ decimation = 20
 kind = "hold"
 offset_um = 0.0
 """
+)
 
 
 @dataclass
@@ -63,29 +58,10 @@ class Service:
             yield dict(line.split("=", 1) for line in data.splitlines() if "=" in line)
 
 
-def _serve(tmp: Path, config: str, **env_extra: str) -> tuple[subprocess.Popen[str], socket.socket]:
-    """Start ``rtctl serve`` on ``config`` with a notify socket bound by the test."""
-    (tmp / "rtctl.toml").write_text(config)
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(str(tmp / "notify.sock"))
-    notify.settimeout(120.0)
-    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), **env_extra)
-    env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    return proc, notify
-
-
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     tmp = tmp_path_factory.mktemp("daemon")
-    proc, notify = _serve(tmp, CONFIG, WATCHDOG_USEC="400000")
+    proc, notify = serve(tmp, CONFIG, WATCHDOG_USEC="400000")
     svc = Service(proc, notify, f"ipc://{tmp}/run/cmd.sock", f"ipc://{tmp}/run/telemetry.sock")
     for msg in svc.notifications(120.0):  # compiling the loop takes a few seconds
         if msg.get("READY") == "1":
@@ -422,7 +398,7 @@ amplifier_gain_ratio = 4.0
 start_um = 10.0
 """
     )
-    proc, notify = _serve(tmp_path, config)
+    proc, notify = serve(tmp_path, config)
     try:
         _wait_ready(notify)
         with Client(f"ipc://{tmp_path}/run/cmd.sock") as c:
@@ -466,7 +442,7 @@ start_um = 10.0
 
 def test_a_network_endpoint_without_curve_keys_is_refused(tmp_path: Path) -> None:
     config = LENIENT_TOML + '[service]\ncommand_endpoint = "tcp://0.0.0.0:5599"\n'
-    proc, notify = _serve(tmp_path, config)
+    proc, notify = serve(tmp_path, config)
     _, err = proc.communicate(timeout=120)
     notify.close()
     assert proc.returncode == 2
@@ -476,12 +452,7 @@ def test_a_network_endpoint_without_curve_keys_is_refused(tmp_path: Path) -> Non
 def test_curve_keys_let_an_authorised_client_in(tmp_path: Path) -> None:
     import zmq.auth
 
-    keys, clients = tmp_path / "keys", tmp_path / "clients"
-    keys.mkdir()
-    clients.mkdir()
-    server_pub, server_sec = zmq.auth.create_certificates(str(keys), "server")
-    client_pub, client_sec = zmq.auth.create_certificates(str(keys), "client")
-    (clients / "client.key").write_text(Path(client_pub).read_text())
+    server_pub, server_sec, _, client_sec, clients = curve_keys(tmp_path)
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:  # a free port
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -493,7 +464,7 @@ curve_secret_key_file = "{server_sec}"
 curve_clients_dir = "{clients}"
 """
     )
-    proc, notify = _serve(tmp_path, config)
+    proc, notify = serve(tmp_path, config)
     outcome: list[str] = []
 
     def exchange() -> None:
@@ -564,7 +535,7 @@ def test_serve_warns_at_load_when_the_loop_cannot_hold_the_plant(tmp_path: Path)
     ticks, the daemon says so in its log (the check runs in a background thread, so a cold
     kernel cache cannot delay READY), and it still stops on SIGTERM like any other."""
     config = LENIENT_TOML + '[model]\nmodes = 2\n[controller]\ndesign = "single_mode"\n'
-    proc, notify = _serve(tmp_path, config)
+    proc, notify = serve(tmp_path, config)
     svc = Service(proc, notify, "", "")
     warned = threading.Event()
     lines: list[str] = []

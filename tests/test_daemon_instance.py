@@ -12,25 +12,21 @@ import os
 import signal
 import socket
 import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from support import LENIENT_TOML, REPO, serve
 
 from rtctl.client import Client
 
 # A daemon here may judge its margins: their kernels are compiled first (conftest.py).
 pytestmark = pytest.mark.usefixtures("margin_kernels")
 
-REPO = Path(__file__).resolve().parents[1]
-SIM = """
-[loop]
-trip_consecutive_misses = 0
-max_miss_fraction = 1.0
-max_late_fraction = 1.0
-
+SIM = (
+    LENIENT_TOML
+    + """
 [service]
 start_mode = "closed_loop"
 start_armed = true
@@ -39,6 +35,7 @@ start_armed = true
 kind = "hold"
 offset_um = 5.0
 """
+)
 SOCKETS = ("cmd.sock", "telemetry.sock")
 
 
@@ -77,20 +74,7 @@ class Proc:
 
 
 def _start(tmp: Path, config: str, run_dir: Path) -> Proc:
-    tmp.mkdir(parents=True, exist_ok=True)
-    (tmp / "rtctl.toml").write_text(config)
-    notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    notify.bind(str(tmp / "notify.sock"))
-    env = dict(os.environ, RTCTL_RUNTIME_DIR=str(run_dir), NOTIFY_SOCKET=str(tmp / "notify.sock"))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")],
-        cwd=REPO,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    return Proc(proc, notify, run_dir)
+    return Proc(*serve(tmp, config, run_dir), run_dir)
 
 
 def _identity_of(path: Path) -> tuple[int, int]:

@@ -19,6 +19,7 @@ import msgpack
 import pytest
 import zmq
 import zmq.auth
+from support import curve_keys
 from test_daemon_instance import SIM, Proc, _start
 
 from rtctl.client import Client
@@ -96,12 +97,7 @@ def _first_stats(sub: zmq.Socket[bytes], timeout_ms: int) -> dict[str, Any] | No
 def test_curve_keys_on_loopback_are_honoured(tmp_path: Path) -> None:
     """Both channels on loopback TCP with keys: a client without them gets no command
     answered and no telemetry; a client with an authorised key gets both."""
-    keys, clients = tmp_path / "keys", tmp_path / "clients"
-    keys.mkdir()
-    clients.mkdir()
-    server_pub, server_sec = zmq.auth.create_certificates(str(keys), "server")
-    client_pub, client_sec = zmq.auth.create_certificates(str(keys), "client")
-    (clients / "client.key").write_text(Path(client_pub).read_text())
+    server_pub, server_sec, _, client_sec, clients = curve_keys(tmp_path)
     cmd, tel = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
     config = SIM.replace(
         "[service]\n",

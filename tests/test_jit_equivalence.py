@@ -10,22 +10,19 @@ in another file (observer.py), which shows up here as a trace that differs from 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import numba
 import numpy as np
 import pytest
+from support import run_python
 
 from rtctl.config import load_config
 from rtctl.kernels.closedloop import TRACE_COLUMNS, closed_loop
 from rtctl.physics.reference import Trajectory
 from rtctl.physics.sim import SimConfig, simulate
 from rtctl.schema import build
-
-REPO = Path(__file__).resolve().parents[1]
 
 # (config overrides, trajectory, sim settings, expected peak |x| in um): each path of the
 # tick once: the plain law, the one-sample predictor with a multisine and the disturbance
@@ -93,15 +90,7 @@ def test_compiled_closed_loop_equals_python(name: str, tmp_path: Path) -> None:
     out = tmp_path / "python_trace.npy"
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
     child = _CHILD.format(cfg=cfg_data, traj=traj_data, sim=sim_data)
-    proc = subprocess.run(
-        [sys.executable, "-c", child, str(out)],
-        cwd=REPO,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
+    proc = run_python(child, str(out), env=env, timeout_s=120)
     assert proc.returncode == 0, proc.stderr
     python = np.load(out)
 
