@@ -10,15 +10,13 @@ from __future__ import annotations
 import ctypes
 import json
 import os
-import subprocess
-import sys
 import textwrap
 import threading
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, TypeVar
 
 import pytest
+from support import run_python
 
 from rtctl.errors import ConfigError
 from rtctl.kernels.libc import function
@@ -35,7 +33,6 @@ from rtctl.rt.realtime import (
 )
 from rtctl.schema import build
 
-REPO = Path(__file__).resolve().parents[1]
 IS_ROOT = os.geteuid() == 0
 T = TypeVar("T")
 
@@ -288,13 +285,7 @@ _CHILD = textwrap.dedent(
 
 
 def test_without_privileges_every_helper_reports_what_is_missing() -> None:
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    proc = run_python(_CHILD, timeout_s=300)
     assert proc.returncode == 0, proc.stderr  # nothing raised
     out = json.loads(proc.stdout.splitlines()[-1])
     [locked] = out["privileged"]

@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import textwrap
-from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from support import run_python
 
 _CHILD = textwrap.dedent(
     """
@@ -51,14 +48,7 @@ _CHILD = textwrap.dedent(
 
 
 def test_the_loop_runs_unprivileged_and_reports_what_it_lacks() -> None:
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    proc = run_python(_CHILD, timeout_s=300)
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["ticks"] == 400
