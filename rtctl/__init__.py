@@ -10,13 +10,15 @@ The package is layered; a layer imports only from the layers below it (checked b
     rtctl.engine     the paced loop as a thread: Engine, parameter blocks, shm, stats
     rtctl.physics    model, references, gains, offline simulation, metrics, margins
     rtctl.config     the configuration records (on rtctl.schema) and their loading
-    rtctl.driver | rtctl.protocol | rtctl.rt
-                     the driver contract and registry | endpoints and telemetry wire
-                     format | SCHED_FIFO, memory locking, affinity
-    rtctl.kernels    the numba kernels: the tick, the paced loop, the plant
+    rtctl.driver | rtctl.protocol | rtctl.rt | rtctl.trajectory
+                     the driver contract and registry | wire codes, codec, endpoints,
+                     telemetry frames | SCHED_FIFO, memory locking, affinity |
+                     the [trajectory] records (references, waveforms)
+    rtctl.kernels    the numba kernels: the tick, the paced loop in steps, the plant, libc
 
-beside ``rtctl.errors`` (the one exception tree) and ``rtctl.schema`` at the bottom and
-``rtctl.client`` (the command client) on ``rtctl.protocol``. Backends (``drivers``, or any
+beside ``rtctl.errors`` (the one exception tree), ``rtctl.schema`` and ``rtctl.closing``
+(the ``with`` protocol) at the bottom and ``rtctl.client`` (the command client) on
+``rtctl.protocol``. Backends (``drivers``, or any
 package's ``rtctl.drivers`` entry points) implement ``rtctl.driver`` from outside.
 
 The names below, the physics core's public API, are imported on first use (PEP 562), so

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 import pytest
-from test_daemon import _serve
+from support import serve
 from test_ident_fit import EXAMPLES, PLANT_CFG
 
 from rtctl.cli import main
@@ -32,7 +32,7 @@ def test_identify_through_the_daemon_recovers_its_plant_and_leaves_it_safe(
         f'[driver.sim]\nplant_file = "{EXAMPLES / "plant-identify.toml"}"\n'
         "[driver.sim.sensor]\nnoise_nm_rms = 20.0\n"
     )
-    proc, notify = _serve(tmp_path, config)
+    proc, notify = serve(tmp_path, config)
     cmd, tel = f"ipc://{tmp_path}/run/cmd.sock", f"ipc://{tmp_path}/run/telemetry.sock"
     try:
         while b"READY=1" not in notify.recv(4096):
