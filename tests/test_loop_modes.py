@@ -39,32 +39,8 @@ from drivers.sim import SimDriver, SimDriverConfig, sim_read_position, sim_write
 from rtctl.config import RtctlConfig
 from rtctl.engine.engine import Engine
 from rtctl.errors import ConfigError
+from rtctl.kernels import layout
 from rtctl.kernels.guard import late_trust
-from rtctl.kernels.layout import (
-    C_H,
-    F_CLAMPED,
-    MODE_CLOSED_LOOP,
-    MODE_OFF,
-    MODE_OPEN_LOOP,
-    O_SIZE,
-    O_V,
-    O_W,
-    O_Y,
-    R_BLEND_S,
-    R_BLEND_T0,
-    R_T0,
-    ST_TICKS,
-    TEL_FLAGS,
-    TEL_SEQ,
-    TEL_SLOT,
-    TEL_T,
-    TEL_U,
-    TEL_V_HAT,
-    TEL_XD,
-    TEL_Y,
-    TRIP_NONE,
-    TRIP_SENSOR,
-)
 from rtctl.kernels.reference import reference_at, reference_eval
 from rtctl.kernels.tick import degraded_tick
 from rtctl.physics.controller import gain_array
@@ -152,12 +128,12 @@ def _applied(engine: Engine, seq: int) -> int:
 def _rows(engine: Engine) -> np.ndarray:
     """Every telemetry row of the (stopped) run, row i being tick i."""
     rows = engine.ring.drain()
-    np.testing.assert_array_equal(rows[:, TEL_SEQ], np.arange(rows.shape[0]))
+    np.testing.assert_array_equal(rows[:, layout.TEL_SEQ], np.arange(rows.shape[0]))
     return rows
 
 
 def _bits(rows: np.ndarray, shift: int, mask: int) -> np.ndarray:
-    return (rows[:, TEL_FLAGS].astype(np.int64) >> shift) & mask
+    return (rows[:, layout.TEL_FLAGS].astype(np.int64) >> shift) & mask
 
 
 def _mode(rows: np.ndarray) -> np.ndarray:
@@ -188,7 +164,7 @@ def _settled(
     """The ticks j in [lo, hi) such that ticks j - SETTLE .. j ran in consecutive slots
     and, with ``recover``, ticks j - RECOVER .. j skipped at most SMALL_SKIP slots at a
     time."""
-    step = np.diff(rows[:, TEL_SLOT])
+    step = np.diff(rows[:, layout.TEL_SLOT])
 
     def none_in_last(n: int, bad: np.ndarray) -> np.ndarray:
         count = np.concatenate([[0], np.cumsum(bad)])  # bad steps before each tick
@@ -228,7 +204,7 @@ def _assert_velocity_tracks(rows: np.ndarray, lo: int, hi: int) -> None:
     """The velocity estimate is finite over ticks [lo, hi) and, on settled ticks, follows
     central differences of y (their error: (w dt)^2/6 = 0.3 % at 2.6 krad/s, and 10 nm
     quantum / 2 dt = 1e-4 m/s)."""
-    y, v = rows[:, TEL_Y], rows[:, TEL_V_HAT]
+    y, v = rows[:, layout.TEL_Y], rows[:, layout.TEL_V_HAT]
     assert np.all(np.isfinite(v[lo:hi]))
     j = _centred(rows, lo, hi)
     fd = (y[j + 1] - y[j - 1]) / (2 * DT)
@@ -244,7 +220,7 @@ def _tracking_quiet(rows: np.ndarray, lo: int) -> bool:
 def _assert_tracks(rows: np.ndarray, lo: int) -> None:
     j = _settled(rows, lo)
     assert j.size >= 20
-    assert np.max(np.abs(rows[j, TEL_Y] - rows[j, TEL_XD])) < TRACKING_M
+    assert np.max(np.abs(rows[j, layout.TEL_Y] - rows[j, layout.TEL_XD])) < TRACKING_M
 
 
 # --- mode off and disarming ------------------------------------------------------------
@@ -277,7 +253,7 @@ def _quiet_after_switch(r: tuple[Engine, np.ndarray, int]) -> bool:
     leave the output mid-transient, too near 0 V to show a ramp) and no slots were
     skipped after it."""
     _, rows, k = r
-    return abs(rows[k - 1, TEL_U]) > 1.5 * SLEW_V and _velocity_quiet(rows, k, rows.shape[0])
+    return abs(rows[k - 1, layout.TEL_U]) > 1.5 * SLEW_V and _velocity_quiet(rows, k, rows.shape[0])
 
 
 def test_mode_off_ramps_to_the_safe_value_and_stays_there() -> None:
@@ -288,14 +264,16 @@ def test_mode_off_ramps_to_the_safe_value_and_stays_there() -> None:
     )
     status = engine.status()
     assert (status.mode, status.armed, status.state) == ("off", True, "stopped")
-    assert np.all(_mode(rows[:k]) == MODE_CLOSED_LOOP)
-    assert np.all(_mode(rows[k:]) == MODE_OFF)
+    assert np.all(_mode(rows[:k]) == layout.MODE_CLOSED_LOOP)
+    assert np.all(_mode(rows[k:]) == layout.MODE_OFF)
     assert np.all(_armed(rows) == 1)
-    _assert_ramps_to_safe(rows[:, TEL_U], k)
+    _assert_ramps_to_safe(rows[:, layout.TEL_U], k)
     # The observer kept running while off: the estimate follows the released beam.
     _assert_velocity_tracks(rows, k, rows.shape[0])
-    np.testing.assert_array_equal(rows[k:, TEL_XD], HOLD50.offset_um * 1e-6)  # still reported
-    assert np.all(_trip(rows) == TRIP_NONE)
+    np.testing.assert_array_equal(
+        rows[k:, layout.TEL_XD], HOLD50.offset_um * 1e-6
+    )  # still reported
+    assert np.all(_trip(rows) == layout.TRIP_NONE)
     assert isinstance(engine.driver, SimDriver) and engine.driver.output_v == 0.0
 
 
@@ -309,10 +287,12 @@ def test_disarming_ramps_to_the_safe_value_whatever_the_mode(mode: str) -> None:
     status = engine.status()
     assert (status.mode, status.armed, status.state) == (mode, False, "stopped")
     assert np.all(_armed(rows[:k]) == 1) and np.all(_armed(rows[k:]) == 0)
-    assert np.all(_mode(rows) == (MODE_CLOSED_LOOP if mode == "closed_loop" else MODE_OPEN_LOOP))
+    assert np.all(
+        _mode(rows) == (layout.MODE_CLOSED_LOOP if mode == "closed_loop" else layout.MODE_OPEN_LOOP)
+    )
     if mode == "open_loop":
-        assert rows[k - 1, TEL_U] == pytest.approx(40.0, abs=1e-9)  # the voltage reference
-    _assert_ramps_to_safe(rows[:, TEL_U], k)
+        assert rows[k - 1, layout.TEL_U] == pytest.approx(40.0, abs=1e-9)  # the voltage reference
+    _assert_ramps_to_safe(rows[:, layout.TEL_U], k)
     _assert_velocity_tracks(rows, k, rows.shape[0])
 
 
@@ -334,18 +314,18 @@ def test_rearming_in_closed_loop_resumes_tracking_bumplessly() -> None:
         # The precondition too: the output held away from 0 V just before disarming (a
         # run where it was not, seen once in CI with a cold numba cache, shows no ramp).
         lambda r: (
-            abs(r[0][r[1] - 1, TEL_U]) > 1.5 * SLEW_V
+            abs(r[0][r[1] - 1, layout.TEL_U]) > 1.5 * SLEW_V
             and _velocity_quiet(r[0], r[1], r[2])
             and _tracking_quiet(r[0], r[2] + 1500)
         ),
         "while disarmed or after re-arming",
     )
-    u, y = rows[:, TEL_U], rows[:, TEL_Y]
+    u, y = rows[:, layout.TEL_U], rows[:, layout.TEL_Y]
     _assert_ramps_to_safe(u, off, on)
     # The observer ran while disarmed: its estimate is valid at the moment of re-arming,
     # so the law starts from the true state (no reset, no start from zero velocity).
     _assert_velocity_tracks(rows, off, on)
-    assert np.all(np.isfinite(rows[on - 5 : on + 5, TEL_V_HAT]))
+    assert np.all(np.isfinite(rows[on - 5 : on + 5, layout.TEL_V_HAT]))
     assert abs(y[on - 1] - 50e-6) > 5e-6  # the beam had moved away from the hold
     # No jump beyond the slew limit anywhere, the re-arming tick included.
     assert np.max(np.abs(np.diff(u))) <= SLEW_V + 1e-9
@@ -364,19 +344,19 @@ def test_open_loop_plays_the_voltage_reference() -> None:
         k = _applied(engine, engine.publish_voltage(wave))
         _until(engine, k + 2000)
     rows = _rows(engine)
-    u, y = rows[:, TEL_U], rows[:, TEL_Y]
-    assert np.all(_mode(rows) == MODE_OPEN_LOOP)
+    u, y = rows[:, layout.TEL_U], rows[:, layout.TEL_Y]
+    assert np.all(_mode(rows) == layout.MODE_OPEN_LOOP)
     assert np.all(u[:k] == 0.0)  # the hold at 0 V until the wave was published
     # After the ramp-in (and the blend from the hold, as long): exactly the sine, from the
     # tick that applied it (the loop evaluates it at each tick's slot time).
-    t = rows[:, TEL_T]
+    t = rows[:, layout.TEL_T]
     after = slice(k + 100, None)
     np.testing.assert_allclose(u[after], 2.0 * np.sin(2500.0 * (t[after] - t[k])), atol=1e-9)
     assert np.max(np.abs(u[after])) == pytest.approx(2.0, abs=2e-3)
     # The position responds (near resonance, several times the 2.7 um static deflection).
     assert np.ptp(y[k + 1000 :]) > 5e-6
-    assert np.all(np.isfinite(rows[:, TEL_V_HAT]))
-    assert np.all(_trip(rows) == TRIP_NONE)
+    assert np.all(np.isfinite(rows[:, layout.TEL_V_HAT]))
+    assert np.all(_trip(rows) == layout.TRIP_NONE)
 
 
 def test_open_loop_requests_beyond_the_voltage_limits() -> None:
@@ -398,9 +378,9 @@ def test_open_loop_requests_beyond_the_voltage_limits() -> None:
         _until(engine, k + 400)
         limited = engine.stats().limited_ticks
     rows = _rows(engine)
-    u = rows[:, TEL_U]
+    u = rows[:, layout.TEL_U]
     assert np.max(u) == 10.0 and np.min(u) >= -10.0
-    clamped = (_bits(rows, 0, 0xFF) & F_CLAMPED) != 0
+    clamped = (_bits(rows, 0, 0xFF) & layout.F_CLAMPED) != 0
     assert np.all(u[k + 100 :] == 10.0) and np.all(clamped[k + 100 :])
     assert not np.any(clamped[:k])
     assert limited >= 300
@@ -429,13 +409,13 @@ def test_clear_trip_returns_to_running_and_tracks_again() -> None:
     )
     assert (cleared.state, cleared.trip_reason) == ("running", "none")  # type: ignore[attr-defined]
     assert engine.status().trip_reason == "none"
-    u = rows[:, TEL_U]
+    u = rows[:, layout.TEL_U]
     trip = _trip(rows)
-    assert np.all(trip[:300] == TRIP_NONE)
-    assert np.all(trip[300:c] == TRIP_SENSOR) and np.all(u[300:c] == 0.0)
-    assert np.all(trip[c:] == TRIP_NONE)
+    assert np.all(trip[:300] == layout.TRIP_NONE)
+    assert np.all(trip[300:c] == layout.TRIP_SENSOR) and np.all(u[300:c] == 0.0)
+    assert np.all(trip[c:] == layout.TRIP_NONE)
     assert np.max(np.abs(np.diff(u[c - 1 :]))) <= SLEW_V + 1e-9  # resumes from 0 V
-    assert np.all(np.isfinite(rows[c:, TEL_V_HAT]))  # the observer restarted cleanly
+    assert np.all(np.isfinite(rows[c:, layout.TEL_V_HAT]))  # the observer restarted cleanly
     _assert_tracks(rows, c + 1500)  # tracking the hold again
 
 
@@ -448,8 +428,8 @@ def test_clearing_while_the_fault_persists_trips_again_at_once() -> None:
         status = engine.status()
     assert (status.state, status.trip_reason, status.trip_tick) == ("tripped", "sensor fault", c)
     rows = _rows(engine)
-    assert np.all(rows[300:, TEL_U] == 0.0)  # the output never left the safe value
-    assert np.all(_trip(rows[300:]) == TRIP_SENSOR)
+    assert np.all(rows[300:, layout.TEL_U] == 0.0)  # the output never left the safe value
+    assert np.all(_trip(rows[300:]) == layout.TRIP_SENSOR)
 
 
 # --- statistics ------------------------------------------------------------------------
@@ -480,7 +460,7 @@ def test_reset_stats_zeroes_the_counters_at_the_tick_it_applies() -> None:
     n = engine.ticks_run
     assert int(engine.hist_late.sum()) == n - k
     assert int(engine.hist_compute.sum()) == n - k
-    assert int(engine.stats_array[ST_TICKS]) == n == rows.shape[0]
+    assert int(engine.arrays.stats[layout.ST_TICKS]) == n == rows.shape[0]
 
 
 # --- live changes ----------------------------------------------------------------------
@@ -506,7 +486,7 @@ def _replay(
     model = modal_model(cfg.model)
     m, c = model.kernel_array(), gain_array(cfg, model)
     pair = reference_pair(refs[1]) if gains is None else refs
-    obs = np.zeros(O_SIZE)
+    obs = np.zeros(layout.O_SIZE)
     out = np.zeros((len(slots), 3))
     u_prev, last, trust = 0.0, -1, 1.0
     step = 1.0 / (cfg.loop.late_recover_s * cfg.loop.rate_hz)
@@ -516,7 +496,7 @@ def _replay(
         elif i == k and gains is not None:
             c = gains.copy()
             if reanchor:
-                obs[O_W] = obs[O_V] - c[C_H] * obs[O_Y]
+                obs[layout.O_W] = obs[layout.O_V] - c[layout.C_H] * obs[layout.O_Y]
         y, _ = sim_read_position(drv.fstate, drv.istate, slot)
         elapsed = (slot - last) * DT if last >= 0 else DT
         trust = late_trust(trust, slot - last > 1, step)
@@ -545,10 +525,13 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
         return _settled(r[1], r[2] + lo, r[2] + hi, recover=True).size >= 50
 
     engine, rows, k = _rerun(run, quiet, "around the change")
-    t, xd, u = rows[:, TEL_T], rows[:, TEL_XD], rows[:, TEL_U]
-    refs = engine.refs  # the loop's own pair: (new from tick k, the sine before it)
-    assert refs[0, R_T0] == t[k]  # the new trajectory starts at the applying tick
-    assert (refs[0, R_BLEND_T0], refs[0, R_BLEND_S]) == (t[k], 0.005)  # blend: its ramp_s
+    t, xd, u = rows[:, layout.TEL_T], rows[:, layout.TEL_XD], rows[:, layout.TEL_U]
+    refs = engine.arrays.refs  # the loop's own pair: (new from tick k, the sine before it)
+    assert refs[0, layout.R_T0] == t[k]  # the new trajectory starts at the applying tick
+    assert (refs[0, layout.R_BLEND_T0], refs[0, layout.R_BLEND_S]) == (
+        t[k],
+        0.005,
+    )  # blend: its ramp_s
     assert engine.trajectory == new
     # The reference is the specified blend, tick by tick.
     want = [reference_eval(float(x), refs[1])[0] for x in t[:k]]
@@ -558,16 +541,16 @@ def test_a_new_trajectory_blends_in_without_a_jump() -> None:
     # between two ticks, max(A0 w0, A1 w1 + 1.875 A1 / ramp) + 1.875 (A0 + A1) / blend.
     a0, w0, a1, w1, ramp = 20e-6, 2500.0, 30e-6, 2700.0, 0.005
     slope = max(a0 * w0, a1 * w1 + 1.875 * a1 / ramp) + 1.875 * (a0 + a1) / ramp
-    gap = np.diff(rows[:, TEL_SLOT])
+    gap = np.diff(rows[:, layout.TEL_SLOT])
     assert np.all(np.abs(np.diff(xd[200:])) <= slope * DT * gap[200:] * (1 + 1e-9))
     # The output never jumps around the change: on the settled ticks of the paced run...
     j = _settled(rows, k + lo, k + hi, recover=True)
     assert np.max(np.abs(u[j] - u[j - 1])) < 2.0
     # ...which computed exactly what the kernels compute for its slots...
-    replay = _replay(engine.cfg, rows[:, TEL_SLOT], k, refs, sim=SMOOTH)
+    replay = _replay(engine.cfg, rows[:, layout.TEL_SLOT], k, refs, sim=SMOOTH)
     np.testing.assert_allclose(replay[:, 1], u, rtol=1e-9, atol=1e-12)
     # ...and on every tick of the same change over consecutive slots (1.0 V at most).
-    slot_k = int(rows[k, TEL_SLOT])
+    slot_k = int(rows[k, layout.TEL_SLOT])
     ideal = _replay(engine.cfg, np.arange(slot_k + 400), slot_k, refs, sim=SMOOTH)
     assert np.max(np.abs(np.diff(ideal[slot_k + lo :, 1]))) < 2.0
 
@@ -595,8 +578,8 @@ def test_a_new_observer_gain_keeps_the_velocity_estimate_continuous() -> None:
 
     engine, rows, k = _rerun(run, quiet, "right at the change")
     assert engine.cfg.controller.observer_gain_rad_s == 5000.0
-    assert engine.gains[C_H] == 5000.0  # the gains the loop uses
-    v, y = rows[:, TEL_V_HAT], rows[:, TEL_Y]
+    assert engine.arrays.gains[layout.C_H] == 5000.0  # the gains the loop uses
+    v, y = rows[:, layout.TEL_V_HAT], rows[:, layout.TEL_Y]
     assert abs(y[k - 1] - 30e-6) < 0.1e-6
     # Continuous: the step at the change is no larger than the estimate's own sample-to-
     # sample steps on the settled ticks before it (the hold's v_hat: ~0.1 mm/s).
@@ -607,10 +590,10 @@ def test_a_new_observer_gain_keeps_the_velocity_estimate_continuous() -> None:
     assert abs(v[k + 1] - v[k]) <= max(2 * noise, 1e-4)
     # The paced run computed exactly the specified sequence (re-anchoring at tick k),
     # where the same run without re-anchoring would have jumped by about 0.15 m/s.
-    slots, gains = rows[:, TEL_SLOT], engine.gains
+    slots, gains = rows[:, layout.TEL_SLOT], engine.arrays.gains
     sim = {**SMOOTH, "start_um": hold.offset_um}
-    replay = _replay(cfg, slots, k, engine.refs, gains, sim)
+    replay = _replay(cfg, slots, k, engine.arrays.refs, gains, sim)
     np.testing.assert_allclose(replay[:, 2], v, rtol=1e-9, atol=1e-12)
-    unanchored = _replay(cfg, slots, k, engine.refs, gains, sim, reanchor=False)
+    unanchored = _replay(cfg, slots, k, engine.arrays.refs, gains, sim, reanchor=False)
     assert abs(unanchored[k, 2] - v[k - 1]) > 0.1
     _assert_tracks(rows, k + 500)  # and it holds with the new gain

@@ -1,10 +1,11 @@
 """The real-time engine: one thread running the compiled paced loop on a driver.
 
 The engine owns every array the loop touches (control words, statistics, histograms,
-parameter slot, telemetry ring) and starts one thread that applies the real-time setup to
-itself, then calls the compiled loop, which releases the GIL for as long as it runs. The
-rest of the process (CLI, service, tests) reads statistics live, publishes new parameter
-sets and drains telemetry without ever making the loop wait.
+parameter slot, telemetry ring: one rtctl.engine.arrays.LoopArrays, passed to the loop in
+one call for its compile run and its real run alike) and starts one thread that applies
+the real-time setup to itself, then calls the compiled loop, which releases the GIL for
+as long as it runs. The rest of the process (CLI, service, tests) reads statistics live,
+publishes new parameter sets and drains telemetry without ever making the loop wait.
 """
 
 from __future__ import annotations
@@ -17,77 +18,14 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.config import ControllerConfig, RtctlConfig
+from rtctl.config import ControllerConfig, LimitsConfig, RtctlConfig
 from rtctl.driver.base import Driver
+from rtctl.engine.arrays import COMPUTE_BIN_NS, LATE_BIN_NS, LoopArrays
 from rtctl.engine.loopstats import LoopStats, loop_stats
-from rtctl.engine.params import MODES, LoopParams, ParamState
-from rtctl.engine.shm import ParamSlot, TelemetryRing
+from rtctl.engine.params import LoopParams, ParamState
+from rtctl.engine.shm import TelemetryRing
 from rtctl.errors import ConfigError, EngineError
-from rtctl.kernels.layout import (
-    CTL_ARMED,
-    CTL_MODE,
-    CTL_PARAM_SEQ,
-    CTL_PARAM_TICK,
-    CTL_SIZE,
-    CTL_STATE,
-    CTL_STOP,
-    CTL_TICK,
-    CTL_TRIP_REASON,
-    CTL_TRIP_TICK,
-    EV_A,
-    EV_B,
-    EV_C,
-    EV_D,
-    EV_KIND,
-    EV_SIZE,
-    EV_TICK,
-    EVENT_ARMED,
-    EVENT_MODE,
-    EVENT_OVERRUN_BURST,
-    EVENT_TRIP,
-    EVENT_TRIP_CLEARED,
-    LOOP_IDLE,
-    LOOP_STOPPED,
-    LOOP_TRIPPED,
-    LP_FROZEN_BAND_M,
-    LP_FROZEN_MOTION_M,
-    LP_INNOVATION_M,
-    LP_LATE_DECAY,
-    LP_MAX_LATE_FRACTION,
-    LP_POSITION_LIMIT_M,
-    LP_SAFE_V,
-    LP_SIZE,
-    LP_TRUST_STEP,
-    LV_SIZE,
-    LV_TRIP_LIMIT,
-    LV_TRIP_UNIT,
-    LV_TRIP_VALUE,
-    LV_U,
-    LV_XD,
-    LV_Y,
-    O_SIZE,
-    P_SIZE,
-    ST_SIZE,
-    TEL_SIZE,
-    TM_BURST_SLOTS,
-    TM_COMPUTE_BIN_NS,
-    TM_FROZEN_TICKS,
-    TM_LATE_BIN_NS,
-    TM_MAX_TICKS,
-    TM_PERIOD_NS,
-    TM_SENSOR_TICKS,
-    TM_SIZE,
-    TM_SPIN_NS,
-    TM_TRIP_CONSECUTIVE,
-    TM_WINDOW_MAX,
-    TM_WINDOW_TICKS,
-    TRIP_NAMES,
-    TU_FRACTION,
-    TU_M,
-    TU_SLOTS,
-    TU_TICKS,
-    TU_V,
-)
+from rtctl.kernels import layout
 from rtctl.kernels.paced import control_load, control_store, paced_loop
 from rtctl.physics.controller import gain_array
 from rtctl.physics.model import modal_model
@@ -98,29 +36,32 @@ from rtctl.physics.reference import (
     reference_pair,
     voltage_reference_array,
 )
+from rtctl.protocol.codes import mode_code, mode_name, trip_name
 from rtctl.rt.realtime import RealtimeConfig, RealtimeSetup, apply_realtime, name_thread
 from rtctl.schema import replace, to_dict
 
-__all__ = ["COMPUTE_BIN_NS", "LATE_BIN_NS", "MIN_BLEND_S", "Engine", "EngineStatus", "LoopEvent"]
+__all__ = [
+    "COMPUTE_BIN_NS",
+    "LATE_BIN_NS",
+    "MIN_BLEND_S",
+    "Engine",
+    "EngineStatus",
+    "LoopEvent",
+    "check_voltage_wave",
+]
 
-LATE_BIN_NS = 100  # lateness histogram: 100 ns bins up to 2 ms
-LATE_BINS = 20000
-COMPUTE_BIN_NS = 20  # compute histogram: 20 ns bins up to 100 us
-COMPUTE_BINS = 5000
 _START_TIMEOUT_S = 30.0  # includes compiling the loop for this driver on first use
 _STATE_NAMES = ("idle", "running", "tripped", "stopped")
-_MODE_NAMES = ("off", "open_loop", "closed_loop")
-EVENT_RING_ROWS = 1024  # the publisher drains every 40 ms; bursts are >= 1 ms apart
 # The shortest blend into a new reference: over 2 ms a 20 um change needs accelerations of
 # the order of the Table 3 sines' own, where 0 s would be a 13 V jump in one slot.
 MIN_BLEND_S = 0.002
 # Trip value units as the operator reads them: (name, factor from the loop's SI value).
 _UNITS = {
-    TU_M: ("um", 1e6),
-    TU_TICKS: ("ticks", 1.0),
-    TU_SLOTS: ("slots", 1.0),
-    TU_FRACTION: ("fraction", 1.0),
-    TU_V: ("V", 1.0),
+    layout.TU_M: ("um", 1e6),
+    layout.TU_TICKS: ("ticks", 1.0),
+    layout.TU_SLOTS: ("slots", 1.0),
+    layout.TU_FRACTION: ("fraction", 1.0),
+    layout.TU_V: ("V", 1.0),
 }
 
 
@@ -134,6 +75,15 @@ class LoopEvent:
     detail: dict[str, Any] = field(default_factory=dict)
 
 
+def check_voltage_wave(limits: LimitsConfig, wave: VoltageWave) -> None:
+    """ConfigError unless the open-loop wave stays within the voltage limits."""
+    low, high = limits.voltage_min_v, limits.voltage_max_v
+    peak = wave.peak_v()
+    if peak > min(abs(low), high):  # the wave swings both ways about 0 V
+        allowed = f"allowed up to the voltage limits [{low:g}, {high:g}] V"
+        raise ConfigError("voltage.amplitude_v", f"peak {peak:g} V: {allowed}")
+
+
 def _trip_value(unit: int, value: float) -> tuple[str, float]:
     """(unit name, value in it), to 1e-9 of the unit: 21.5 um, not 21.499999999999996."""
     name, factor = _UNITS.get(unit, ("", 1.0))
@@ -142,28 +92,29 @@ def _trip_value(unit: int, value: float) -> tuple[str, float]:
 
 def decode_event(row: np.ndarray) -> LoopEvent:
     """One EV_* row of the event ring as a LoopEvent."""
-    kind, tick = int(row[EV_KIND]), int(row[EV_TICK])
-    if kind == EVENT_TRIP:
-        unit, value = _trip_value(int(row[EV_D]), float(row[EV_B]))
-        _, limit = _trip_value(int(row[EV_D]), float(row[EV_C]))
-        reason = int(row[EV_A])
-        name = TRIP_NAMES[reason] if 0 <= reason < len(TRIP_NAMES) else f"trip {reason}"
-        detail: dict[str, Any] = {"reason": name, "value": value, "limit": limit, "unit": unit}
-        return LoopEvent("trip", tick, detail)
-    if kind == EVENT_TRIP_CLEARED:
-        return LoopEvent("trip_cleared", tick, {})
-    if kind == EVENT_MODE:
-        return LoopEvent("mode", tick, {"mode": _MODE_NAMES[int(row[EV_A])]})
-    if kind == EVENT_ARMED:
-        return LoopEvent("armed", tick, {"armed": bool(row[EV_A])})
-    if kind == EVENT_OVERRUN_BURST:
-        detail = {
-            "first_tick": int(row[EV_A]),
-            "slots": int(row[EV_B]),
-            "max_late_us": float(row[EV_C]) / 1e3,
+    kind, tick = int(row[layout.EV_KIND]), int(row[layout.EV_TICK])
+    a, b, c, d = (float(row[i]) for i in (layout.EV_A, layout.EV_B, layout.EV_C, layout.EV_D))
+    if kind == layout.EVENT_TRIP:
+        unit, value = _trip_value(int(d), b)
+        _, limit = _trip_value(int(d), c)
+        detail: dict[str, Any] = {
+            "reason": trip_name(int(a)),
+            "value": value,
+            "limit": limit,
+            "unit": unit,
         }
+        return LoopEvent("trip", tick, detail)
+    if kind == layout.EVENT_TRIP_CLEARED:
+        return LoopEvent("trip_cleared", tick, {})
+    if kind == layout.EVENT_MODE:
+        return LoopEvent("mode", tick, {"mode": mode_name(int(a))})
+    if kind == layout.EVENT_ARMED:
+        return LoopEvent("armed", tick, {"armed": bool(a)})
+    if kind == layout.EVENT_OVERRUN_BURST:
+        detail = {"first_tick": int(a), "slots": int(b), "max_late_us": c / 1e3}
         return LoopEvent("overrun_burst", tick, detail)
-    return LoopEvent(f"unknown_{kind}", tick, {"values": [float(v) for v in row[EV_A:]]})
+    values = [float(v) for v in row[layout.EV_A :]]
+    return LoopEvent(f"unknown_{kind}", tick, {"values": values})
 
 
 @dataclass(frozen=True)
@@ -204,25 +155,18 @@ class Engine:
         self._model = modal_model(cfg.model)
         self._check_trajectory(trajectory)
         self.trajectory = trajectory
-        self.ctl = np.zeros(CTL_SIZE, dtype=np.int64)
-        self.stats_array = np.zeros(ST_SIZE, dtype=np.int64)
-        self.hist_late = np.zeros(LATE_BINS, dtype=np.int64)
-        self.hist_compute = np.zeros(COMPUTE_BINS, dtype=np.int64)
-        self.obs = np.zeros(O_SIZE)
-        self.live = np.zeros(LV_SIZE)  # newest output, sample, reference, time
         ref = reference_array(trajectory, cfg.loop.rate_hz, "trajectory")
-        self.refs = reference_pair(ref)
-        self.vrefs = reference_pair(voltage_reference_array(VoltageWave(kind="hold")))
-        self.gains = gain_array(cfg, self._model)
-        self.params = LoopParams(
-            ParamState(MODES[mode], armed, ref, self.vrefs[0].copy(), self.gains.copy())
+        vrefs = reference_pair(voltage_reference_array(VoltageWave(kind="hold")))
+        gains = gain_array(cfg, self._model)
+        self.arrays = LoopArrays.allocate(
+            cfg, reference_pair(ref), vrefs, gains, self._model.kernel_array()
         )
-        self.slot = self.params.slot
-        self.ring = TelemetryRing(cfg.loop.telemetry_ring_rows, TEL_SIZE)
-        self.events = TelemetryRing(EVENT_RING_ROWS, EV_SIZE)
+        self.params = LoopParams(
+            ParamState(mode_code(mode), armed, ref, vrefs[0].copy(), gains.copy()),
+            self.arrays.slot,
+        )
+        self.ctl = self.arrays.ctl  # the control words (CTL_*), read here all the time
         self.events_dropped = 0  # announced so far (events_dropped events)
-        self.timing = self._timing_array(0)
-        self.limits = self._limits_array()
         self.setup: RealtimeSetup | None = None
         self.error: BaseException | None = None
         self.ticks_run = 0
@@ -242,39 +186,22 @@ class Engine:
                 "position limit and the model's valid range)",
             )
 
-    def _timing_array(self, max_ticks: int) -> np.ndarray:
-        loop = self.cfg.loop
-        period_ns = round(1e9 / loop.rate_hz)
-        window = max(1, round(loop.miss_window_s * loop.rate_hz))
-        tm = np.zeros(TM_SIZE, dtype=np.int64)
-        tm[TM_PERIOD_NS] = period_ns
-        tm[TM_SPIN_NS] = round(loop.spin_margin_us * 1e3)
-        tm[TM_MAX_TICKS] = max_ticks
-        tm[TM_TRIP_CONSECUTIVE] = loop.trip_consecutive_misses
-        tm[TM_WINDOW_TICKS] = window
-        tm[TM_WINDOW_MAX] = (
-            -1 if loop.max_miss_fraction >= 1.0 else int(loop.max_miss_fraction * window)
-        )
-        tm[TM_SENSOR_TICKS] = loop.sensor_fault_ticks
-        tm[TM_LATE_BIN_NS] = LATE_BIN_NS
-        tm[TM_COMPUTE_BIN_NS] = COMPUTE_BIN_NS
-        tm[TM_FROZEN_TICKS] = loop.frozen_min_ticks
-        tm[TM_BURST_SLOTS] = loop.burst_event_slots
-        return tm
+    # The arrays other parts read (the telemetry ring, the histograms, the limits).
+    @property
+    def ring(self) -> TelemetryRing:
+        return self.arrays.ring
 
-    def _limits_array(self) -> np.ndarray:
-        loop = self.cfg.loop
-        lim = np.zeros(LP_SIZE)
-        lim[LP_POSITION_LIMIT_M] = self.cfg.limits.position_limit_um * 1e-6
-        lim[LP_SAFE_V] = 0.0
-        lim[LP_FROZEN_BAND_M] = loop.frozen_band_um * 1e-6
-        lim[LP_FROZEN_MOTION_M] = loop.frozen_motion_um * 1e-6
-        lim[LP_INNOVATION_M] = loop.innovation_limit_um * 1e-6
-        lim[LP_LATE_DECAY] = math.exp(-1.0 / (loop.late_window_s * loop.rate_hz))
-        lim[LP_MAX_LATE_FRACTION] = loop.max_late_fraction if loop.max_late_fraction < 1 else 2.0
-        recover_ticks = loop.late_recover_s * loop.rate_hz
-        lim[LP_TRUST_STEP] = 1.0 / recover_ticks if recover_ticks >= 1.0 else 1.0
-        return lim
+    @property
+    def limits(self) -> np.ndarray:
+        return self.arrays.limits
+
+    @property
+    def hist_late(self) -> np.ndarray:
+        return self.arrays.hist_late
+
+    @property
+    def hist_compute(self) -> np.ndarray:
+        return self.arrays.hist_compute
 
     # -- lifecycle ----------------------------------------------------------------------
     def compile(self) -> float:
@@ -283,45 +210,17 @@ class Engine:
         call in a process compiles (the loop is specialised on the driver's kernels and
         cannot come from numba's cache); later calls return at once."""
         t0 = time.perf_counter()
-        tm = self._timing_array(1)
-        ctl = np.zeros_like(self.ctl)
-        control_store(ctl, CTL_STOP, 0)  # compile Python's control-word helpers now, so a
-        control_load(ctl, CTL_STATE)  # stop request never waits for the compiler
-        scratch_ring = TelemetryRing(16, TEL_SIZE)
-        scratch_events = TelemetryRing(16, EV_SIZE)
-        scratch_slot = ParamSlot(P_SIZE)
+        scratch = self.arrays.scratch(*self.driver.compile_state(), max_ticks=1)
+        control_store(scratch.ctl, layout.CTL_STOP, 0)  # compile Python's control-word
+        control_load(scratch.ctl, layout.CTL_STATE)  # helpers now: a stop never waits
         read, write = self.driver.kernels()
-        fstate, istate = self.driver.compile_state()
-        paced_loop(
-            read,
-            write,
-            fstate,
-            istate,
-            tm,
-            self.limits.copy(),
-            ctl,
-            np.zeros_like(self.stats_array),
-            np.zeros_like(self.hist_late),
-            np.zeros_like(self.hist_compute),
-            np.zeros_like(self.obs),
-            self.refs.copy(),
-            self.vrefs.copy(),
-            self.gains.copy(),
-            self._model.kernel_array(),
-            scratch_slot.seq,
-            scratch_slot.data,
-            scratch_ring.rows,
-            scratch_ring.ctrl,
-            np.zeros_like(self.live),
-            scratch_events.rows,
-            scratch_events.ctrl,
-        )
+        paced_loop(read, write, *scratch.args())
         # Compile the Python side's helpers too (drain, counters, publish), so no call from
         # the service ever waits for the compiler, also after privileges were dropped.
-        scratch_ring.drain()
-        scratch_events.drain()
-        _ = scratch_ring.overflow, scratch_ring.pending
-        scratch_slot.publish(self.params.state.payload())
+        scratch.ring.drain()
+        scratch.events.drain()
+        _ = scratch.ring.overflow, scratch.ring.pending
+        scratch.slot.publish(self.params.state.payload())
         return time.perf_counter() - t0
 
     def start(self, max_ticks: int = 0) -> None:
@@ -333,13 +232,14 @@ class Engine:
             self.driver.open()
         self.compile_s = self.compile()
         self.driver.arm()  # last before the loop: a stream driver drops what piled up
-        self.timing = self._timing_array(max_ticks)
+        self.arrays.timing[layout.TM_MAX_TICKS] = max_ticks
+        self.arrays.bind_driver(self.driver.fstate, self.driver.istate)
         self.params.publish()  # the loop takes it in its first tick
         self._thread = threading.Thread(target=self._run, name="rtctl-loop", daemon=True)
         self._t_start = time.monotonic()
         self._thread.start()
         deadline = time.monotonic() + _START_TIMEOUT_S
-        while self.ctl[CTL_TICK] == 0 and not self._done.is_set():
+        while self.ctl[layout.CTL_TICK] == 0 and not self._done.is_set():
             if time.monotonic() > deadline:
                 raise EngineError("the loop did not start ticking within 30 s")
             time.sleep(0.0005)
@@ -351,32 +251,8 @@ class Engine:
         setup = apply_realtime(self.realtime)
         self.setup = setup
         try:
-            drv = self.driver
-            read, write = drv.kernels()
-            self.ticks_run = paced_loop(
-                read,
-                write,
-                drv.fstate,
-                drv.istate,
-                self.timing,
-                self.limits,
-                self.ctl,
-                self.stats_array,
-                self.hist_late,
-                self.hist_compute,
-                self.obs,
-                self.refs,
-                self.vrefs,
-                self.gains,
-                self._model.kernel_array(),
-                self.slot.seq,
-                self.slot.data,
-                self.ring.rows,
-                self.ring.ctrl,
-                self.live,
-                self.events.rows,
-                self.events.ctrl,
-            )
+            read, write = self.driver.kernels()
+            self.ticks_run = paced_loop(read, write, *self.arrays.args())
         except BaseException as exc:  # the loop thread must never die silently
             self.error = exc
         finally:
@@ -386,7 +262,7 @@ class Engine:
 
     def request_stop(self) -> None:
         """Ask the loop to end after its current tick (it outputs the safe value)."""
-        control_store(self.ctl, CTL_STOP, 1)
+        control_store(self.ctl, layout.CTL_STOP, 1)
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until the loop ended (True) or the timeout passed (False)."""
@@ -396,7 +272,7 @@ class Engine:
         """Block until the loop's tick count (``what="tick"``) reaches ``value``, or the
         parameter set ``value`` is in use (``what="param"``); False on timeout or if the
         loop ended first. Polls every 0.5 ms: the loop itself never signals Python."""
-        index = {"tick": CTL_TICK, "param": CTL_PARAM_SEQ}[what]
+        index = {"tick": layout.CTL_TICK, "param": layout.CTL_PARAM_SEQ}[what]
         spin_until = time.monotonic() + 0.0003  # most waits end within a tick or two
         while control_load(self.ctl, index) < value and time.monotonic() < spin_until:
             pass
@@ -434,13 +310,7 @@ class Engine:
 
     def publish_voltage(self, wave: VoltageWave, blend_s: float | None = None) -> int:
         """A new open-loop voltage reference (used in mode open_loop)."""
-        lim = self.cfg.limits
-        if wave.peak_v() > min(abs(lim.voltage_min_v), lim.voltage_max_v):
-            raise ConfigError(
-                "voltage.amplitude_v",
-                f"peak {wave.peak_v():g} V: allowed up to the voltage limits "
-                f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
-            )
+        check_voltage_wave(self.cfg.limits, wave)
         vref = voltage_reference_array(wave)
         blend = max(MIN_BLEND_S, wave.ramp_s if blend_s is None else blend_s)
         return self.params.set_voltage_reference(vref, blend)
@@ -468,14 +338,15 @@ class Engine:
         None if it did not within the timeout (or the loop is not running)."""
         if not self.wait_for("param", seq, timeout_s):
             return None
-        return int(self.ctl[CTL_PARAM_TICK])
+        return int(self.ctl[layout.CTL_PARAM_TICK])
 
     def drain_events(self) -> list[LoopEvent]:
         """The events the loop emitted since the last call, oldest first; one consumer
         (the telemetry publisher). Events the full ring dropped are announced once as an
         ``events_dropped`` event with the count since the last announcement."""
-        events = [decode_event(row) for row in self.events.drain()]
-        dropped = self.events.overflow
+        ring = self.arrays.events
+        events = [decode_event(row) for row in ring.drain()]
+        dropped = ring.overflow
         if dropped != self.events_dropped:
             events.append(
                 LoopEvent(
@@ -486,22 +357,24 @@ class Engine:
         return events
 
     def status(self) -> EngineStatus:
-        state = int(control_load(self.ctl, CTL_STATE))
-        reason = int(self.ctl[CTL_TRIP_REASON])
-        unit, value = _trip_value(int(self.live[LV_TRIP_UNIT]), float(self.live[LV_TRIP_VALUE]))
-        _, limit = _trip_value(int(self.live[LV_TRIP_UNIT]), float(self.live[LV_TRIP_LIMIT]))
+        ctl, live = self.ctl, self.arrays.live
+        state = int(control_load(ctl, layout.CTL_STATE))
+        reason = int(ctl[layout.CTL_TRIP_REASON])
+        trip_unit = int(live[layout.LV_TRIP_UNIT])
+        unit, value = _trip_value(trip_unit, float(live[layout.LV_TRIP_VALUE]))
+        _, limit = _trip_value(trip_unit, float(live[layout.LV_TRIP_LIMIT]))
         return EngineStatus(
             state=_STATE_NAMES[state] if 0 <= state < len(_STATE_NAMES) else str(state),
-            tick=int(self.ctl[CTL_TICK]),
-            trip_reason=TRIP_NAMES[int(self.ctl[CTL_TRIP_REASON])],
-            trip_tick=int(self.ctl[CTL_TRIP_TICK]),
-            param_seq=int(self.ctl[CTL_PARAM_SEQ]),
-            param_tick=int(self.ctl[CTL_PARAM_TICK]),
-            mode=_MODE_NAMES[int(self.ctl[CTL_MODE])],
-            armed=bool(self.ctl[CTL_ARMED]),
-            output_v=float(self.live[LV_U]),
-            position_um=float(self.live[LV_Y]) * 1e6,
-            reference_um=float(self.live[LV_XD]) * 1e6,
+            tick=int(ctl[layout.CTL_TICK]),
+            trip_reason=trip_name(reason),
+            trip_tick=int(ctl[layout.CTL_TRIP_TICK]),
+            param_seq=int(ctl[layout.CTL_PARAM_SEQ]),
+            param_tick=int(ctl[layout.CTL_PARAM_TICK]),
+            mode=mode_name(int(ctl[layout.CTL_MODE])),
+            armed=bool(ctl[layout.CTL_ARMED]),
+            output_v=float(live[layout.LV_U]),
+            position_um=float(live[layout.LV_Y]) * 1e6,
+            reference_um=float(live[layout.LV_XD]) * 1e6,
             trip_value=value if reason else math.nan,
             trip_limit=limit if reason else math.nan,
             trip_unit=unit if reason else "",
@@ -509,20 +382,22 @@ class Engine:
 
     @property
     def tripped(self) -> bool:
-        return int(self.ctl[CTL_STATE]) == LOOP_TRIPPED or int(self.ctl[CTL_TRIP_REASON]) != 0
+        tripped_state = int(self.ctl[layout.CTL_STATE]) == layout.LOOP_TRIPPED
+        return tripped_state or int(self.ctl[layout.CTL_TRIP_REASON]) != 0
 
     @property
     def running(self) -> bool:
-        return int(self.ctl[CTL_STATE]) not in (LOOP_IDLE, LOOP_STOPPED)
+        return int(self.ctl[layout.CTL_STATE]) not in (layout.LOOP_IDLE, layout.LOOP_STOPPED)
 
     def stats(self) -> LoopStats:
         """Timing statistics now (the loop keeps running)."""
         elapsed = (self._t_end or time.monotonic()) - self._t_start if self._t_start else math.nan
+        arrays = self.arrays
         return loop_stats(
-            self.stats_array,
-            self.hist_late,
+            arrays.stats,
+            arrays.hist_late,
             LATE_BIN_NS,
-            self.hist_compute,
+            arrays.hist_compute,
             COMPUTE_BIN_NS,
             round(1e9 / self.cfg.loop.rate_hz),
             elapsed,

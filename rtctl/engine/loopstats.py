@@ -7,24 +7,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from rtctl.kernels.layout import (
-    ST_BURSTS,
-    ST_DEGRADED_TICKS,
-    ST_LATE_TICKS,
-    ST_LIMITED,
-    ST_MAX_COMPUTE_NS,
-    ST_MAX_CONSECUTIVE,
-    ST_MAX_FROZEN_TICKS,
-    ST_MAX_INNOVATION_NM,
-    ST_MAX_LATE_NS,
-    ST_MAX_LATE_PPM,
-    ST_MISSED,
-    ST_SENSOR_FAULTS,
-    ST_SKIPPED,
-    ST_SUM_COMPUTE_NS,
-    ST_TICKS,
-    ST_WRITE_FAILS,
-)
+from rtctl.kernels import layout
 
 __all__ = ["LoopStats", "histogram_quantile_ns", "loop_stats"]
 
@@ -92,31 +75,31 @@ def loop_stats(
     s = st.copy()
     late = hist_late.copy()
     comp = hist_compute.copy()
-    ticks = int(s[ST_TICKS])
+    ticks = int(s[layout.ST_TICKS])
     over_bin = period_ns // late_bin_ns
     return LoopStats(
         ticks=ticks,
         elapsed_s=elapsed_s,
-        missed=int(s[ST_MISSED]),
-        skipped_slots=int(s[ST_SKIPPED]),
-        max_consecutive_missed=int(s[ST_MAX_CONSECUTIVE]),
+        missed=int(s[layout.ST_MISSED]),
+        skipped_slots=int(s[layout.ST_SKIPPED]),
+        max_consecutive_missed=int(s[layout.ST_MAX_CONSECUTIVE]),
         late_p50_us=histogram_quantile_ns(late, late_bin_ns, 0.5) / 1e3,
         late_p99_us=histogram_quantile_ns(late, late_bin_ns, 0.99) / 1e3,
         late_p999_us=histogram_quantile_ns(late, late_bin_ns, 0.999) / 1e3,
-        late_max_us=float(s[ST_MAX_LATE_NS]) / 1e3,
+        late_max_us=float(s[layout.ST_MAX_LATE_NS]) / 1e3,
         late_over_period=int(late[over_bin:].sum()),
         compute_p50_us=histogram_quantile_ns(comp, compute_bin_ns, 0.5) / 1e3,
         compute_p99_us=histogram_quantile_ns(comp, compute_bin_ns, 0.99) / 1e3,
-        compute_mean_us=float(s[ST_SUM_COMPUTE_NS]) / ticks / 1e3 if ticks else math.nan,
-        compute_max_us=float(s[ST_MAX_COMPUTE_NS]) / 1e3,
-        sensor_faults=int(s[ST_SENSOR_FAULTS]),
-        write_failures=int(s[ST_WRITE_FAILS]),
-        limited_ticks=int(s[ST_LIMITED]),
+        compute_mean_us=float(s[layout.ST_SUM_COMPUTE_NS]) / ticks / 1e3 if ticks else math.nan,
+        compute_max_us=float(s[layout.ST_MAX_COMPUTE_NS]) / 1e3,
+        sensor_faults=int(s[layout.ST_SENSOR_FAULTS]),
+        write_failures=int(s[layout.ST_WRITE_FAILS]),
+        limited_ticks=int(s[layout.ST_LIMITED]),
         telemetry_dropped=telemetry_dropped,
-        late_ticks=int(s[ST_LATE_TICKS]),
-        degraded_ticks=int(s[ST_DEGRADED_TICKS]),
-        overrun_bursts=int(s[ST_BURSTS]),
-        max_late_fraction=float(s[ST_MAX_LATE_PPM]) / 1e6,
-        max_innovation_um=float(s[ST_MAX_INNOVATION_NM]) / 1e3,
-        max_still_ticks=int(s[ST_MAX_FROZEN_TICKS]),
+        late_ticks=int(s[layout.ST_LATE_TICKS]),
+        degraded_ticks=int(s[layout.ST_DEGRADED_TICKS]),
+        overrun_bursts=int(s[layout.ST_BURSTS]),
+        max_late_fraction=float(s[layout.ST_MAX_LATE_PPM]) / 1e6,
+        max_innovation_um=float(s[layout.ST_MAX_INNOVATION_NM]) / 1e3,
+        max_still_ticks=int(s[layout.ST_MAX_FROZEN_TICKS]),
     )

@@ -16,28 +16,10 @@ import numpy as np
 
 from rtctl.engine.shm import ParamSlot
 from rtctl.errors import ConfigError
-from rtctl.kernels.layout import (
-    MODE_CLOSED_LOOP,
-    MODE_OFF,
-    MODE_OPEN_LOOP,
-    P_ARMED,
-    P_BLEND_S,
-    P_CLEAR_SEQ,
-    P_GAINS,
-    P_MODE,
-    P_REF,
-    P_REF_SEQ,
-    P_RESET_SEQ,
-    P_SIZE,
-    P_VREF,
-    P_VREF_SEQ,
-    R_SIZE,
-    R_T0,
-)
+from rtctl.kernels import layout
+from rtctl.protocol.codes import MODE_NAMES, mode_code
 
-__all__ = ["MODES", "LoopParams", "ParamState"]
-
-MODES = {"off": MODE_OFF, "open_loop": MODE_OPEN_LOOP, "closed_loop": MODE_CLOSED_LOOP}
+__all__ = ["LoopParams", "ParamState"]
 
 
 @dataclass
@@ -56,26 +38,34 @@ class ParamState:
     vref_seq: int = 0
 
     def payload(self) -> np.ndarray:
-        p = np.zeros(P_SIZE)
-        p[P_MODE] = self.mode
-        p[P_ARMED] = 1.0 if self.armed else 0.0
-        p[P_CLEAR_SEQ] = self.clear_seq
-        p[P_RESET_SEQ] = self.reset_seq
-        p[P_BLEND_S] = self.blend_s
-        p[P_REF_SEQ] = self.ref_seq
-        p[P_VREF_SEQ] = self.vref_seq
-        p[P_REF : P_REF + R_SIZE] = self.ref
-        p[P_GAINS : P_GAINS + self.gains.shape[0]] = self.gains
-        p[P_VREF : P_VREF + R_SIZE] = self.vref
+        p = np.zeros(layout.P_SIZE)
+        p[layout.P_MODE] = self.mode
+        p[layout.P_ARMED] = 1.0 if self.armed else 0.0
+        p[layout.P_CLEAR_SEQ] = self.clear_seq
+        p[layout.P_RESET_SEQ] = self.reset_seq
+        p[layout.P_BLEND_S] = self.blend_s
+        p[layout.P_REF_SEQ] = self.ref_seq
+        p[layout.P_VREF_SEQ] = self.vref_seq
+        p[layout.P_REF : layout.P_REF + layout.R_SIZE] = self.ref
+        p[layout.P_GAINS : layout.P_GAINS + self.gains.shape[0]] = self.gains
+        p[layout.P_VREF : layout.P_VREF + layout.R_SIZE] = self.vref
         return p
 
 
-class LoopParams:
-    """The desired state plus the slot it is published through; thread-safe."""
+def _from_applying_tick(ref: np.ndarray) -> np.ndarray:
+    """A copy of ``ref`` that starts at the tick that applies it (R_T0 < 0)."""
+    out = ref.copy()
+    out[layout.R_T0] = -1.0
+    return out
 
-    def __init__(self, state: ParamState) -> None:
+
+class LoopParams:
+    """The desired state plus the slot it is published through (a new one unless given:
+    rtctl.engine.arrays.LoopArrays allocates the loop's); thread-safe."""
+
+    def __init__(self, state: ParamState, slot: ParamSlot | None = None) -> None:
         self.state = state
-        self.slot = ParamSlot(P_SIZE, "params")
+        self.slot = slot if slot is not None else ParamSlot(layout.P_SIZE, "params")
         self._lock = threading.Lock()
 
     def publish(self) -> int:
@@ -86,21 +76,21 @@ class LoopParams:
     def set_reference(self, ref: np.ndarray, blend_s: float) -> int:
         """A new position reference, starting at the tick that applies it."""
         with self._lock:
-            ref = ref.copy()
-            ref[R_T0] = -1.0
-            self.state.ref = ref
-            self.state.blend_s = blend_s
+            self.state.ref = _from_applying_tick(ref)
             self.state.ref_seq += 1
-            return self.slot.publish(self.state.payload())
+            return self._publish_blended(blend_s)
 
     def set_voltage_reference(self, vref: np.ndarray, blend_s: float) -> int:
+        """A new open-loop voltage reference, starting at the tick that applies it."""
         with self._lock:
-            vref = vref.copy()
-            vref[R_T0] = -1.0
-            self.state.vref = vref
-            self.state.blend_s = blend_s
+            self.state.vref = _from_applying_tick(vref)
             self.state.vref_seq += 1
-            return self.slot.publish(self.state.payload())
+            return self._publish_blended(blend_s)
+
+    def _publish_blended(self, blend_s: float) -> int:
+        """Publish, the loop blending into the reference just counted new over blend_s."""
+        self.state.blend_s = blend_s
+        return self.slot.publish(self.state.payload())
 
     def set_gains(self, gains: np.ndarray) -> int:
         with self._lock:
@@ -108,10 +98,12 @@ class LoopParams:
             return self.slot.publish(self.state.payload())
 
     def set_mode(self, mode: str) -> int:
-        if mode not in MODES:
-            raise ConfigError("mode", f"{mode!r}; allowed: {', '.join(MODES)}")
+        try:
+            code = mode_code(mode)
+        except ValueError:
+            raise ConfigError("mode", f"{mode!r}; allowed: {', '.join(MODE_NAMES)}") from None
         with self._lock:
-            self.state.mode = MODES[mode]
+            self.state.mode = code
             return self.slot.publish(self.state.payload())
 
     def set_armed(self, armed: bool) -> int:
