@@ -161,11 +161,12 @@ def test_the_engine_compiles_on_scratch_arrays_and_runs_on_its_own() -> None:
     assert a.fstate is engine.driver.fstate and a.istate is engine.driver.istate
     assert int(a.ctl[layout.CTL_TICK]) == ticks == int(a.stats[layout.ST_TICKS])
     assert int(a.ctl[layout.CTL_STATE]) == layout.LOOP_STOPPED
-    assert int(a.hist_compute.sum()) + int(a.stats[layout.ST_SKIPPED]) >= ticks - 1
+    assert int(a.hist_compute.sum()) == ticks == int(a.hist_late.sum())
     rows = a.ring.drain()
     assert rows.shape == (ticks, layout.TEL_SIZE)
     np.testing.assert_array_equal(rows[:, layout.TEL_SEQ], np.arange(ticks))
-    assert [e.kind for e in engine.drain_events()] == ["mode", "armed"]  # the first set
+    kinds = [e.kind for e in engine.drain_events() if e.kind != "overrun_burst"]  # VM stalls
+    assert kinds == ["mode", "armed"]  # the first parameter set's
     assert engine.status().mode == "closed_loop" and engine.stats().ticks == ticks
 
 

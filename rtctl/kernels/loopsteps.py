@@ -21,6 +21,7 @@ LLVM IR of the two spellings is the same but for value names).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +62,21 @@ OBSERVER_SETTLE_TICKS = 20
 
 NO_TRIP = (layout.TRIP_NONE, 0.0, 0.0, layout.TU_NONE)  # (reason, value, limit, unit)
 
+# The columns of an event row and of a telemetry row, in the order their values are given.
+EV_COLUMNS = (layout.EV_TICK, layout.EV_KIND, layout.EV_A, layout.EV_B, layout.EV_C, layout.EV_D)
+TEL_COLUMNS = (
+    *(layout.TEL_SEQ, layout.TEL_SLOT, layout.TEL_T, layout.TEL_Y, layout.TEL_XD),
+    *(layout.TEL_V_HAT, layout.TEL_U, layout.TEL_S, layout.TEL_LATE_NS, layout.TEL_FLAGS),
+)
+
+
+@inline_kernel
+def _store_row(rows: np.ndarray, idx: int, columns: tuple[int, ...], values: Any) -> None:
+    """``rows[idx, columns[i]] = values[i]`` for each column, as element stores (a row view
+    would count references); numba unrolls the loop into the stores it stands for."""
+    for i in range(len(columns)):
+        rows[idx, columns[i]] = values[i]
+
 
 @kernel
 def _bin(hist: np.ndarray, value_ns: int, width_ns: int) -> None:
@@ -83,12 +99,8 @@ def _event(
     """Push one event row; never waits (a full ring counts it as dropped)."""
     idx = ring_reserve(ev_ctrl, ev_rows.shape[0])
     if idx >= 0:
-        ev_rows[idx, layout.EV_TICK] = tick
-        ev_rows[idx, layout.EV_KIND] = kind
-        ev_rows[idx, layout.EV_A] = a
-        ev_rows[idx, layout.EV_B] = b
-        ev_rows[idx, layout.EV_C] = c
-        ev_rows[idx, layout.EV_D] = d
+        values = (float(tick), float(kind), float(a), float(b), float(c), float(d))
+        _store_row(ev_rows, idx, EV_COLUMNS, values)
         ring_commit(ev_ctrl)
 
 
@@ -517,8 +529,7 @@ def push_row(
     mode: int,
     armed: bool,
 ) -> None:
-    """One telemetry row (TEL_*); never waits: a full ring counts the row as dropped.
-    Element stores, not a row view: a view would count references."""
+    """One telemetry row (TEL_*); never waits: a full ring counts the row as dropped."""
     idx = ring_reserve(ring_ctrl, ring_rows.shape[0])
     if idx < 0:
         return
@@ -529,14 +540,6 @@ def push_row(
         | (mode << layout.FW_MODE_SHIFT)
         | ((1 if armed else 0) << layout.FW_ARMED_SHIFT)
     )
-    ring_rows[idx, layout.TEL_SEQ] = tick
-    ring_rows[idx, layout.TEL_SLOT] = slot
-    ring_rows[idx, layout.TEL_T] = t
-    ring_rows[idx, layout.TEL_Y] = y
-    ring_rows[idx, layout.TEL_XD] = xd
-    ring_rows[idx, layout.TEL_V_HAT] = v_hat
-    ring_rows[idx, layout.TEL_U] = u
-    ring_rows[idx, layout.TEL_S] = s
-    ring_rows[idx, layout.TEL_LATE_NS] = wake_late_ns
-    ring_rows[idx, layout.TEL_FLAGS] = word
+    values = (float(tick), float(slot), t, y, xd, v_hat, u, s, float(wake_late_ns), float(word))
+    _store_row(ring_rows, idx, TEL_COLUMNS, values)
     ring_commit(ring_ctrl)
