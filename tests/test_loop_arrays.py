@@ -93,13 +93,14 @@ def test_the_arrays_are_allocated_with_the_layouts_shapes_and_dtypes() -> None:
         "ev_rows": ((1024, layout.EV_SIZE), f64),
         "live": ((layout.LV_SIZE,), f64),
     }
+    arg = dict(zip(LOOP_ARGS, a.args(), strict=True))
     for name, (shape, dtype) in expected.items():
-        arr = getattr(a, name)
+        arr = arg[name]
         assert (arr.shape, arr.dtype) == (shape, dtype), name
         assert arr.flags.c_contiguous and arr.flags.writeable, name
-    assert a.ring_ctrl.dtype == i64 and a.ev_ctrl.dtype == i64
+    assert arg["ring_ctrl"].dtype == i64 and arg["ev_ctrl"].dtype == i64
     for name in ("ctl", "stats", "hist_late", "hist_compute", "obs", "live", "ring_rows"):
-        assert not getattr(a, name).any(), f"{name} starts at zero"
+        assert not arg[name].any(), f"{name} starts at zero"
     np.testing.assert_array_equal(a.timing, timing_array(cfg.loop, 0))
     np.testing.assert_array_equal(a.limits, limits_array(cfg))
     assert a.timing[layout.TM_PERIOD_NS] == 50_000 and a.timing[layout.TM_MAX_TICKS] == 0
@@ -115,8 +116,9 @@ def test_the_argument_order_is_the_loops_own_signature() -> None:
     a.bind_driver(fstate, istate)
     args = a.args()
     assert len(args) == len(LOOP_ARGS)
+    channels = a.channels()
     for name, arr in zip(LOOP_ARGS, args, strict=True):
-        assert arr is getattr(a, name), name
+        assert arr is (channels[name] if name in channels else getattr(a, name)), name
     # The channels' arrays are the Python halves' own, not copies.
     assert args[LOOP_ARGS.index("slot_seq")] is a.slot.seq
     assert args[LOOP_ARGS.index("slot_data")] is a.slot.data

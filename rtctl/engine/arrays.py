@@ -176,31 +176,20 @@ class LoopArrays:
             istate=istate,
         )
 
-    # The shared channels' arrays, under the names the loop takes them by.
-    @property
-    def slot_seq(self) -> np.ndarray:
-        return self.slot.seq
-
-    @property
-    def slot_data(self) -> np.ndarray:
-        return self.slot.data
-
-    @property
-    def ring_rows(self) -> np.ndarray:
-        return self.ring.rows
-
-    @property
-    def ring_ctrl(self) -> np.ndarray:
-        return self.ring.ctrl
-
-    @property
-    def ev_rows(self) -> np.ndarray:
-        return self.events.rows
-
-    @property
-    def ev_ctrl(self) -> np.ndarray:
-        return self.events.ctrl
+    def channels(self) -> dict[str, np.ndarray]:
+        """The shared channels' arrays, by the names the loop takes them by."""
+        slot, ring, events = self.slot, self.ring, self.events
+        return {
+            "slot_seq": slot.seq,
+            "slot_data": slot.data,
+            "ring_rows": ring.rows,
+            "ring_ctrl": ring.ctrl,
+            "ev_rows": events.rows,
+            "ev_ctrl": events.ctrl,
+        }
 
     def args(self) -> tuple[np.ndarray, ...]:
-        """The loop's array arguments in its order (:data:`LOOP_ARGS`)."""
-        return tuple(getattr(self, name) for name in LOOP_ARGS)
+        """The loop's array arguments in its order (:data:`LOOP_ARGS`): the fields of the
+        same names, and the channels' arrays."""
+        channels = self.channels()
+        return tuple(channels[n] if n in channels else getattr(self, n) for n in LOOP_ARGS)

@@ -23,7 +23,6 @@ from rtctl.driver.base import Driver
 from rtctl.engine.arrays import COMPUTE_BIN_NS, LATE_BIN_NS, LoopArrays
 from rtctl.engine.loopstats import LoopStats, loop_stats
 from rtctl.engine.params import LoopParams, ParamState
-from rtctl.engine.shm import TelemetryRing
 from rtctl.errors import ConfigError, EngineError
 from rtctl.kernels import layout
 from rtctl.kernels.paced import control_load, control_store, paced_loop
@@ -165,7 +164,12 @@ class Engine:
             ParamState(mode_code(mode), armed, ref, vrefs[0].copy(), gains.copy()),
             self.arrays.slot,
         )
-        self.ctl = self.arrays.ctl  # the control words (CTL_*), read here all the time
+        # What others read of the arrays (never replaced, so these names stay theirs):
+        self.ctl = self.arrays.ctl  # the control words (CTL_*)
+        self.ring = self.arrays.ring  # telemetry
+        self.limits = self.arrays.limits
+        self.hist_late = self.arrays.hist_late
+        self.hist_compute = self.arrays.hist_compute
         self.events_dropped = 0  # announced so far (events_dropped events)
         self.setup: RealtimeSetup | None = None
         self.error: BaseException | None = None
@@ -185,23 +189,6 @@ class Engine:
                 f"peak excursion {traj.peak_um():g} um: allowed up to {limit:.4g} um (the "
                 "position limit and the model's valid range)",
             )
-
-    # The arrays other parts read (the telemetry ring, the histograms, the limits).
-    @property
-    def ring(self) -> TelemetryRing:
-        return self.arrays.ring
-
-    @property
-    def limits(self) -> np.ndarray:
-        return self.arrays.limits
-
-    @property
-    def hist_late(self) -> np.ndarray:
-        return self.arrays.hist_late
-
-    @property
-    def hist_compute(self) -> np.ndarray:
-        return self.arrays.hist_compute
 
     # -- lifecycle ----------------------------------------------------------------------
     def compile(self) -> float:
