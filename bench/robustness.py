@@ -40,10 +40,11 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from machine import format_machine, machine_info
-from tracking import DISTURBANCE, GAIN_SETS, TABLE3
+from tracking import DISTURBANCE, GAIN_SETS
 
 from rtctl.config import ModelConfig, RtctlConfig, load_config
 from rtctl.errors import SimulationError
+from rtctl.physics.metrics import TABLE3
 from rtctl.physics.mismatch import DECLARED, Mismatch, mismatched_plant
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
