@@ -31,19 +31,23 @@ NO_RT = NO_REALTIME
 LENIENT_LOOP: dict[str, Any] = dict(NO_TIMING_TRIPS)  # the [loop] table's entries
 LENIENT: dict[str, Any] = {"loop": LENIENT_LOOP}  # a config mapping
 LENIENT_TOML = "[loop]\n" + "".join(f"{k} = {v}\n" for k, v in LENIENT_LOOP.items())
+# How long a test waits for a daemon's READY=1: it compiles the paced loop first, which
+# took 78-146 s of CPU on this 2-core VM under load (issue 16 is to cache it). A bound,
+# not a sleep: a daemon that never gets ready still fails the test.
+READY_TIMEOUT_S = 300.0
 
 
 def serve(
     tmp: Path, config: str, run_dir: Path | None = None, **env_extra: str
 ) -> tuple[subprocess.Popen[str], socket.socket]:
     """Start ``rtctl serve`` on ``config`` (written to tmp/rtctl.toml) as systemd would:
-    with NOTIFY_SOCKET at tmp/notify.sock, bound here (recv times out after 120 s), and the
-    runtime directory ``run_dir`` (default tmp/run). stdout and stderr are pipes (text)."""
+    with NOTIFY_SOCKET at tmp/notify.sock, bound here (recv times out after READY_TIMEOUT_S),
+    and the runtime directory ``run_dir`` (default tmp/run). stdout and stderr are pipes (text)."""
     tmp.mkdir(parents=True, exist_ok=True)
     (tmp / "rtctl.toml").write_text(config)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp / "notify.sock"))
-    notify.settimeout(120.0)
+    notify.settimeout(READY_TIMEOUT_S)
     env = dict(os.environ, RTCTL_RUNTIME_DIR=str(run_dir or tmp / "run"), **env_extra)
     env["NOTIFY_SOCKET"] = str(tmp / "notify.sock")
     cmd = [sys.executable, "-m", "rtctl.cli", "serve", "--config", str(tmp / "rtctl.toml")]

@@ -20,7 +20,7 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
-from support import LENIENT_TOML, curve_keys, serve
+from support import LENIENT_TOML, READY_TIMEOUT_S, curve_keys, serve
 
 from rtctl.client import Client
 from rtctl.errors import CommandError, ServiceUnavailableError
@@ -63,7 +63,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     tmp = tmp_path_factory.mktemp("daemon")
     proc, notify = serve(tmp, CONFIG, WATCHDOG_USEC="400000")
     svc = Service(proc, notify, f"ipc://{tmp}/run/cmd.sock", f"ipc://{tmp}/run/telemetry.sock")
-    for msg in svc.notifications(120.0):  # compiling the loop takes a few seconds
+    for msg in svc.notifications(READY_TIMEOUT_S):  # compiling the loop (see support)
         if msg.get("READY") == "1":
             assert "tick" in msg.get("STATUS", "")
             break
@@ -557,6 +557,9 @@ def test_serve_warns_at_load_when_the_loop_cannot_hold_the_plant(tmp_path: Path)
         proc.wait(timeout=60)
         reader.join(timeout=10)
         notify.close()
+        for pipe in (proc.stdout, proc.stderr):
+            if pipe is not None:
+                pipe.close()
     assert proc.returncode == 0, "".join(lines[-20:])
     warning = next(line for line in lines if "predicted unstable" in line)
     assert warning.startswith("WARNING rtctl.margins:") and "spectral radius 1." in warning

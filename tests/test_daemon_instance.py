@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from support import LENIENT_TOML, REPO, serve
+from support import LENIENT_TOML, READY_TIMEOUT_S, REPO, serve
 
 from rtctl.client import Client
 
@@ -49,7 +49,7 @@ class Proc:
     def cmd(self) -> str:
         return f"ipc://{self.run_dir}/cmd.sock"
 
-    def wait_ready(self, timeout_s: float = 120.0) -> None:
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
         """Until READY=1 (compiling the loop takes a few seconds), or fail with stderr."""
         self.notify.settimeout(timeout_s)
         try:

@@ -13,7 +13,7 @@ from typing import Any
 import numba
 import numpy as np
 import pytest
-from support import LENIENT_LOOP, NO_RT
+from support import LENIENT_LOOP, NO_RT, READY_TIMEOUT_S
 
 from drivers.comedi import ComediLibrary
 from drivers.emulators.comedi_build import plant_settings, write_device_file
@@ -382,7 +382,7 @@ def test_the_daemon_serves_on_the_emulated_rig(emu: ComediLibrary, tmp_path: Pat
     (tmp_path / "rtctl.toml").write_text(toml_text(cfg))
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp_path / "notify.sock"))
-    notify.settimeout(120.0)
+    notify.settimeout(READY_TIMEOUT_S)
     env = dict(os.environ, RTCTL_RUNTIME_DIR=str(tmp_path / "run"))
     env["NOTIFY_SOCKET"] = str(tmp_path / "notify.sock")
     proc = subprocess.Popen(
