@@ -295,12 +295,15 @@ class Engine:
         self.trajectory = trajectory
         return seq
 
-    def publish_voltage(self, wave: VoltageWave, blend_s: float | None = None) -> int:
-        """A new open-loop voltage reference (used in mode open_loop)."""
+    def publish_voltage(
+        self, wave: VoltageWave, blend_s: float | None = None, start_s: float | None = None
+    ) -> int:
+        """A new open-loop voltage reference (used in mode open_loop), from the tick that
+        takes it or, given ``start_s``, counted from that loop time."""
         check_voltage_wave(self.cfg.limits, wave)
         vref = voltage_reference_array(wave)
         blend = max(MIN_BLEND_S, wave.ramp_s if blend_s is None else blend_s)
-        return self.params.set_voltage_reference(vref, blend)
+        return self.params.set_voltage_reference(vref, blend, start_s)
 
     def publish_gains(self, controller: ControllerConfig) -> int:
         """New controller gains (validated with the rest of the configuration)."""

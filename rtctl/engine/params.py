@@ -80,10 +80,18 @@ class LoopParams:
             self.state.ref_seq += 1
             return self._publish_blended(blend_s)
 
-    def set_voltage_reference(self, vref: np.ndarray, blend_s: float) -> int:
-        """A new open-loop voltage reference, starting at the tick that applies it."""
+    def set_voltage_reference(
+        self, vref: np.ndarray, blend_s: float, start_s: float | None = None
+    ) -> int:
+        """A new open-loop voltage reference, starting at the tick that applies it, or
+        counted from the loop time ``start_s`` (a sine rescaled in place keeps its phase)."""
+        if start_s is None:
+            vref = _from_applying_tick(vref)
+        else:
+            vref = vref.copy()
+            vref[layout.R_T0] = start_s
         with self._lock:
-            self.state.vref = _from_applying_tick(vref)
+            self.state.vref = vref
             self.state.vref_seq += 1
             return self._publish_blended(blend_s)
 

@@ -18,10 +18,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from rtctl.client import Client
-from rtctl.engine.engine import MIN_BLEND_S, Engine
-from rtctl.errors import CommandError, ConfigError, IdentificationError
-from rtctl.kernels.layout import R_T0, TEL_FLAGS, TEL_SEQ, TEL_SIZE
-from rtctl.physics.reference import VoltageWave, voltage_reference_array
+from rtctl.engine.engine import Engine
+from rtctl.errors import CommandError, IdentificationError
+from rtctl.kernels.layout import TEL_FLAGS, TEL_SEQ, TEL_SIZE
+from rtctl.physics.reference import VoltageWave
 from rtctl.protocol.codes import flags_trip
 from rtctl.protocol.telemetry import Subscriber, TelemetryBatch, trip_name
 from rtctl.schema import to_dict
@@ -70,37 +70,15 @@ class EngineTarget:
         self.engine = engine
 
     def publish_voltage(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
-        if math.isnan(start_s):
-            seq = self.engine.publish_voltage(wave, blend_s)
-        else:
-            seq = self._publish_from(wave, blend_s, start_s)
+        # A sine counted from the old one's start (start_s) is the same sine rescaled: the
+        # blend then changes only its amplitude.
+        seq = self.engine.publish_voltage(wave, blend_s, None if math.isnan(start_s) else start_s)
         tick = self.engine.applied_tick(seq, timeout_s=_APPLY_TIMEOUT_S)
         if tick is None:
             raise IdentificationError(
                 f"the loop did not take the new voltage within {_APPLY_TIMEOUT_S:g} s"
             )
         return tick
-
-    def _publish_from(self, wave: VoltageWave, blend_s: float, start_s: float) -> int:
-        """Engine.publish_voltage, but with the sine counted from ``start_s``: a new
-        amplitude at the frequency already playing, from the old sine's own start, is the
-        same sine scaled, so the blend changes only the amplitude (Engine's API starts
-        every wave at the tick that takes it; the loop keeps a start time it is given)."""
-        lim = self.engine.cfg.limits
-        if wave.peak_v() > min(abs(lim.voltage_min_v), lim.voltage_max_v):
-            raise ConfigError(
-                "voltage.amplitude_v",
-                f"peak {wave.peak_v():g} V: allowed up to the voltage limits "
-                f"[{lim.voltage_min_v:g}, {lim.voltage_max_v:g}] V",
-            )
-        vref = voltage_reference_array(wave)
-        vref[R_T0] = start_s
-        params = self.engine.params
-        state = params.state
-        state.vref = vref
-        state.blend_s = max(MIN_BLEND_S, blend_s)
-        state.vref_seq += 1
-        return params.publish()
 
     def set_mode(self, mode: str) -> None:
         self.engine.set_mode(mode)
