@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import mmap
 import os
 import threading
 from dataclasses import dataclass
@@ -27,12 +28,26 @@ from rtctl.kernels.jit import io_kernel
 
 __all__ = [
     "AREF",
+    "CMDF_ROUND_DOWN",
+    "CMDF_ROUND_NEAREST",
+    "CMDF_ROUND_UP",
+    "CMDF_WAKE_EOS",
+    "SDF_CMD_READ",
+    "SDF_RUNNING",
     "SUBD_AI",
     "SUBD_AO",
+    "TRIG_COUNT",
+    "TRIG_EXT",
+    "TRIG_FOLLOW",
+    "TRIG_NONE",
+    "TRIG_NOW",
+    "TRIG_TIMER",
+    "ComediCmd",
     "ComediDevice",
     "ComediLibrary",
     "InsnList",
     "RangeInfo",
+    "TimedCommand",
     "cr_pack",
     "from_phys",
     "insnlist_kernels",
@@ -49,6 +64,13 @@ AREF = {"ground": 0, "common": 1, "diff": 2}
 INSN_READ = 0 | 0x04000000
 INSN_WRITE = 1 | 0x08000000
 UNIT_VOLT = 0
+# comedi.h: trigger sources, command flags, subdevice flags of the command interface
+TRIG_NONE, TRIG_NOW, TRIG_FOLLOW, TRIG_TIMER = 0x01, 0x02, 0x04, 0x10
+TRIG_COUNT, TRIG_EXT = 0x20, 0x40
+CMDF_WAKE_EOS = 0x20  # an interrupt per scan (else the card waits for a half-full FIFO)
+CMDF_ROUND_NEAREST, CMDF_ROUND_DOWN, CMDF_ROUND_UP = 0x00000, 0x10000, 0x20000
+SDF_BUSY, SDF_BUSY_OWNER, SDF_CMD_READ, SDF_RUNNING = 0x1, 0x2, 0x8000, 0x08000000
+BYTES_PER_SAMPLE = 2  # sampl_t: these boards have no SDF_LSAMPL
 
 lsampl_t = ctypes.c_uint
 
@@ -70,6 +92,73 @@ class _Insn(ctypes.Structure):
 
 class _InsnList(ctypes.Structure):
     _fields_ = [("n_insns", ctypes.c_uint), ("insns", ctypes.POINTER(_Insn))]
+
+
+class ComediCmd(ctypes.Structure):
+    """struct comedi_cmd (comedi.h), field for field: what comedi_command_test corrects."""
+
+    _fields_ = [
+        ("subdev", ctypes.c_uint),
+        ("flags", ctypes.c_uint),
+        ("start_src", ctypes.c_uint),
+        ("start_arg", ctypes.c_uint),
+        ("scan_begin_src", ctypes.c_uint),
+        ("scan_begin_arg", ctypes.c_uint),
+        ("convert_src", ctypes.c_uint),
+        ("convert_arg", ctypes.c_uint),
+        ("scan_end_src", ctypes.c_uint),
+        ("scan_end_arg", ctypes.c_uint),
+        ("stop_src", ctypes.c_uint),
+        ("stop_arg", ctypes.c_uint),
+        ("chanlist", ctypes.POINTER(ctypes.c_uint)),
+        ("chanlist_len", ctypes.c_uint),
+        ("data", ctypes.POINTER(ctypes.c_short)),
+        ("data_len", ctypes.c_uint),
+    ]
+
+
+@dataclass
+class TimedCommand:
+    """A paced analog-input command and the channel list it points to (kept alive here:
+    the C struct holds only its address)."""
+
+    cmd: ComediCmd
+    chanlist: Any  # ctypes array of c_uint
+    n_channels: int
+
+    @property
+    def period_ns(self) -> int:
+        """One scan: the pacer converts the channels one after another (TRIG_FOLLOW)."""
+        return int(self.cmd.convert_arg) * self.n_channels
+
+
+def timed_ai_command(
+    subdev: int,
+    chanspecs: list[int],
+    period_ns: int,
+    *,
+    flags: int = CMDF_WAKE_EOS,
+    stop_scans: int = 0,
+) -> TimedCommand:
+    """A command for the 1710 family's pacer: start now, one scan every ``period_ns``
+    (each channel converted ``period_ns / len(chanspecs)`` after the previous one), until
+    cancelled (``stop_scans = 0``) or for ``stop_scans`` scans. CMDF_WAKE_EOS by default:
+    without it the card interrupts only at half a FIFO (2048 samples on the 1710), which a
+    control loop cannot wait for. Pass it through command_test, which rounds the period
+    to the 8254's 100 ns grid."""
+    if not chanspecs:
+        raise DriverError("comedi", "a command needs at least one channel")
+    chanlist = (ctypes.c_uint * len(chanspecs))(*chanspecs)
+    cmd = ComediCmd()
+    cmd.subdev, cmd.flags = subdev, flags
+    cmd.start_src, cmd.start_arg = TRIG_NOW, 0
+    cmd.scan_begin_src, cmd.scan_begin_arg = TRIG_FOLLOW, 0
+    cmd.convert_src, cmd.convert_arg = TRIG_TIMER, period_ns // len(chanspecs)
+    cmd.scan_end_src, cmd.scan_end_arg = TRIG_COUNT, len(chanspecs)
+    cmd.stop_src, cmd.stop_arg = (TRIG_COUNT, stop_scans) if stop_scans else (TRIG_NONE, 0)
+    cmd.chanlist = ctypes.cast(chanlist, ctypes.POINTER(ctypes.c_uint))
+    cmd.chanlist_len = len(chanspecs)
+    return TimedCommand(cmd, chanlist, len(chanspecs))
 
 
 def cr_pack(chan: int, rng: int, aref: int) -> int:
@@ -167,6 +256,18 @@ class ComediLibrary:
             "comedi_lock": (i, [v, u]),
             "comedi_unlock": (i, [v, u]),
             "comedi_get_driver_name": (ctypes.c_char_p, [v]),
+            # the command interface (libcomedi.so.0 has all of them, and so does the emulator)
+            "comedi_command_test": (i, [v, ctypes.POINTER(ComediCmd)]),
+            "comedi_command": (i, [v, ctypes.POINTER(ComediCmd)]),
+            "comedi_cancel": (i, [v, u]),
+            "comedi_poll": (i, [v, u]),
+            "comedi_fileno": (i, [v]),
+            "comedi_get_buffer_size": (i, [v, u]),
+            "comedi_set_buffer_size": (i, [v, u, u]),
+            "comedi_get_max_buffer_size": (i, [v, u]),
+            "comedi_get_buffer_contents": (i, [v, u]),
+            "comedi_mark_buffer_read": (i, [v, u, u]),
+            "comedi_get_buffer_offset": (i, [v, u]),
         }
         for name, (restype, argtypes) in sig.items():
             try:
@@ -372,6 +473,95 @@ class ComediDevice(Closeable):
     def data_write(self, subdev: int, chan: int, rng: int, aref: int, raw: int) -> None:
         if self.lib.lib.comedi_data_write(self.handle, subdev, chan, rng, aref, raw) < 0:
             raise self.lib.fail(f"{self.path}: comedi_data_write({subdev}, {chan})")
+
+    # -- hardware-timed acquisition (comedi commands) ---------------------------------
+    def subdevice_flags(self, subdev: int) -> int:
+        """SDF_* flags, with the live ones (SDF_RUNNING, SDF_BUSY): libcomedi asks the
+        kernel each time, so a command that ended on an overrun shows here at once."""
+        flags = int(self.lib.lib.comedi_get_subdevice_flags(self.handle, subdev))
+        if flags == -1:
+            raise self.lib.fail(f"{self.path}: comedi_get_subdevice_flags({subdev})")
+        return flags
+
+    def command_test(self, cmd: ComediCmd) -> int:
+        """comedi_command_test: 0 if the card takes ``cmd`` as it is, else the stage that
+        failed (1 sources, 2 combinations, 3 arguments, 4 fixed-up timing, 5 channel list),
+        with ``cmd`` corrected in place (e.g. convert_arg rounded to the pacer)."""
+        ret = int(self.lib.lib.comedi_command_test(self.handle, ctypes.byref(cmd)))
+        if ret < 0:
+            raise self.lib.fail(f"{self.path}: comedi_command_test")
+        return ret
+
+    def command(self, cmd: ComediCmd) -> None:
+        """Start ``cmd``. EAGAIN means command_test would change it (it is corrected in
+        place, as the kernel copies it back); EIO, a subdevice without commands (no IRQ)."""
+        if self.lib.lib.comedi_command(self.handle, ctypes.byref(cmd)) < 0:
+            raise self.lib.fail(f"{self.path}: comedi_command")
+
+    def cancel(self, subdev: int) -> None:
+        """Stop the command on ``subdev`` and drop its unread samples."""
+        if self.lib.lib.comedi_cancel(self.handle, subdev) < 0:
+            raise self.lib.fail(f"{self.path}: comedi_cancel({subdev})")
+
+    def poll(self, subdev: int) -> int:
+        """comedi_poll: ask the driver to move finished samples into the buffer now.
+        adv_pci1710 has no poll method (the kernel answers EINVAL while a command runs):
+        its samples reach the buffer from the interrupt, so a loop need not call this."""
+        ret = int(self.lib.lib.comedi_poll(self.handle, subdev))
+        if ret < 0:
+            raise self.lib.fail(f"{self.path}: comedi_poll({subdev})")
+        return ret
+
+    def buffer_size(self, subdev: int) -> int:
+        """The ring's size in bytes (0 for a subdevice without commands)."""
+        n = int(self.lib.lib.comedi_get_buffer_size(self.handle, subdev))
+        if n < 0:
+            raise self.lib.fail(f"{self.path}: comedi_get_buffer_size({subdev})")
+        return n
+
+    def set_buffer_size(self, subdev: int, size_bytes: int) -> int:
+        """Resize the ring (not while a command runs); the kernel rounds up to pages and
+        returns the size it chose. An existing mmap_buffer view must be remapped."""
+        n = int(self.lib.lib.comedi_set_buffer_size(self.handle, subdev, size_bytes))
+        if n < 0:
+            raise self.lib.fail(f"{self.path}: comedi_set_buffer_size({subdev}, {size_bytes})")
+        return n
+
+    def buffer_contents(self, subdev: int) -> int:
+        """Bytes written and not yet marked read. A command that ended on an overrun
+        fails here once its buffer is drained (libcomedi: "Buffer overflow")."""
+        n = int(self.lib.lib.comedi_get_buffer_contents(self.handle, subdev))
+        if n < 0:
+            raise self.lib.fail(f"{self.path}: comedi_get_buffer_contents({subdev})")
+        return n
+
+    def buffer_offset(self, subdev: int) -> int:
+        """The read position in the ring (bytes from the start of mmap_buffer's view)."""
+        n = int(self.lib.lib.comedi_get_buffer_offset(self.handle, subdev))
+        if n < 0:
+            raise self.lib.fail(f"{self.path}: comedi_get_buffer_offset({subdev})")
+        return n
+
+    def mark_buffer_read(self, subdev: int, n_bytes: int) -> int:
+        """Free ``n_bytes`` of the ring; returns the bytes freed, which the kernel caps at
+        what is there (it is not an error to ask for more)."""
+        n = int(self.lib.lib.comedi_mark_buffer_read(self.handle, subdev, n_bytes))
+        if n < 0:
+            raise self.lib.fail(f"{self.path}: comedi_mark_buffer_read({subdev}, {n_bytes})")
+        return n
+
+    def mmap_buffer(self, subdev: int) -> mmap.mmap:
+        """The ring mapped read-only: samples are read in place (numpy.frombuffer(view,
+        numpy.uint16)) at buffer_offset, wrapping at buffer_size, with no copy through
+        read(2). The view must be closed (its numpy arrays dropped) before close()."""
+        size = self.buffer_size(subdev)
+        fd = int(self.lib.lib.comedi_fileno(self.handle))
+        if size <= 0 or fd < 0:
+            raise DriverError("comedi", f"{self.path}: subdevice {subdev} has no buffer to map")
+        try:
+            return mmap.mmap(fd, size, flags=mmap.MAP_SHARED, prot=mmap.PROT_READ)
+        except OSError as exc:
+            raise DriverError("comedi", f"{self.path}: mmap of the buffer: {exc}") from None
 
     def do_insnlist(self, insns: InsnList) -> int:
         """Execute ``insns`` from Python (probe); the tick uses the compiled call."""

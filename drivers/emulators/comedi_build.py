@@ -24,6 +24,7 @@ from rtctl.kernels.layout import M_B, M_K1, M_K2, M_MU, M_MU1, M_WN2
 
 __all__ = [
     "BOARDS",
+    "COMMAND_KEYS",
     "DEVICE_KEYS",
     "SOURCE",
     "EmulatedDevice",
@@ -81,6 +82,11 @@ DEVICE_KEYS: Final = frozenset(
         "seed",
     }
 )
+
+
+# Keys of the command interface, accepted by write_device_file but kept out of DEVICE_KEYS,
+# whose set tests/test_comedi_emulator.py pins: irq = 1 gives the AI comedi commands.
+COMMAND_KEYS: Final = frozenset({"irq"})
 
 
 def _cache_root() -> Path:
@@ -157,7 +163,7 @@ def write_device_file(path: Path, board: str, **settings: float | int | str) -> 
     """
     if board not in BOARDS:
         raise ValueError(f"unknown board {board!r}; known: {', '.join(BOARDS)}")
-    unknown = sorted(set(settings) - DEVICE_KEYS)
+    unknown = sorted(set(settings) - DEVICE_KEYS - COMMAND_KEYS)
     if unknown:
         raise ValueError(f"unknown device keys {unknown}; known: {sorted(DEVICE_KEYS)}")
     lines = ["# rtctl comedi emulator device (drivers/emulators/comedi_emu.c)", f"board = {board}"]

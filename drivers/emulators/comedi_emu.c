@@ -43,11 +43,70 @@
  *   laser_sign = 1 | -1, laser_v_min = 0, laser_v_max = 10 (volts at the start/end of
  *                        the measuring range; beyond it the box holds the nearest end)
  *   noise_v_rms = 0, seed = 1     Gaussian noise on each AI conversion
+ *   irq = 0 | 1          1: the card has its interrupt, so the AI offers comedi commands
+ *                        (needs clock = realtime). Default 0, insn only, as before.
  *
  * SUBDEVICES follow the mainline adv_pci1710 driver: 0 AI, then AO (not on the 1713),
  * then DI (16), DO (16) and the 8254 counter (3 channels, 1 and 2 busy as the pacer) on
- * every board but the 1713. Commands (comedi_command) are not emulated, so the AI lacks
- * SDF_CMD_READ, as on a card without an IRQ.
+ * every board but the 1713.
+ *
+ * COMMANDS (hardware-timed AI; mainline adv_pci1710's cmd interface and comedi_fops's
+ * core). Only with irq = 1 and clock = realtime: then the AI has SDF_CMD_READ (and the
+ * core's SDF_CMD), len_chanlist = n_chan, comedi_get_read_subdevice = 0. Otherwise, as on
+ * a card without an IRQ, comedi_command and comedi_command_test fail with EIO and the
+ * buffer size is 0 (virtual and slots clocks have no CLOCK_MONOTONIC to pace against).
+ *   comedi_command_test: the driver's stages, the cmd corrected in place: 1 sources
+ *     (start NOW|EXT, scan_begin FOLLOW, convert TIMER|EXT, scan_end COUNT, stop
+ *     COUNT|NONE), 2 one source each, 3 arguments (convert_arg >= 10000 ns, 4000 on the
+ *     pci1716 (unverified); scan_end_arg = chanlist_len; stop_arg >= 1 or 0), 4 the 8254
+ *     pacer's rounding (10 MHz, two cascaded 16-bit divisors, CMDF_ROUND_*), 5 the channel
+ *     list (consecutive channels, repeating). The core's checks come first: ENODEV bad
+ *     subdevice, EIO no commands, EINVAL chanlist too long or a bad chanspec.
+ *   comedi_command: EBUSY while a command holds the AI, EINVAL no channels, EAGAIN (cmd
+ *     corrected) when the test fails. Conversion j (channel j mod chanlist_len) happens at
+ *     t0 + j * convert_arg on CLOCK_MONOTONIC, t0 = one pacer period after the call (the
+ *     8254's first edge), so scan k of one channel is at t0 + k * period. TRIG_EXT start
+ *     or convert is accepted but nothing drives the trigger: no conversion ever comes.
+ *   Lazily produced: every call on the device (instructions, buffer and flag queries,
+ *   comedi_poll, rtctl_emu_get/set) first integrates the beam to each due conversion with
+ *   the AO held (zero-order hold from the last AO write's call), converts there (the same
+ *   ai_convert: noise, ai_stuck, ai_overrange apply) into the card's FIFO and, unless the
+ *   interrupt is stalled, into the buffer; then integrates to now. A sample is the beam at
+ *   its conversion instant whenever the consumer calls; an AO write acts from its call.
+ *   CMDF_WAKE_EOS: an interrupt per conversion; without it, one per half FIFO (batches of
+ *   2048 samples on the 1710), as the driver. While a command holds the AI, AI
+ *   instructions fail with EBUSY (parse_insn).
+ *   Buffer: sampl_t samples (2 bytes, no SDF_LSAMPL) in a ring of comedi_get_buffer_size
+ *   bytes (2 MiB default, max 20 MiB: the kernel's Kconfig defaults; comedi_set_buffer_size
+ *   rounds up to pages, EPERM past the max, EBUSY while busy; comedi_set_max_buffer_size
+ *   needs root, else EPERM). comedi_fileno returns a memfd holding the ring: mmap(2) it
+ *   (MAP_SHARED, offset 0, the buffer size) and read samples in place; a resize changes
+ *   the file, so map again after one (the kernel's EBUSY for a mapped buffer is not
+ *   emulated). comedi_get_buffer_contents / _offset / _read_offset / _write_offset /
+ *   _read_count / _write_count and comedi_mark_buffer_read are COMEDI_BUFINFO: EINVAL when
+ *   no command holds the subdevice; marking more than is there marks what is there (the
+ *   kernel caps it; no error); once a stopped command's buffer is drained the subdevice
+ *   becomes free, and if the command ended in error that call fails with EPIPE, which
+ *   libcomedi reports as EBUF_OVR "Buffer overflow" for contents and mark.
+ *   comedi_cancel: stops, drops the buffer and the FIFO, frees the subdevice (0 if idle;
+ *   EINVAL for a subdevice without commands). comedi_poll: 0 when idle, EINVAL while busy
+ *   (adv_pci1710 has no poll method). comedi_get_subdevice_flags is live, as libcomedi's
+ *   SUBDINFO: SDF_BUSY | SDF_BUSY_OWNER while held, SDF_RUNNING while converting.
+ *   comedi_get_cmd_src_mask / _generic_timed and read(2) are not emulated.
+ *   Failures, each ending the command with an error (no SDF_RUNNING, cmd_error = 1):
+ *     buffer overrun: a sample finds the ring full (nobody marked it read in time); what
+ *       came before stays readable, then EPIPE/EBUF_OVR as above;
+ *     FIFO overrun: the card's FIFO (4096 samples on the 1710/1710hg/1713, 1024 on the
+ *       1711 and, unverified, the 1716) is full when the interrupt comes ("FIFO Full
+ *       status (Fatal Error!)"); later conversions are lost. See irq_stall_s.
+ *   The emulator gives no sample times: the consumer knows them as t0 + k * period.
+ *
+ * SNAPSHOT (for a sensor emulator in another thread): int rtctl_emu_snapshot(dev, out[3])
+ *   writes out[0] = t_s, the time of the last integration (CLOCK_MONOTONIC seconds on the
+ *   realtime clock; the emulated time_s on the virtual clock; the last slot edge on the
+ *   slots clock), out[1] = x_m, out[2] = v_m_s, read together under the device's mutex.
+ *   It does not advance the beam. 0, or -1 with EINVAL (errno and comedi_errno) for a bad
+ *   handle or NULL out.
  *
  * LOCKS: comedi_lock/comedi_unlock take an open-file-description byte lock on the device
  * file (one byte per subdevice): a second handle's lock fails with EBUSY, as the kernel's
@@ -61,12 +120,25 @@
  *       data_read, data_write), ao_writes (AO samples), ai_reads (AI conversions), and
  *       any numeric key above or below; NaN with errno EINVAL for an unknown key
  *       (errno 0 on success, so that a diverged beam's NaN is not mistaken for one).
+ *       The command's (a running one is first caught up to now): scans (whole scans
+ *       converted since comedi_command, 0 when idle), conversions, scans_delivered
+ *       (scans in the buffer), fifo_samples, cmd_t0_ns (conversion 0, CLOCK_MONOTONIC
+ *       ns), cmd_base_ns (t0 plus the pacer stalls), cmd_period_ns (scan period),
+ *       cmd_convert_ns, cmd_running, cmd_busy (held until drained or cancelled),
+ *       cmd_error, cmd_buffer_bytes (unread); last_ns (the beam's time, ns).
  *   int rtctl_emu_set(comedi_t *dev, const char *key, double value)
  *       fail_insnlists  the next N instruction calls fail with EIO (time still passes)
  *       ai_stuck = 1    AI conversions repeat each channel's last code (0 if none yet)
  *       ai_overrange = 1  AI conversions return maxdata
  *       delay_us        each instruction call busy-waits this long first (a slow bus)
  *       noise_v_rms, x_m, v_m_s, plant_*
+ *       irq_stall_s = x   (running command) no interrupt is handled for x s from now:
+ *                         conversions pile up in the FIFO and arrive as one late batch
+ *                         when it ends, or, if the FIFO filled meanwhile (a stall of
+ *                         4096 / rate s on the 1710), the command ends with an error
+ *       pacer_stall_s = x (running command) the 8254 freezes for x s: no conversion, so
+ *                         the scan count stops (the consumer's underrun); the pacer's
+ *                         edges resume x s later (cmd_base_ns moves), no error
  *       0, or -1 (errno EINVAL) for an unknown key or a value out of its domain.
  */
 
@@ -84,11 +156,13 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 #include <time.h>
 #include <unistd.h>
 
 double rtctl_emu_get(comedi_t *it, const char *key);
 int rtctl_emu_set(comedi_t *it, const char *key, double value);
+int rtctl_emu_snapshot(comedi_t *it, double out[3]);
 
 #define EMU_MAGIC 0x72746365u /* tells a live handle from a closed or foreign one */
 #define MAX_SUBDEVS 5
@@ -107,6 +181,10 @@ int rtctl_emu_set(comedi_t *it, const char *key, double value);
 #define SLOT_EARLY 0.1        /* clock = slots: a call this early (periods) is its edge's */
 #define MAX_SUBSTEPS 1e8  /* bounds one call's work whatever substep_s says */
 #define MAX_FILE_BYTES 65536
+#define DEFAULT_BUF_BYTES (2048u * 1024u)      /* CONFIG_COMEDI_DEFAULT_BUF_SIZE_KB */
+#define DEFAULT_BUF_MAX_BYTES (20480u * 1024u) /* CONFIG_COMEDI_DEFAULT_BUF_MAXSIZE_KB */
+#define OSC_BASE_NS 100u                       /* the pacer's 10 MHz clock */
+#define I8254_MAX_COUNT 0x10000u
 
 /* ---- errors: comedi_errno() is per thread (libcomedi's is a plain global) ---- */
 
@@ -181,20 +259,28 @@ struct board {
 	lsampl_t ao_maxdata; /* 0: no analog output */
 	const struct krange_table *ao_ranges;
 	int has_dio; /* DI, DO and the 8254 counter */
+	unsigned int fifo_samples; /* the A/D FIFO's depth */
+	unsigned int ai_ns_min;    /* the shortest convert_arg a command accepts */
 };
 
 /* Mainline flags: every AI is ground-referenced, all but the 1711 also differential;
  * no board reports SDF_COMMON any more (older drivers did). */
 #define AI_GD (SDF_READABLE | SDF_GROUND | SDF_DIFF)
 
+/* FIFO depth: mainline reads half a FIFO per interrupt, 2048 samples (512 on the 1711),
+ * so 4096 (1024); the 1716's 1024 is its datasheet's figure (unverified). ai_ns_min:
+ * mainline's cmdtest takes convert_arg >= 10000 ns on every board; the 1716's 4000 ns
+ * (250 kS/s) is the out-of-tree driver's expected figure (unverified). */
 static const struct board BOARDS[] = {
-	{ "pci1710", "adv_pci1710", 16, AI_GD, 0x0fff, &AI_PCI1710, 0x0fff, &AO_PCI171X, 1 },
+	{ "pci1710", "adv_pci1710", 16, AI_GD, 0x0fff, &AI_PCI1710, 0x0fff, &AO_PCI171X, 1,
+	  4096, 10000 },
 	{ "pci1710hg", "adv_pci1710", 16, AI_GD, 0x0fff, &AI_PCI1710HG, 0x0fff, &AO_PCI171X,
-	  1 },
+	  1, 4096, 10000 },
 	{ "pci1711", "adv_pci1710", 16, SDF_READABLE | SDF_GROUND, 0x0fff, &AI_PCI1711,
-	  0x0fff, &AO_PCI171X, 1 },
-	{ "pci1713", "adv_pci1710", 32, AI_GD, 0x0fff, &AI_PCI1710, 0, NULL, 0 },
-	{ "pci1716", "adv_pci1716", 16, AI_GD, 0xffff, &AI_PCI1710, 0xffff, &AO_PCI1716, 1 },
+	  0x0fff, &AO_PCI171X, 1, 1024, 10000 },
+	{ "pci1713", "adv_pci1710", 32, AI_GD, 0x0fff, &AI_PCI1710, 0, NULL, 0, 4096, 10000 },
+	{ "pci1716", "adv_pci1716", 16, AI_GD, 0xffff, &AI_PCI1710, 0xffff, &AO_PCI1716, 1,
+	  1024, 4000 },
 };
 
 /* ---- settings: every numeric key of the device file and of rtctl_emu_set ---- */
@@ -205,7 +291,7 @@ struct params {
 	double ao_channel, amp_gain, amp_bias_v, amp_input_min_v, amp_input_max_v;
 	double amp_limit_v, ao_ext_ref_v;
 	double ai_channel, laser_range_m, laser_zero_m, laser_sign, laser_v_min, laser_v_max;
-	double noise_v_rms, seed, busy, deny;
+	double noise_v_rms, seed, busy, deny, irq;
 	double fail_insnlists, ai_stuck, ai_overrange, delay_us; /* faults: set only */
 };
 
@@ -234,7 +320,8 @@ static const struct key_spec KEYS[] = {
 	KEY(laser_sign, IN_FILE, SIGN),		  KEY(laser_v_min, IN_FILE, ANY),
 	KEY(laser_v_max, IN_FILE, ANY),		  KEY(noise_v_rms, IN_FILE | BY_SET, NONNEG),
 	KEY(seed, IN_FILE, COUNT),		  KEY(busy, IN_FILE, FLAG),
-	KEY(deny, IN_FILE, FLAG),		  KEY(fail_insnlists, BY_SET, COUNT),
+	KEY(deny, IN_FILE, FLAG),		  KEY(irq, IN_FILE, FLAG),
+	KEY(fail_insnlists, BY_SET, COUNT),
 	KEY(ai_stuck, BY_SET, FLAG),		  KEY(ai_overrange, BY_SET, FLAG),
 	KEY(delay_us, BY_SET, NONNEG),
 };
@@ -275,6 +362,35 @@ struct subdev {
 	comedi_range ranges[MAX_RANGES];
 };
 
+#define MAX_FIFO 4096
+
+/* The AI's asynchronous side: comedi's buffer (a ring of sampl_t in a memfd, so that a
+ * program can mmap it as it mmaps /dev/comediN), the card's FIFO and 8254 pacer. */
+struct async {
+	int enabled;                 /* SDF_CMD_READ: irq = 1 and clock = realtime */
+	int buf_fd;                  /* memfd of the ring: comedi_fileno, mmap(2) */
+	unsigned char *buf;          /* the emulator's MAP_SHARED view of it */
+	unsigned int size, max_size; /* prealloc_bufsz and max_bufsize (bytes) */
+	unsigned int write_count, read_count, write_ptr, read_ptr; /* bytes, as the kernel's */
+	int busy;                    /* a command holds the subdevice until drained/cancelled */
+	int running;                 /* COMEDI_SRF_RUNNING */
+	int error;                   /* COMEDI_SRF_ERROR: ended by an overrun */
+	int pacing;                  /* the pacer converts (TRIG_NOW + TRIG_TIMER) */
+	comedi_cmd cmd;
+	unsigned int chanlist[MAX_AI_CHANS];
+	int64_t t0_ns;               /* CLOCK_MONOTONIC of conversion 0 */
+	int64_t base_ns;             /* t0_ns plus every pacer stall so far */
+	int64_t conv_ns;             /* convert_arg: one conversion per conv_ns */
+	uint64_t conversions;        /* conversions done since the command started */
+	uint64_t stop_conversions;   /* stop_src TRIG_COUNT: stop_arg * chanlist_len; else 0 */
+	uint64_t scans_done;         /* whole scans written to the buffer */
+	unsigned int cur_chan;       /* index in the chanlist of the next sample written */
+	sampl_t fifo[MAX_FIFO];
+	unsigned int fifo_head, fifo_count;
+	int64_t irq_stall_until_ns;  /* no interrupt is handled before this time */
+	unsigned int next_div1, next_div2; /* the 8254 divisors the last cmdtest chose */
+};
+
 struct comedi_t_struct {
 	unsigned int magic;
 	pthread_mutex_t lock; /* one caller on the "bus" at a time */
@@ -300,12 +416,15 @@ struct comedi_t_struct {
 	double spare_normal;
 	int has_spare;
 	uint64_t calls, ao_writes, ai_reads;
+	struct async as;
 };
 
 static double *param_ptr(comedi_t *d, const struct key_spec *k)
 {
 	return (double *)((char *)&d->p + k->offset);
 }
+
+static void catch_up(comedi_t *d);
 
 static int valid_dev(const comedi_t *it)
 {
@@ -527,11 +646,42 @@ static void add_subdev(comedi_t *d, int type, unsigned int flags, unsigned int n
 	}
 }
 
+/* The driver offers commands only with an IRQ; this emulator only on the realtime clock
+ * (the command's time base is CLOCK_MONOTONIC; see the header). 0 or an errno. */
+static int attach_async(comedi_t *d)
+{
+	struct async *a = &d->as;
+
+	a->buf_fd = -1;
+	a->buf = MAP_FAILED;
+	a->enabled = d->p.irq != 0 && d->virtual_clock == CLOCK_REALTIME_;
+	if (!a->enabled)
+		return 0;
+	a->size = DEFAULT_BUF_BYTES;
+	a->max_size = DEFAULT_BUF_MAX_BYTES;
+	a->buf_fd = memfd_create("comedi_emu-buffer", MFD_CLOEXEC);
+	if (a->buf_fd < 0 || ftruncate(a->buf_fd, a->size) != 0)
+		return errno;
+	a->buf = mmap(NULL, a->size, PROT_READ | PROT_WRITE, MAP_SHARED, a->buf_fd, 0);
+	return a->buf == MAP_FAILED ? errno : 0;
+}
+
+static void detach_async(comedi_t *d)
+{
+	struct async *a = &d->as;
+
+	if (a->buf != MAP_FAILED)
+		munmap(a->buf, a->size);
+	if (a->buf_fd >= 0)
+		close(a->buf_fd);
+}
+
 static void attach_board(comedi_t *d)
 {
 	const struct board *b = d->board;
+	unsigned int ai_flags = b->ai_flags | (d->as.enabled ? SDF_CMD_READ : 0);
 
-	add_subdev(d, COMEDI_SUBD_AI, b->ai_flags, b->ai_chans, b->ai_maxdata, b->ai_ranges);
+	add_subdev(d, COMEDI_SUBD_AI, ai_flags, b->ai_chans, b->ai_maxdata, b->ai_ranges);
 	d->ao_subdev = -1;
 	if (b->ao_maxdata != 0) {
 		d->ao_subdev = (int)d->n_subdevs;
@@ -568,6 +718,8 @@ comedi_t *comedi_open(const char *fn)
 		fail(ENOMEM);
 		return NULL;
 	}
+	d->as.buf_fd = -1; /* nothing for detach_async to release yet */
+	d->as.buf = MAP_FAILED;
 	default_params(&d->p);
 	err = parse_device(d, text, &ctx);
 	free(text);
@@ -575,7 +727,10 @@ comedi_t *comedi_open(const char *fn)
 		d->board = find_board(ctx.board);
 		err = check_device(d, &ctx);
 	}
+	if (!err)
+		err = attach_async(d);
 	if (err || pthread_mutex_init(&d->lock, NULL) != 0) {
+		detach_async(d);
 		free(d);
 		fail(err ? err : ENOMEM);
 		return NULL;
@@ -593,6 +748,7 @@ int comedi_close(comedi_t *it)
 	it->magic = 0;
 	if (it->lock_fd >= 0)
 		close(it->lock_fd); /* releases every lock this handle holds */
+	detach_async(it);
 	pthread_mutex_destroy(&it->lock);
 	free(it);
 	return 0;
@@ -661,7 +817,23 @@ int comedi_find_subdevice_by_type(comedi_t *it, int type, unsigned int subd)
 
 int comedi_get_subdevice_flags(comedi_t *it, unsigned int subdevice)
 {
-	return valid_subd(it, subdevice) ? (int)it->sub[subdevice].flags : -1;
+	unsigned int flags;
+
+	if (!valid_subd(it, subdevice))
+		return -1;
+	flags = it->sub[subdevice].flags;
+	if (subdevice != 0 || !it->as.enabled)
+		return (int)flags;
+	/* libcomedi asks the kernel (COMEDI_SUBDINFO) each time: the run state is live */
+	pthread_mutex_lock(&it->lock);
+	catch_up(it);
+	flags |= SDF_CMD; /* the core adds it for a subdevice with do_cmd */
+	if (it->as.busy)
+		flags |= SDF_BUSY | SDF_BUSY_OWNER;
+	if (it->as.running)
+		flags |= SDF_RUNNING;
+	pthread_mutex_unlock(&it->lock);
+	return (int)flags;
 }
 
 int comedi_get_n_channels(comedi_t *it, unsigned int subdevice)
@@ -877,6 +1049,33 @@ static void slot_advance(comedi_t *d, const struct timespec *now)
 	d->last_call = *now;
 }
 
+static int64_t ts_ns(const struct timespec *t)
+{
+	return (int64_t)t->tv_sec * 1000000000LL + t->tv_nsec;
+}
+
+static int64_t now_ns(void)
+{
+	struct timespec now;
+
+	clock_gettime(CLOCK_MONOTONIC, &now);
+	return ts_ns(&now);
+}
+
+/* realtime: the beam to CLOCK_MONOTONIC time t (ns), its input held */
+static void beam_to(comedi_t *d, int64_t t)
+{
+	int64_t last = ts_ns(&d->last_call);
+
+	if (t <= last)
+		return;
+	beam_advance(d, (double)(t - last) * 1e-9);
+	d->last_call.tv_sec = (time_t)(t / 1000000000LL);
+	d->last_call.tv_nsec = (long)(t % 1000000000LL);
+}
+
+static void async_advance(comedi_t *d, int64_t now);
+
 static void clock_advance(comedi_t *d)
 {
 	struct timespec now;
@@ -890,8 +1089,20 @@ static void clock_advance(comedi_t *d)
 		slot_advance(d, &now);
 		return;
 	}
+	if (d->as.busy) { /* the pacer's conversions, each at its own instant, then now */
+		async_advance(d, ts_ns(&now));
+		return;
+	}
 	beam_advance(d, seconds_between(&d->last_call, &now));
 	d->last_call = now;
+}
+
+/* What a call that is not an instruction does first: a running command's scans come
+ * due (realtime only; without a command these calls leave the beam alone, as before). */
+static void catch_up(comedi_t *d)
+{
+	if (d->as.busy)
+		async_advance(d, now_ns());
 }
 
 static void busy_wait(double seconds)
@@ -1073,6 +1284,8 @@ static int exec_insn(comedi_t *d, const comedi_insn *insn)
 	s = &d->sub[insn->subdev];
 	if (CR_CHAN(insn->chanspec) >= s->n_chan || CR_RANGE(insn->chanspec) >= s->n_ranges)
 		return -EINVAL;
+	if (insn->subdev == 0 && d->as.busy)
+		return -EBUSY; /* parse_insn: a command holds the AI */
 	switch (insn->insn) {
 	case INSN_READ:
 		return exec_read(d, s, insn);
@@ -1168,7 +1381,685 @@ int comedi_data_write(comedi_t *it, unsigned int subd, unsigned int chan, unsign
 	return comedi_do_insn(it, &insn);
 }
 
+/* ---- commands: hardware-timed analog input (adv_pci1710's cmd interface) ----
+ * The pacer converts sample j of the command at base_ns + j * conv_ns on CLOCK_MONOTONIC
+ * (base_ns: one pacer period after comedi_command, plus every pacer stall). Scans are
+ * produced lazily: each call on the device first integrates the beam to each due
+ * conversion's instant with the AO held, converts there, and hands the sample to the
+ * FIFO and (when the "IRQ" is not stalled) to the buffer; then it integrates to now. */
+
+static unsigned int buf_free_bytes(const struct async *a)
+{
+	return a->size - (a->write_count - a->read_count);
+}
+
+static unsigned int buf_unread_bytes(const struct async *a)
+{
+	return a->write_count - a->read_count;
+}
+
+/* comedi_buf_reset */
+static void buf_reset(struct async *a)
+{
+	a->write_count = a->read_count = a->write_ptr = a->read_ptr = 0;
+	a->fifo_head = a->fifo_count = 0;
+	a->scans_done = 0;
+	a->cur_chan = 0;
+}
+
+/* the command ends (COMEDI_CB_EOA or an error event): the pacer stops, the subdevice
+ * stays busy until its buffer is drained (bufinfo) or the command is cancelled */
+static void cmd_end(struct async *a, int error)
+{
+	a->running = 0;
+	a->pacing = 0;
+	a->error |= error;
+}
+
+/* do_become_nonbusy */
+static void become_nonbusy(struct async *a)
+{
+	cmd_end(a, 0);
+	buf_reset(a);
+	a->busy = 0;
+	a->error = 0;
+}
+
+/* comedi_buf_write_samples for one sample: no room is a buffer overrun */
+static int buf_write_sample(struct async *a, sampl_t value)
+{
+	if (buf_free_bytes(a) < sizeof(sampl_t)) {
+		cmd_end(a, 1); /* COMEDI_CB_OVERFLOW */
+		return 0;
+	}
+	memcpy(a->buf + a->write_ptr, &value, sizeof(value));
+	a->write_ptr = (a->write_ptr + (unsigned int)sizeof(value)) % a->size;
+	a->write_count += (unsigned int)sizeof(value);
+	if (++a->cur_chan >= a->cmd.chanlist_len) {
+		a->cur_chan = 0;
+		a->scans_done++;
+		if (a->cmd.stop_src == TRIG_COUNT && a->scans_done >= a->cmd.stop_arg)
+			cmd_end(a, 0); /* COMEDI_CB_EOA */
+	}
+	return 1;
+}
+
+/* The interrupt handler (pci1710_handle_every_sample / _fifo): a full FIFO is fatal;
+ * with CMDF_WAKE_EOS every sample interrupts and the handler empties the FIFO, without
+ * it the card interrupts at half full and the handler moves half a FIFO. */
+static void irq_handler(comedi_t *d)
+{
+	struct async *a = &d->as;
+	unsigned int half = d->board->fifo_samples / 2, n;
+
+	if (a->fifo_count >= d->board->fifo_samples) {
+		cmd_end(a, 1); /* "A/D FIFO Full status (Fatal Error!)": COMEDI_CB_ERROR */
+		return;
+	}
+	if (a->cmd.flags & CMDF_WAKE_EOS)
+		n = a->fifo_count;
+	else
+		n = a->fifo_count >= half ? a->fifo_count / half * half : 0;
+	for (; n > 0 && a->running; n--) {
+		sampl_t v = a->fifo[a->fifo_head];
+
+		a->fifo_head = (a->fifo_head + 1) % MAX_FIFO;
+		a->fifo_count--;
+		if (!buf_write_sample(a, v))
+			return;
+	}
+}
+
+static void async_advance(comedi_t *d, int64_t now)
+{
+	struct async *a = &d->as;
+
+	while (a->running && a->pacing &&
+	       (a->stop_conversions == 0 || a->conversions < a->stop_conversions)) {
+		int64_t t = a->base_ns + (int64_t)a->conversions * a->conv_ns;
+		unsigned int spec = a->chanlist[a->conversions % a->cmd.chanlist_len];
+
+		if (t > now)
+			break;
+		beam_to(d, t);
+		a->conversions++;
+		if (a->fifo_count < d->board->fifo_samples) { /* else the card drops it */
+			unsigned int tail = (a->fifo_head + a->fifo_count) % MAX_FIFO;
+			a->fifo[tail] = (sampl_t)ai_convert(d, CR_CHAN(spec), CR_RANGE(spec));
+			a->fifo_count++;
+		}
+		if (t >= a->irq_stall_until_ns)
+			irq_handler(d);
+	}
+	/* an interrupt held back by a stall that has ended fires now */
+	if (a->running && a->fifo_count > 0 && now >= a->irq_stall_until_ns &&
+	    (a->cmd.flags & CMDF_WAKE_EOS || a->fifo_count >= d->board->fifo_samples / 2))
+		irq_handler(d);
+	beam_to(d, now);
+}
+
+/* comedi_8254_cascade_ns_to_timer: two cascaded 16-bit divisors of the 10 MHz clock,
+ * the nearest product per the flags (the same search, so the same answers, including
+ * its early exit when the previous test's divisors already give nanosec exactly) */
+static void cascade_ns_to_timer(struct async *a, unsigned int *nanosec, unsigned int flags)
+{
+	unsigned int d1 = a->next_div1 ? a->next_div1 : I8254_MAX_COUNT;
+	unsigned int d2 = a->next_div2 ? a->next_div2 : I8254_MAX_COUNT;
+	unsigned int div = d1 * d2, start, ns, ns_low, ns_high;
+	unsigned int ns_lub = 0xffffffffu, ns_glb = 0;
+	unsigned int d1_lub = 0, d1_glb = 0, d2_lub = 0, d2_glb = 0;
+
+	if (div * OSC_BASE_NS == *nanosec && d1 > 1 && d1 <= I8254_MAX_COUNT && d2 > 1 &&
+	    d2 <= I8254_MAX_COUNT && div > d1 && div > d2 && div * OSC_BASE_NS > div &&
+	    div * OSC_BASE_NS > OSC_BASE_NS)
+		return;
+	div = *nanosec / OSC_BASE_NS;
+	start = div / I8254_MAX_COUNT;
+	if (start < 2)
+		start = 2;
+	for (d1 = start; d1 <= div / d1 + 1 && d1 <= I8254_MAX_COUNT; d1++) {
+		for (d2 = div / d1; d1 * d2 <= div + d1 + 1 && d2 <= I8254_MAX_COUNT; d2++) {
+			ns = OSC_BASE_NS * d1 * d2;
+			if (ns <= *nanosec && ns > ns_glb) {
+				ns_glb = ns;
+				d1_glb = d1;
+				d2_glb = d2;
+			}
+			if (ns >= *nanosec && ns < ns_lub) {
+				ns_lub = ns;
+				d1_lub = d1;
+				d2_lub = d2;
+			}
+		}
+	}
+	switch (flags & CMDF_ROUND_MASK) {
+	case CMDF_ROUND_UP:
+		d1 = d1_lub;
+		d2 = d2_lub;
+		break;
+	case CMDF_ROUND_DOWN:
+		d1 = d1_glb;
+		d2 = d2_glb;
+		break;
+	default: /* CMDF_ROUND_NEAREST (and ROUND_UP_NEXT, which the 8254 code treats so) */
+		ns_high = d1_lub * d2_lub * OSC_BASE_NS;
+		ns_low = d1_glb * d2_glb * OSC_BASE_NS;
+		if (ns_high - *nanosec < *nanosec - ns_low) {
+			d1 = d1_lub;
+			d2 = d2_lub;
+		} else {
+			d1 = d1_glb;
+			d2 = d2_glb;
+		}
+	}
+	*nanosec = d1 * d2 * OSC_BASE_NS;
+	a->next_div1 = d1;
+	a->next_div2 = d2;
+}
+
+/* comedi_check_trigger_src & co: correct in place, nonzero if it had to */
+static int check_src(unsigned int *src, unsigned int allowed)
+{
+	unsigned int orig = *src;
+
+	*src &= allowed;
+	return *src == 0 || *src != orig;
+}
+
+static int check_unique(unsigned int src)
+{
+	return (src & (src - 1)) != 0;
+}
+
+static int check_arg_is(unsigned int *arg, unsigned int value)
+{
+	if (*arg == value)
+		return 0;
+	*arg = value;
+	return 1;
+}
+
+static int check_arg_min(unsigned int *arg, unsigned int value)
+{
+	if (*arg >= value)
+		return 0;
+	*arg = value;
+	return 1;
+}
+
+/* pci1710_ai_check_chanlist: a repeating run of consecutive channels (differential
+ * pairs count two), the same range and reference per position; 0 when it is */
+static int check_ai_chanlist(const comedi_t *d, const comedi_cmd *cmd)
+{
+	unsigned int n = d->sub[0].n_chan, chan0 = CR_CHAN(cmd->chanlist[0]);
+	unsigned int last_aref = CR_AREF(cmd->chanlist[0]), next = (chan0 + 1) % n, seglen, i;
+
+	if (cmd->chanlist_len == 1)
+		return 0;
+	for (i = 1; i < cmd->chanlist_len; i++) {
+		unsigned int spec = cmd->chanlist[i];
+
+		if (spec == cmd->chanlist[0])
+			break; /* the segment repeats from here */
+		if (CR_AREF(spec) == AREF_DIFF && (CR_CHAN(spec) & 1))
+			return 1; /* "Odd channel cannot be differential input!" */
+		if (last_aref == AREF_DIFF)
+			next = (next + 1) % n;
+		if (CR_CHAN(spec) != next)
+			return 1; /* "channel list must be continuous!" */
+		last_aref = CR_AREF(spec);
+	}
+	seglen = i;
+	for (i = 0; i < cmd->chanlist_len; i++)
+		if (cmd->chanlist[i] != cmd->chanlist[i % seglen])
+			return 1;
+	return 0;
+}
+
+/* pci1710_ai_cmdtest: 0, or the stage (1..5) that failed, with the cmd corrected */
+static int ai_cmdtest(comedi_t *d, comedi_cmd *cmd)
+{
+	int err = 0;
+
+	err |= check_src(&cmd->start_src, TRIG_NOW | TRIG_EXT);
+	err |= check_src(&cmd->scan_begin_src, TRIG_FOLLOW);
+	err |= check_src(&cmd->convert_src, TRIG_TIMER | TRIG_EXT);
+	err |= check_src(&cmd->scan_end_src, TRIG_COUNT);
+	err |= check_src(&cmd->stop_src, TRIG_COUNT | TRIG_NONE);
+	if (err)
+		return 1;
+	err |= check_unique(cmd->start_src);
+	err |= check_unique(cmd->convert_src);
+	err |= check_unique(cmd->stop_src);
+	if (err)
+		return 2;
+	err |= check_arg_is(&cmd->start_arg, 0);
+	err |= check_arg_is(&cmd->scan_begin_arg, 0);
+	if (cmd->convert_src == TRIG_TIMER)
+		err |= check_arg_min(&cmd->convert_arg, d->board->ai_ns_min);
+	else
+		err |= check_arg_is(&cmd->convert_arg, 0);
+	err |= check_arg_is(&cmd->scan_end_arg, cmd->chanlist_len);
+	if (cmd->stop_src == TRIG_COUNT)
+		err |= check_arg_min(&cmd->stop_arg, 1);
+	else
+		err |= check_arg_is(&cmd->stop_arg, 0);
+	if (err)
+		return 3;
+	if (cmd->convert_src == TRIG_TIMER) {
+		unsigned int arg = cmd->convert_arg;
+
+		cascade_ns_to_timer(&d->as, &arg, cmd->flags);
+		err |= check_arg_is(&cmd->convert_arg, arg);
+	}
+	if (err)
+		return 4;
+	if (cmd->chanlist != NULL && cmd->chanlist_len > 0 && check_ai_chanlist(d, cmd))
+		return 5;
+	return 0;
+}
+
+/* __comedi_get_user_cmd: 0 or a negative errno */
+static int get_user_cmd(const comedi_t *d, comedi_cmd *cmd)
+{
+	if (cmd->subdev >= d->n_subdevs)
+		return -ENODEV;
+	if (cmd->subdev != 0 || !d->as.enabled)
+		return -EIO; /* "subdevice %d does not support commands" */
+	if (cmd->chanlist_len > d->sub[0].n_chan) /* len_chanlist */
+		return -EINVAL;
+	cmd->flags &= ~CMDF_WRITE; /* an SDF_CMD_READ-only subdevice */
+	return 0;
+}
+
+/* comedi_check_chanlist */
+static int check_chanlist(const comedi_t *d, const comedi_cmd *cmd)
+{
+	const struct subdev *s = &d->sub[0];
+
+	for (unsigned int i = 0; i < cmd->chanlist_len; i++)
+		if (CR_CHAN(cmd->chanlist[i]) >= s->n_chan ||
+		    CR_RANGE(cmd->chanlist[i]) >= s->n_ranges)
+			return -EINVAL;
+	return 0;
+}
+
+int comedi_command_test(comedi_t *it, comedi_cmd *cmd)
+{
+	int ret;
+
+	if (!valid_dev(it))
+		return -1;
+	if (cmd == NULL)
+		return fail(EFAULT);
+	pthread_mutex_lock(&it->lock);
+	catch_up(it);
+	ret = get_user_cmd(it, cmd);
+	if (ret == 0 && cmd->chanlist != NULL)
+		ret = check_chanlist(it, cmd);
+	if (ret == 0)
+		ret = ai_cmdtest(it, cmd);
+	pthread_mutex_unlock(&it->lock);
+	return ret < 0 ? fail(-ret) : ret;
+}
+
+static int command_locked(comedi_t *d, comedi_cmd *cmd)
+{
+	struct async *a = &d->as;
+	comedi_cmd k;
+	int ret = get_user_cmd(d, cmd);
+
+	if (ret)
+		return ret;
+	if (a->busy)
+		return -EBUSY;
+	if (cmd->chanlist_len < 1)
+		return -EINVAL;
+	if (cmd->chanlist == NULL)
+		return -EFAULT;
+	k = *cmd;
+	k.data = NULL;
+	ret = check_chanlist(d, &k);
+	if (ret)
+		return ret;
+	if (ai_cmdtest(d, &k) != 0 || (k.flags & CMDF_BOGUS)) {
+		k.chanlist = cmd->chanlist; /* the test's corrections go back to the caller */
+		*cmd = k;
+		return -EAGAIN;
+	}
+	memcpy(a->chanlist, k.chanlist, k.chanlist_len * sizeof(*a->chanlist));
+	a->cmd = k;
+	a->cmd.chanlist = a->chanlist;
+	buf_reset(a);
+	a->busy = a->running = 1;
+	a->error = 0;
+	/* TRIG_EXT (start or convert): nothing drives the card's trigger input here, so
+	 * the command runs and never converts */
+	a->pacing = k.start_src == TRIG_NOW && k.convert_src == TRIG_TIMER;
+	a->conv_ns = k.convert_arg;
+	/* the 8254 (mode 2) pulses first one full period after it is loaded */
+	a->t0_ns = a->base_ns = ts_ns(&d->last_call) + a->conv_ns;
+	a->conversions = 0;
+	a->stop_conversions =
+		k.stop_src == TRIG_COUNT ? (uint64_t)k.stop_arg * k.chanlist_len : 0;
+	a->irq_stall_until_ns = 0;
+	return 0;
+}
+
+int comedi_command(comedi_t *it, comedi_cmd *cmd)
+{
+	int ret;
+
+	if (!valid_dev(it))
+		return -1;
+	if (cmd == NULL)
+		return fail(EFAULT);
+	pthread_mutex_lock(&it->lock);
+	if (it->as.enabled) {
+		/* the beam to now, so that the command starts from now */
+		int64_t now = now_ns();
+
+		if (it->as.busy)
+			async_advance(it, now);
+		else
+			beam_to(it, now);
+	}
+	ret = command_locked(it, cmd);
+	pthread_mutex_unlock(&it->lock);
+	return ret < 0 ? fail(-ret) : 0;
+}
+
+/* an AI with commands: 1; else 0 */
+static int has_async(const comedi_t *d, unsigned int subd)
+{
+	return subd == 0 && d->as.enabled;
+}
+
+int comedi_cancel(comedi_t *it, unsigned int subdevice)
+{
+	if (!valid_dev(it))
+		return -1;
+	if (subdevice >= it->n_subdevs || !has_async(it, subdevice))
+		return fail(EINVAL);
+	pthread_mutex_lock(&it->lock);
+	catch_up(it); /* the beam integrates up to the cancel */
+	if (it->as.busy)
+		become_nonbusy(&it->as); /* pci1710_ai_cancel: pacer off, FIFO cleared */
+	pthread_mutex_unlock(&it->lock);
+	return 0;
+}
+
+int comedi_poll(comedi_t *it, unsigned int subdevice)
+{
+	int busy;
+
+	if (!valid_dev(it))
+		return -1;
+	if (subdevice >= it->n_subdevs)
+		return fail(EINVAL);
+	pthread_mutex_lock(&it->lock);
+	catch_up(it);
+	busy = subdevice == 0 && it->as.busy;
+	pthread_mutex_unlock(&it->lock);
+	/* adv_pci1710 has no poll method: the core answers EINVAL for a busy subdevice */
+	return busy ? fail(EINVAL) : 0;
+}
+
+int comedi_fileno(comedi_t *it)
+{
+	/* the descriptor to mmap the AI's buffer through (the real one is the device's) */
+	return valid_dev(it) ? it->as.buf_fd : -1;
+}
+
+int comedi_get_read_subdevice(comedi_t *it)
+{
+	return valid_dev(it) ? (it->as.enabled ? 0 : -1) : -1;
+}
+
+/* ---- the buffer: COMEDI_BUFINFO and COMEDI_BUFCONFIG ---- */
+
+struct bufinfo {
+	unsigned int bytes_read, write_count, write_ptr, read_count, read_ptr;
+};
+
+/* do_bufinfo_ioctl for a read command: 0 or a negative errno */
+static int bufinfo_locked(comedi_t *d, unsigned int subd, struct bufinfo *bi)
+{
+	struct async *a = &d->as;
+	int ret = 0;
+
+	if (subd >= d->n_subdevs || !has_async(d, subd) || !a->busy)
+		return -EINVAL;
+	catch_up(d);
+	if (bi->bytes_read) {
+		unsigned int n = bi->bytes_read < buf_unread_bytes(a) ? bi->bytes_read :
+									  buf_unread_bytes(a);
+		a->read_count += n;
+		a->read_ptr = (a->read_ptr + n) % a->size;
+		bi->bytes_read = n;
+	}
+	bi->write_count = a->write_count;
+	bi->write_ptr = a->write_ptr;
+	bi->read_count = a->read_count;
+	bi->read_ptr = a->read_ptr;
+	/* drained, stopped, and (nothing marked now, or no error): the command is over */
+	if (buf_unread_bytes(a) == 0 && !a->running && (bi->bytes_read == 0 || !a->error)) {
+		if (a->error)
+			ret = -EPIPE;
+		become_nonbusy(a);
+	}
+	return ret;
+}
+
+static int bufinfo(comedi_t *it, unsigned int subd, struct bufinfo *bi)
+{
+	int ret;
+
+	if (!valid_dev(it))
+		return -1;
+	pthread_mutex_lock(&it->lock);
+	ret = bufinfo_locked(it, subd, bi);
+	pthread_mutex_unlock(&it->lock);
+	if (ret == 0)
+		return 0;
+	errno = -ret;
+	return fail(-ret);
+}
+
+/* comedilib: an ended-in-error command reads as libcomedi's "Buffer overflow" */
+static int bufinfo_overflow(comedi_t *it, unsigned int subd, struct bufinfo *bi)
+{
+	int ret = bufinfo(it, subd, bi);
+
+	if (ret < 0 && emu_errno == EPIPE)
+		emu_errno = EBUF_OVR;
+	return ret;
+}
+
+int comedi_get_buffer_contents(comedi_t *it, unsigned int subdev)
+{
+	struct bufinfo bi = { 0 };
+
+	if (bufinfo_overflow(it, subdev, &bi) < 0)
+		return -1;
+	return (int)(bi.write_count - bi.read_count);
+}
+
+int comedi_mark_buffer_read(comedi_t *it, unsigned int subdev, unsigned int bytes)
+{
+	struct bufinfo bi = { .bytes_read = bytes };
+
+	if (bufinfo_overflow(it, subdev, &bi) < 0)
+		return -1;
+	return (int)bi.bytes_read; /* the kernel marks at most what is there */
+}
+
+int comedi_mark_buffer_written(comedi_t *it, unsigned int subdev, unsigned int bytes)
+{
+	struct bufinfo bi = { 0 };
+
+	(void)bytes; /* a read command: the kernel ignores bytes_written */
+	return bufinfo(it, subdev, &bi) < 0 ? -1 : 0;
+}
+
+int comedi_get_buffer_offset(comedi_t *it, unsigned int subdev)
+{
+	struct bufinfo bi = { 0 };
+
+	return bufinfo(it, subdev, &bi) < 0 ? -1 : (int)bi.read_ptr;
+}
+
+int comedi_get_buffer_read_offset(comedi_t *it, unsigned int subdev)
+{
+	return comedi_get_buffer_offset(it, subdev);
+}
+
+int comedi_get_buffer_write_offset(comedi_t *it, unsigned int subdev)
+{
+	struct bufinfo bi = { 0 };
+
+	return bufinfo(it, subdev, &bi) < 0 ? -1 : (int)bi.write_ptr;
+}
+
+int comedi_get_buffer_read_count(comedi_t *it, unsigned int subdev, unsigned int *read_count)
+{
+	struct bufinfo bi = { 0 };
+
+	if (bufinfo(it, subdev, &bi) < 0)
+		return -1;
+	if (read_count != NULL)
+		*read_count = bi.read_count;
+	return 0;
+}
+
+int comedi_get_buffer_write_count(comedi_t *it, unsigned int subdev,
+				  unsigned int *write_count)
+{
+	struct bufinfo bi = { 0 };
+
+	if (bufinfo(it, subdev, &bi) < 0)
+		return -1;
+	if (write_count != NULL)
+		*write_count = bi.write_count;
+	return 0;
+}
+
+/* resize_async_buffer: page multiples, within max_size, not while busy */
+static int resize_locked(comedi_t *d, unsigned int size)
+{
+	struct async *a = &d->as;
+	unsigned int page = (unsigned int)sysconf(_SC_PAGESIZE);
+	unsigned char *view;
+
+	if (size > a->max_size)
+		return -EPERM;
+	if (a->busy)
+		return -EBUSY;
+	size = (size + page - 1) / page * page;
+	if (size == a->size)
+		return 0;
+	if (ftruncate(a->buf_fd, size) != 0)
+		return -errno;
+	view = mmap(NULL, size, PROT_READ | PROT_WRITE, MAP_SHARED, a->buf_fd, 0);
+	if (view == MAP_FAILED)
+		return -errno;
+	munmap(a->buf, a->size);
+	a->buf = view;
+	a->size = size;
+	return 0;
+}
+
+/* do_bufconfig_ioctl; a subdevice without commands has size and maximum 0 */
+static int bufconfig(comedi_t *it, unsigned int subd, unsigned int *size, unsigned int *max)
+{
+	int ret = 0;
+
+	if (!valid_dev(it))
+		return -1;
+	if (subd >= it->n_subdevs)
+		return fail(EINVAL);
+	if (!has_async(it, subd)) {
+		*size = *max = 0;
+		return 0;
+	}
+	pthread_mutex_lock(&it->lock);
+	catch_up(it);
+	if (*max) {
+		if (geteuid() != 0) /* CAP_SYS_ADMIN, approximately */
+			ret = -EPERM;
+		else
+			it->as.max_size = *max;
+	}
+	if (ret == 0 && *size)
+		ret = resize_locked(it, *size);
+	*size = it->as.size;
+	*max = it->as.max_size;
+	pthread_mutex_unlock(&it->lock);
+	return ret < 0 ? fail(-ret) : 0;
+}
+
+int comedi_set_buffer_size(comedi_t *it, unsigned int subdev, unsigned int len)
+{
+	unsigned int max = 0;
+
+	return bufconfig(it, subdev, &len, &max) < 0 ? -1 : (int)len;
+}
+
+int comedi_get_buffer_size(comedi_t *it, unsigned int subdev)
+{
+	return comedi_set_buffer_size(it, subdev, 0);
+}
+
+int comedi_set_max_buffer_size(comedi_t *it, unsigned int subdev, unsigned int max_size)
+{
+	unsigned int size = 0;
+
+	return bufconfig(it, subdev, &size, &max_size) < 0 ? -1 : (int)max_size;
+}
+
+int comedi_get_max_buffer_size(comedi_t *it, unsigned int subdev)
+{
+	return comedi_set_max_buffer_size(it, subdev, 0);
+}
+
 /* ---- test introspection and fault injection ---- */
+
+/* the command's keys (see the header); 1 and *value for a known key, else 0 */
+static int get_async(const comedi_t *d, const char *key, double *value)
+{
+	const struct async *a = &d->as;
+	unsigned int n = a->cmd.chanlist_len ? a->cmd.chanlist_len : 1;
+
+	if (strcmp(key, "scans") == 0)
+		*value = a->busy ? (double)(a->conversions / n) : 0.0;
+	else if (strcmp(key, "conversions") == 0)
+		*value = a->busy ? (double)a->conversions : 0.0;
+	else if (strcmp(key, "scans_delivered") == 0)
+		*value = (double)a->scans_done;
+	else if (strcmp(key, "fifo_samples") == 0)
+		*value = (double)a->fifo_count;
+	else if (strcmp(key, "last_ns") == 0)
+		*value = (double)ts_ns(&d->last_call);
+	else if (strcmp(key, "cmd_t0_ns") == 0)
+		*value = a->busy ? (double)a->t0_ns : NAN;
+	else if (strcmp(key, "cmd_base_ns") == 0)
+		*value = a->busy ? (double)a->base_ns : NAN;
+	else if (strcmp(key, "cmd_period_ns") == 0)
+		*value = a->busy ? (double)(a->conv_ns * n) : NAN;
+	else if (strcmp(key, "cmd_convert_ns") == 0)
+		*value = a->busy ? (double)a->conv_ns : NAN;
+	else if (strcmp(key, "cmd_running") == 0)
+		*value = a->running;
+	else if (strcmp(key, "cmd_busy") == 0)
+		*value = a->busy;
+	else if (strcmp(key, "cmd_error") == 0)
+		*value = a->error;
+	else if (strcmp(key, "cmd_buffer_bytes") == 0)
+		*value = a->busy ? (double)buf_unread_bytes(a) : 0.0;
+	else
+		return 0;
+	return 1;
+}
 
 /* 1 and *value for a known key, else 0 */
 static int get_locked(comedi_t *d, const char *key, double *value)
@@ -1193,6 +2084,10 @@ static int get_locked(comedi_t *d, const char *key, double *value)
 		*value = (double)d->ao_writes;
 	else if (strcmp(key, "ai_reads") == 0)
 		*value = (double)d->ai_reads;
+	else if (strncmp(key, "cmd_", 4) == 0 || strcmp(key, "scans") == 0 ||
+		 strcmp(key, "scans_delivered") == 0 || strcmp(key, "conversions") == 0 ||
+		 strcmp(key, "fifo_samples") == 0 || strcmp(key, "last_ns") == 0)
+		return get_async(d, key, value);
 	else if (spec != NULL)
 		*value = *param_ptr(d, spec);
 	else
@@ -1203,7 +2098,22 @@ static int get_locked(comedi_t *d, const char *key, double *value)
 static int set_locked(comedi_t *d, const char *key, double value)
 {
 	const struct key_spec *spec;
+	struct async *a = &d->as;
 
+	if (strcmp(key, "irq_stall_s") == 0 || strcmp(key, "pacer_stall_s") == 0) {
+		int64_t now = ts_ns(&d->last_call), ns = llround(value * 1e9);
+
+		/* a fault of a running command, from now (the caller caught up first) */
+		if (!a->running || !isfinite(value) || value < 0 || value > 3600)
+			return fail(EINVAL);
+		if (key[0] == 'i') {
+			if (now + ns > a->irq_stall_until_ns)
+				a->irq_stall_until_ns = now + ns;
+		} else if (a->pacing) {
+			a->base_ns += ns; /* the 8254 freezes: every later edge comes ns later */
+		}
+		return 0;
+	}
 	if (strcmp(key, "x_m") == 0 || strcmp(key, "v_m_s") == 0) {
 		if (!isfinite(value))
 			return fail(EINVAL);
@@ -1264,6 +2174,7 @@ double rtctl_emu_get(comedi_t *it, const char *key)
 		return NAN;
 	}
 	pthread_mutex_lock(&it->lock);
+	catch_up(it);
 	known = get_locked(it, key, &value);
 	pthread_mutex_unlock(&it->lock);
 	emu_errno = known ? 0 : EINVAL;
@@ -1279,7 +2190,29 @@ int rtctl_emu_set(comedi_t *it, const char *key, double value)
 	if (key == NULL)
 		return fail(EINVAL);
 	pthread_mutex_lock(&it->lock);
+	catch_up(it);
 	ret = set_locked(it, key, value);
 	pthread_mutex_unlock(&it->lock);
 	return ret;
+}
+
+int rtctl_emu_snapshot(comedi_t *it, double out[3])
+{
+	if (!valid_dev(it) || out == NULL) {
+		errno = EINVAL;
+		return fail(EINVAL);
+	}
+	/* under the device's mutex: never a state half-way through an integration */
+	pthread_mutex_lock(&it->lock);
+	if (it->virtual_clock == CLOCK_VIRTUAL_)
+		out[0] = it->time_s;
+	else if (it->virtual_clock == CLOCK_SLOTS_)
+		out[0] = (double)ts_ns(&it->slot_anchor) * 1e-9 +
+			 (double)it->slot * it->p.virtual_dt_s;
+	else
+		out[0] = (double)ts_ns(&it->last_call) * 1e-9;
+	out[1] = it->x_m;
+	out[2] = it->v_m_s;
+	pthread_mutex_unlock(&it->lock);
+	return 0;
 }
