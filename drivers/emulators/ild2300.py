@@ -20,6 +20,19 @@ The error codes and texts (``E32 Wrong command``, ``E33 Wrong parameter``, ``W01
 Fault injection (thread-safe, effective from the next packet): :meth:`inject_error`,
 :meth:`split_packets`, :meth:`join_packets`, :meth:`stall`, :meth:`disconnect`,
 :meth:`send_garbage`, :meth:`repeat_packets` (a frozen sensor re-sending its last frame).
+
+``sender="c"`` hands each accepted data connection to a C thread
+(:mod:`drivers.emulators.ild_sender`) that sends value k alone in its packet at
+t0 + (k - k0) / rate + ``latency_cycles`` periods, from the clock's :meth:`anchor`: a
+sensor's timing, without the Python thread's bursts. Its values come from ``source``
+(a :class:`~drivers.emulators.ild_sender.Constant`, ``Sine`` or ``Snapshot`` of the
+emulated beam; ``position_nm`` is Python and not used), one frame per packet. Of the
+faults it supports :meth:`inject_error` and :meth:`disconnect`; the others raise
+ConfigError. MEASRATE re-anchors it: the next value it has not measured is measured
+then, and the rest follow at the new rate. A client that stops reading fills the socket
+buffer: the C sender's send fails (EAGAIN) and the client is dropped (there is no
+back-pressure). :meth:`sender_stats` reports the connection's lateness and when its first
+value was measured.
 """
 
 from __future__ import annotations
@@ -31,8 +44,10 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
+from typing import Literal
 
-from drivers.emulators.sensor_clock import SensorClock, locked, stat
+from drivers.emulators.ild_sender import Constant, IldSender, SenderStats, Source, load_sender
+from drivers.emulators.sensor_clock import MAX_SLEEP_S, SensorClock, locked, stat
 from drivers.ild_commands import MEASRATES_KHZ, OUTADD_TOKENS, measrate_token
 from drivers.ild_stream import FrameLayout, encode_packet
 from rtctl.errors import ConfigError
@@ -62,7 +77,16 @@ class Ild2300Emulator(SensorClock):
         counter_start: int = 0,
         echo_input: bool = False,
         send_timeout_s: float | None = None,
+        sender: Literal["python", "c"] = "python",
+        latency_cycles: int = 2,
+        spin_us: float = 0.0,
+        source: Source | None = None,
+        rt_priority: int = 0,
     ) -> None:
+        """``sender``: "python" (this module's thread, in bursts) or "c" (a C thread per
+        connection: ``latency_cycles`` periods after each value's measuring instant,
+        spinning ``spin_us`` before each instant, values from ``source``; default: the
+        middle of the range; ``rt_priority`` > 0: SCHED_FIFO if the process may)."""
         super().__init__(  # any rate here; MEASRATE offers the sensor's
             measrate_hz=measrate_hz,
             measuring_range_mm=measuring_range_mm,
@@ -71,6 +95,25 @@ class Ild2300Emulator(SensorClock):
         )
         if not 1 <= frames_per_packet <= 0xFFFF:
             raise ConfigError("emulator.frames_per_packet", f"1..65535, got {frames_per_packet}")
+        if sender not in ("python", "c"):
+            raise ConfigError("emulator.sender", f"'python' or 'c', got {sender!r}")
+        if sender == "c":
+            if frames_per_packet != 1:
+                raise ConfigError("emulator.frames_per_packet", "the C sender sends 1 frame")
+            if position_nm is not None:
+                raise ConfigError("emulator.position_nm", "the C sender takes source=...")
+            if not 0 <= latency_cycles <= 4096:
+                raise ConfigError("emulator.latency_cycles", f"0..4096, got {latency_cycles}")
+            if spin_us < 0:
+                raise ConfigError("emulator.spin_us", f"must be >= 0, got {spin_us!r}")
+            load_sender()  # compile now: a build error shows here, not in the data thread
+        self._sender_kind = sender
+        self._latency_cycles = latency_cycles
+        self._spin_us = spin_us
+        self._rt_priority = rt_priority
+        self._source: Source = source or Constant(0.0, zero_m=measuring_range_mm * 1e-3 / 2)
+        self._sender: IldSender | None = None  # the C sender of the current connection
+        self._sender_final: SenderStats | None = None  # the last one's, once closed
         self._layout = layout or FrameLayout(("counter", "distance"))
         self._fpp = frames_per_packet
         self._serial, self._article = serial, article
@@ -140,9 +183,39 @@ class Ild2300Emulator(SensorClock):
     def data_port(self) -> int:
         return int(self._data_listener.getsockname()[1])
 
-    frames_sent = stat("_frames_sent")
-    packets_sent = stat("_packets_sent")
-    sends = stat("_sends", "send calls on the data connection (split or joined packets).")
+    def _counted(self, attr: str) -> int:
+        """A send count: the Python sender's, plus the running C sender's frames."""
+        with self._lock:
+            count: int = getattr(self, attr)
+            sender = self._sender
+        return count + (sender.stats().frames_sent if sender is not None else 0)
+
+    @property
+    def frames_sent(self) -> int:
+        return self._counted("_frames_sent")
+
+    @property
+    def packets_sent(self) -> int:
+        return self._counted("_packets_sent")
+
+    @property
+    def sends(self) -> int:
+        """send calls on the data connection (split or joined packets)."""
+        return self._counted("_sends")
+
+    def sender_stats(self) -> SenderStats | None:
+        """The C sender's statistics: the current connection's, else the last one's;
+        None before the first (or with the Python sender)."""
+        with self._lock:
+            sender, final = self._sender, self._sender_final
+        return sender.stats() if sender is not None else final
+
+    @property
+    def latency_ns(self) -> int:
+        """How long after its measuring instant the C sender sends a value."""
+        with self._lock:
+            return round(self._latency_cycles * 1e9 / self._rate_hz)
+
     frames_skipped = stat("_skipped", "Frames the sensor measured during stalls, never sent.")
     packets_repeated = stat("_packets_repeated", "Copies of the packet before (repeat_packets).")
     frame_due_ns = SensorClock.due_ns
@@ -161,12 +234,49 @@ class Ild2300Emulator(SensorClock):
     # -- fault injection ---------------------------------------------------------------
     def inject_error(self, raw_value: int, n_frames: int) -> None:
         """The next ``n_frames`` frames carry ``raw_value`` instead of a distance."""
-        self._inject(raw_value, n_frames)
+        with self._lock:
+            sender = self._sender
+        if sender is not None:
+            sender.inject_error(raw_value, n_frames)
+        else:  # the Python sender's, or handed to the next C sender
+            self._inject(raw_value, n_frames)
+
+    @property
+    def errors_left(self) -> int:  # type: ignore[override]
+        """Injected error values still to send."""
+        with self._lock:
+            sender, left = self._sender, self._error_left
+        return sender.stats().errors_left if sender is not None else left
+
+    def set_source(self, source: Source) -> None:
+        """What the C sender measures, from its next value on (and for later clients):
+        e.g. the beam's :class:`~drivers.emulators.ild_sender.Snapshot` once its device is
+        open, a :class:`~drivers.emulators.ild_sender.Constant` before the device closes.
+        Once this returns the old snapshot function is not running and is not called
+        again."""
+        if self._sender_kind != "c":
+            raise ConfigError("emulator.sender", "set_source needs the C sender")
+        with self._lock:
+            self._source = source
+            sender = self._sender
+        if sender is not None:
+            sender.set_source(source)
+
+    def _python_only(self, fault: str) -> None:
+        if self._sender_kind == "c":
+            raise ConfigError("emulator.sender", f"{fault} needs the Python sender")
+
+    def stall(self, seconds: float) -> None:
+        self._python_only("stall")
+        super().stall(seconds)
+
+    stall.__doc__ = SensorClock.stall.__doc__
 
     def split_packets(self, chunk_bytes: int | None) -> None:
         """Send each packet in pieces of ``chunk_bytes`` (separate sends); None: whole."""
         if chunk_bytes is not None and chunk_bytes < 1:
             raise ValueError("chunk_bytes must be >= 1 or None")
+        self._python_only("split_packets")
         with self._lock:
             self._split = chunk_bytes
 
@@ -174,6 +284,7 @@ class Ild2300Emulator(SensorClock):
         """Send ``n`` packets in one send (1: one send per packet)."""
         if n < 1:
             raise ValueError("n must be >= 1")
+        self._python_only("join_packets")
         with self._lock:
             self._join = n
 
@@ -183,6 +294,7 @@ class Ild2300Emulator(SensorClock):
         runs on meanwhile: the first packet after them jumps ahead (the frames are lost)."""
         if n_packets < 0:
             raise ValueError("n_packets must be >= 0")
+        self._python_only("repeat_packets")
         with self._lock:
             self._repeat_left = n_packets
 
@@ -201,6 +313,7 @@ class Ild2300Emulator(SensorClock):
     def send_garbage(self, nbytes: int) -> None:
         """Send ``nbytes`` of noise before the next packet (never containing b"S", so no
         accidental preamble: a reviewer can count the skipped bytes exactly)."""
+        self._python_only("send_garbage")
         noise = bytes(self._rng.randrange(0x54, 0x100) for _ in range(nbytes))
         with self._lock:
             self._garbage += noise
@@ -215,6 +328,10 @@ class Ild2300Emulator(SensorClock):
                     pending = []
                     if not self._accept_data():
                         return
+                    continue
+                if self._sender_kind == "c":
+                    self._hand_over(self._data_client)
+                    self._close_data_client()
                     continue
                 if not self._stream_once(self._data_client, pending):
                     self._close_data_client()
@@ -233,6 +350,68 @@ class Ild2300Emulator(SensorClock):
             self._clients.append(conn)
             self._data_client = conn
         return True
+
+    def _hand_over(self, conn: socket.socket) -> None:
+        """Let a C sender stream on ``conn`` until the client goes, a send fails,
+        :meth:`disconnect` or the stop; then stop and join it (before the socket closes)."""
+        with self._lock:
+            raw, left = self._error_raw, self._error_left
+            self._error_left = 0  # handed over
+            sender = IldSender(
+                conn.fileno(),
+                self._layout,
+                (self._t0_ns, self._k0, self._rate_hz),
+                first_k=self._next_k,
+                latency_cycles=self._latency_cycles,
+                spin_us=self._spin_us,
+                source=self._source,
+                counter_start=self._counter_start,
+                order=self._article,
+                serial=self._serial,
+                error=(raw, left),
+                rt_priority=self._rt_priority,
+            )
+            self._sender = sender
+        try:
+            while not self._stop.is_set():
+                readable, _, _ = select.select([conn, self._wake_r], [], [], MAX_SLEEP_S * 25)
+                with self._lock:
+                    if self._drop_client:
+                        break
+                if not sender.running:
+                    break  # a send failed: the client is gone or stopped reading
+                if conn in readable:
+                    try:
+                        if not conn.recv(4096, socket.MSG_DONTWAIT):
+                            break  # the client closed its end
+                    except BlockingIOError:
+                        pass
+                    except OSError:
+                        break
+        finally:
+            sender.close()
+            stats = sender.stats()
+            with self._lock:
+                self._sender, self._sender_final = None, stats
+                self._next_k = max(self._next_k, stats.next_k)
+                self._frames_sent += stats.frames_sent
+                self._packets_sent += stats.frames_sent
+                self._sends += stats.frames_sent
+                self._error_left = 0
+
+    def _retime(self, rate_hz: float) -> None:
+        """MEASRATE: the C sender, if one runs, measures its next value now and the rest
+        at ``rate_hz``; the clock takes the same anchor."""
+        with self._lock:
+            sender = self._sender
+        if sender is None:
+            super()._retime(rate_hz)
+            return
+        now = time.monotonic_ns()
+        k0 = sender.retime(now, rate_hz)
+        with self._lock:
+            self._k0, self._t0_ns, self._rate_hz = k0, now, rate_hz
+            self._next_k = max(self._next_k, k0)
 
     def _close_data_client(self) -> None:
         with self._lock:

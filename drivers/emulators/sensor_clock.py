@@ -9,8 +9,11 @@ error values, a stall and the values it cost) and knows nothing of how values le
 Ethernet emulator (:mod:`drivers.emulators.ild2300`) sends packets on TCP, the RS422 one
 (:mod:`drivers.emulators.ild_rs422`) writes bytes to a pty, each from threads it names in
 :meth:`SensorClock._workers`. A sender that is not a Python thread (a C sender with a
-fixed latency) needs only the clock's anchor (:meth:`SensorClock.anchor`) and
-:meth:`SensorClock._release` to close what it holds.
+fixed latency: :mod:`drivers.emulators.ild_sender`, through
+``Ild2300Emulator(sender="c")``) needs only the clock's anchor (:meth:`SensorClock.anchor`),
+:meth:`SensorClock._release` to close what it holds, and an override of
+:meth:`SensorClock._retime` that re-anchors it (it, not :attr:`_next_k`, knows the next
+value to measure).
 """
 
 from __future__ import annotations
