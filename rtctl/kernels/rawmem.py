@@ -23,7 +23,7 @@ from llvmlite import ir
 
 types: Any = numba.core.types
 
-__all__ = ["peek_i32", "peek_u32", "poke_u32"]
+__all__ = ["borrow", "peek_i32", "peek_u32", "poke_u32"]
 
 
 def _intrinsic(defn: Callable[..., Any]) -> Any:
@@ -71,3 +71,33 @@ def _named(name: str, typer: Callable[..., Any]) -> Any:
 peek_u32 = _named("peek_u32", _peek(types.uint32))  # the unsigned 32-bit word at addr
 peek_i32 = _named("peek_i32", _peek(types.int32))  # the signed 32-bit word at addr (errno)
 poke_u32 = _named("poke_u32", _poke)  # store a 32-bit word at addr
+
+
+def _borrow(typingctx: Any, arr: Any) -> Any:
+    if not isinstance(arr, types.Array):
+        return None
+    sig = arr(arr)
+
+    def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
+        src = context.make_array(sig.args[0])(context, builder, value=args[0])
+        out = context.make_array(sig.return_type)(context, builder)
+        context.populate_array(
+            out,
+            data=src.data,
+            shape=src.shape,
+            strides=src.strides,
+            itemsize=src.itemsize,
+            meminfo=None,
+        )
+        return out._getvalue()
+
+    return sig, codegen
+
+
+# The same array without its reference count (a NULL meminfo: numba's increments and
+# decrements of it become a test and a return). Only for an array its caller keeps alive
+# for as long as the view is used, and never returned or stored: the paced loop's
+# arguments, which the engine holds for the loop's whole run. Numba otherwise counts
+# references (one atomic increment and decrement) on every array each inlined step
+# takes, every tick: 16 % of the tick's compute (in-process A/B, 490 against 420 ns).
+borrow = _named("borrow", _borrow)
