@@ -41,7 +41,7 @@ from rtctl.errors import ConfigError, DriverError
 from rtctl.kernels import layout
 from rtctl.kernels.beam import beam_period, beam_tip, output_delay, sensor_push, sensor_value
 from rtctl.kernels.clock import now_ns, spin_until_ns
-from rtctl.kernels.jit import kernel
+from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import (
     B_HIGH,
     B_PEAK,
@@ -238,8 +238,15 @@ def _advance(fs: np.ndarray, is_: np.ndarray, slot: int) -> None:
 
 
 @kernel
-def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int]:
-    """The driver contract's read: advance the beam to ``slot``, then sample it."""
+def sim_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int, int]:
+    """The driver contract's read: advance the beam to ``slot``, then sample it. The
+    simulated sensor samples at the slot's start exactly: sample time -1."""
+    y, status = _sim_sample(fs, is_, slot)
+    return y, status, -1
+
+
+@inline_kernel
+def _sim_sample(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int]:
     if is_[I_SEEDED] == 0:  # numba's generator is per thread: seed it in the loop's
         np.random.seed(is_[I_SEED])
         is_[I_SEEDED] = 1

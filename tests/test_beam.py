@@ -376,11 +376,11 @@ def test_the_sim_backend_samples_the_same_beam() -> None:
     volts = _wiggle(500)
     ys = []
     for slot, v in enumerate(volts):
-        y, status = sim_read_position(drv.fstate, drv.istate, slot)
+        y, status, _ = sim_read_position(drv.fstate, drv.istate, slot)
         assert status == DS_OK
         ys.append(y)
         assert sim_write_voltage(drv.fstate, drv.istate, slot, v) == DS_OK
-    y, _ = sim_read_position(drv.fstate, drv.istate, len(volts))
+    y, _, _ = sim_read_position(drv.fstate, drv.istate, len(volts))
     ys.append(y)
     _, reported, _ = _run(plant_cfg, volts)
     assert ys[0] == 0.0

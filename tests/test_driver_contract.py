@@ -8,6 +8,7 @@ factory to ``BACKENDS`` or run the same checks in the backend's own package.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -82,10 +83,12 @@ def test_the_compiled_face_reads_a_position_and_writes_a_voltage(cfg: RtctlConfi
         drv.arm()
         assert write(drv.fstate, drv.istate, 0, info.safe_voltage_v) == DS_OK
         for slot in range(1, 40):
-            position_m, status = read(drv.fstate, drv.istate, slot)
+            position_m, status, sample_ns = read(drv.fstate, drv.istate, slot)
             if status == DS_OK:
                 break
         assert status == DS_OK and math.isfinite(position_m)
+        # When it was measured: -1 (the slot's start) or a CLOCK_MONOTONIC time, not ahead.
+        assert sample_ns == -1 or 0 < sample_ns <= time.clock_gettime_ns(time.CLOCK_MONOTONIC)
         lo_m, hi_m = info.position_range_m
         assert lo_m <= position_m <= hi_m
         status = write(drv.fstate, drv.istate, 40, info.safe_voltage_v + 1.0)

@@ -153,7 +153,7 @@ def _replay(cfg: RtctlConfig, traj: Trajectory, slots: np.ndarray) -> np.ndarray
     u_prev, last, trust = 0.0, -1, 1.0
     step = 1.0 / (cfg.loop.late_recover_s * cfg.loop.rate_hz)
     for k, slot in enumerate(slots):
-        y, status = sim_read_position(drv.fstate, drv.istate, int(slot))
+        y, status, _ = sim_read_position(drv.fstate, drv.istate, int(slot))
         assert status == 0
         elapsed = (slot - last) * dt if last >= 0 else dt
         trust = late_trust(trust, slot - last > 1, step)

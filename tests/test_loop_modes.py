@@ -497,7 +497,7 @@ def _replay(
             c = gains.copy()
             if reanchor:
                 obs[layout.O_W] = obs[layout.O_V] - c[layout.C_H] * obs[layout.O_Y]
-        y, _ = sim_read_position(drv.fstate, drv.istate, slot)
+        y, _, _ = sim_read_position(drv.fstate, drv.istate, slot)
         elapsed = (slot - last) * DT if last >= 0 else DT
         trust = late_trust(trust, slot - last > 1, step)
         last = slot

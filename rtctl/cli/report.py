@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from rtctl.config import ModelConfig, RtctlConfig
@@ -185,6 +186,14 @@ def format_run(
         f"p99.9 {st.late_p999_us:.1f}  max {st.late_max_us:.1f} us",
         f"compute per tick              p50 {st.compute_p50_us:.2f}  p99 {st.compute_p99_us:.2f}"
         f"  max {st.compute_max_us:.1f} us (budget {period_us:g} us)",
+        *(
+            [
+                f"sample to output            mean {st.sample_age_mean_us:.1f}  "
+                f"max {st.sample_age_max_us:.1f} us"
+            ]
+            if math.isfinite(st.sample_age_max_us)
+            else []
+        ),
         f"deadlines   missed {st.missed} ticks ({100 * st.missed_fraction:.3f} % of slots), "
         f"skipped {st.skipped_slots} slots, longest run {st.max_consecutive_missed}",
         f"telemetry   {r.telemetry_rows} rows, {r.telemetry_gaps} gaps, "

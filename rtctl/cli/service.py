@@ -231,6 +231,11 @@ def _format_status(r: dict[str, Any]) -> str:
         "realtime: "
         + ", ".join(f"{x['name']} {'ok' if x['ok'] else 'LACKING'}" for x in r["realtime"]),
     ]
+    age_max = s.get("sample_age_max_us", math.nan)
+    if isinstance(age_max, float) and math.isfinite(age_max):
+        lines.append(
+            f"sample to output: mean {s['sample_age_mean_us']:.1f} us, max {age_max:.1f} us"
+        )
     health = r.get("driver_health") or {}
     if health:
         lines.append("driver: " + ", ".join(f"{k} {v:.4g}" for k, v in health.items()))

@@ -14,13 +14,23 @@ A driver has two faces.
 
 Compiled signatures (status codes DS_* and the slot index are from rtctl.kernels.layout):
 
-    read_position(fstate, istate, slot: int64) -> (position_m: float64, status: int64)
+    read_position(fstate, istate, slot: int64)
+        -> (position_m: float64, status: int64, sample_ns: int64)
     write_voltage(fstate, istate, slot: int64, volts: float64) -> status: int64
 
 ``slot`` counts sample periods since the loop started, so a driver can tell how much time
-passed (the simulated plant integrates over exactly that many periods). ``volts`` is the
-voltage the actuator should get (the amplifier's output); a hardware driver converts it to
-its DAQ's units.
+passed (the simulated plant integrates over exactly that many periods). ``sample_ns`` is
+when the position was measured, on CLOCK_MONOTONIC: a card's scan time, the midpoint of a
+software-timed conversion, a sensor frame's measuring instant; or -1 for "at the slot's
+start" (the simulated plant samples there exactly). The loop runs the observer and the
+reference at that time, not at the slot's, so a late wake-up is not a sampling error, and
+counts the age of each sample at its output (``sample_age`` in the loop statistics).
+``volts`` is the voltage the actuator should get (the amplifier's output); a hardware
+driver converts it to its DAQ's units.
+
+A driver whose samples come on a clock of their own (a card's pacer) gives its phase
+through :meth:`Driver.sample_phase_ns`; the loop then starts each slot at that phase, so
+that each slot finds its scan just converted.
 """
 
 from __future__ import annotations
@@ -128,6 +138,13 @@ class Driver(ABC):
         """Copies of the state arrays for the engine's compile tick. A hardware backend
         marks its copy so that the tick touches no device."""
         return self.fstate.copy(), self.istate.copy()
+
+    def sample_phase_ns(self, period_ns: int) -> int | None:
+        """Where, modulo ``period_ns`` on CLOCK_MONOTONIC, a slot should start so that its
+        sample is ready (a hardware-timed card: a scan's conversion time plus its
+        delivery margin); asked after ``arm``, just before the loop starts. None (the
+        default): the slots start where the loop happens to start."""
+        return None
 
     def simulated_plant(self) -> Any:
         """The plant (a ``rtctl.config.ModelConfig``) this backend simulates, so that the

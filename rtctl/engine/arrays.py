@@ -67,6 +67,7 @@ def timing_array(loop: LoopConfig, max_ticks: int) -> np.ndarray:
     tm[layout.TM_COMPUTE_BIN_NS] = COMPUTE_BIN_NS
     tm[layout.TM_FROZEN_TICKS] = loop.frozen_min_ticks
     tm[layout.TM_BURST_SLOTS] = loop.burst_event_slots
+    tm[layout.TM_PHASE_NS] = -1  # set by Engine.start from the driver's sample clock
     return tm
 
 

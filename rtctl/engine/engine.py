@@ -221,6 +221,9 @@ class Engine:
         self.driver.arm()  # last before the loop: a stream driver drops what piled up
         self.arrays.timing[layout.TM_MAX_TICKS] = max_ticks
         self.arrays.bind_driver(self.driver.fstate, self.driver.istate)
+        period_ns = int(self.arrays.timing[layout.TM_PERIOD_NS])
+        phase_ns = self.driver.sample_phase_ns(period_ns)
+        self.arrays.timing[layout.TM_PHASE_NS] = -1 if phase_ns is None else phase_ns % period_ns
         self.params.publish()  # the loop takes it in its first tick
         self._thread = threading.Thread(target=self._run, name="rtctl-loop", daemon=True)
         self._t_start = time.monotonic()

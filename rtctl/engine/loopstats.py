@@ -40,6 +40,10 @@ class LoopStats:
     max_late_fraction: float = 0.0  # largest missed-slot density (loop.max_late_fraction)
     max_innovation_um: float = 0.0  # largest |sample - one-step prediction|, full feedback
     max_still_ticks: int = 0  # longest run of samples that stood still (frozen check)
+    # From the sample's measuring time to its output written, for a driver that gives
+    # sample times (rtctl.driver.base): NaN when it does not.
+    sample_age_mean_us: float = math.nan
+    sample_age_max_us: float = math.nan
 
     def as_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -102,4 +106,12 @@ def loop_stats(
         max_late_fraction=float(s[layout.ST_MAX_LATE_PPM]) / 1e6,
         max_innovation_um=float(s[layout.ST_MAX_INNOVATION_NM]) / 1e3,
         max_still_ticks=int(s[layout.ST_MAX_FROZEN_TICKS]),
+        sample_age_mean_us=_mean_us(s[layout.ST_SUM_AGE_NS], s[layout.ST_AGE_TICKS]),
+        sample_age_max_us=(
+            float(s[layout.ST_MAX_AGE_NS]) / 1e3 if s[layout.ST_AGE_TICKS] else math.nan
+        ),
     )
+
+
+def _mean_us(sum_ns: int, count: int) -> float:
+    return float(sum_ns) / count / 1e3 if count else math.nan

@@ -214,7 +214,8 @@ TM_LATE_BIN_NS = 7  # lateness histogram bin width
 TM_COMPUTE_BIN_NS = 8  # compute-time histogram bin width
 TM_FROZEN_TICKS = 9  # a frozen sample trips after at least this many ticks (0: never)
 TM_BURST_SLOTS = 10  # a run of at least this many missed slots is an overrun_burst event
-TM_SIZE = 11
+TM_PHASE_NS = 11  # slots start at this phase of CLOCK_MONOTONIC modulo the period (< 0: anywhere)
+TM_SIZE = 12
 
 # Paced loop: float settings.
 LP_POSITION_LIMIT_M = 0  # trip beyond |position|
@@ -263,7 +264,10 @@ ST_MAX_INNOVATION_NM = 15  # largest |sample - one-step prediction| with full fe
 ST_MAX_LATE_PPM = 16  # largest missed-slot density, parts per million
 ST_MAX_FROZEN_TICKS = 17  # longest run of samples that stood still
 ST_BURSTS = 18  # overrun bursts (runs of >= TM_BURST_SLOTS missed slots)
-ST_SIZE = 19
+ST_MAX_AGE_NS = 19  # largest time from a sample's measurement to its output written
+ST_SUM_AGE_NS = 20
+ST_AGE_TICKS = 21  # ticks whose driver gave the sample's time
+ST_SIZE = 22
 
 # Telemetry row (one per tick, in the ring).
 TEL_SEQ = 0  # tick number

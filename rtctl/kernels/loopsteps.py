@@ -101,11 +101,13 @@ from rtctl.kernels.layout import (
     R_BLEND_T0,
     R_SIZE,
     R_T0,
+    ST_AGE_TICKS,
     ST_BURSTS,
     ST_CONSECUTIVE,
     ST_DEGRADED_TICKS,
     ST_LATE_TICKS,
     ST_LIMITED,
+    ST_MAX_AGE_NS,
     ST_MAX_COMPUTE_NS,
     ST_MAX_CONSECUTIVE,
     ST_MAX_FROZEN_TICKS,
@@ -115,6 +117,7 @@ from rtctl.kernels.layout import (
     ST_MISSED,
     ST_SENSOR_FAULTS,
     ST_SKIPPED,
+    ST_SUM_AGE_NS,
     ST_SUM_COMPUTE_NS,
     ST_SUM_LATE_NS,
     ST_TICKS,
@@ -492,6 +495,7 @@ def run_control(
     t: float,
     dt: float,
     slots: int,
+    elapsed: float,
     skipped: bool,
     y: float,
     status: int,
@@ -512,8 +516,9 @@ def run_control(
 ) -> tuple[float, float, float, float, int, int, float, float, int]:
     """One good sample's control: the closed-loop tick (degraded to the model's
     feed-forward after a late tick) or, off and open loop, the observer alone and the
-    commanded or safe voltage at the slew limit; then the model-based guards. ``slots``:
-    the slots since the previous sample; ``skipped``: this tick skipped slots;
+    commanded or safe voltage at the slew limit; then the model-based guards. ``t``: when
+    the sample was measured; ``slots``: the slots since the previous sample, ``elapsed``:
+    the seconds since it; ``skipped``: this tick skipped slots;
     ``jitter_s``: this tick's and the previous one's lateness within their slots, added.
     Returns (u, s, xd, v_hat, F_* flags, TRIP_* or TRIP_NONE, value, limit, TU_*)."""
     ready = obs[O_READY] != 0.0
@@ -521,7 +526,6 @@ def run_control(
     trust = trust_after(g, skipped, lim[LP_TRUST_STEP])
     if trust < 1.0:
         st[ST_DEGRADED_TICKS] += 1
-    elapsed = slots * dt
     safe_v = lim[LP_SAFE_V]
     s = math.nan
     if mode == MODE_CLOSED_LOOP and armed:
@@ -584,10 +588,12 @@ def account_timing(
     late: int,
     wake_late: int,
     compute: int,
+    age_ns: int,
 ) -> tuple[int, float, float, int]:
     """This tick's timing: its missed slots and the overrun trip (:func:`_account_misses`),
     the miss window, the lateness and compute statistics and histograms. ``late``: the
-    lateness within the slot the tick ran in; ``wake_late``: against its own deadline.
+    lateness within the slot the tick ran in; ``wake_late``: against its own deadline;
+    ``age_ns``: from the sample's measurement to the output written (< 0: not known).
     Returns TRIP_OVERRUN with its value, limit and unit, or TRIP_NONE."""
     missed_slots = skip + (1 if late + compute > tm[TM_PERIOD_NS] else 0)
     reason, value, limit, unit = _account_misses(
@@ -602,6 +608,11 @@ def account_timing(
         st[ST_MAX_COMPUTE_NS] = compute
     st[ST_SUM_COMPUTE_NS] += compute
     st[ST_SUM_LATE_NS] += wake_late
+    if age_ns >= 0:
+        st[ST_AGE_TICKS] += 1
+        st[ST_SUM_AGE_NS] += age_ns
+        if age_ns > st[ST_MAX_AGE_NS]:
+            st[ST_MAX_AGE_NS] = age_ns
     _bin(hist_late, wake_late, tm[TM_LATE_BIN_NS])
     _bin(hist_compute, compute, tm[TM_COMPUTE_BIN_NS])
     return reason, value, limit, unit

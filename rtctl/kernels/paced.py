@@ -47,6 +47,7 @@ from rtctl.kernels.guard import G_SIZE, guard_reset
 from rtctl.kernels.jit import driver_kernel, kernel
 from rtctl.kernels.layout import (
     C_DELAY,
+    C_LATENCY,
     CTL_STATE,
     CTL_STOP,
     CTL_TICK,
@@ -66,6 +67,7 @@ from rtctl.kernels.layout import (
     TM_FROZEN_TICKS,
     TM_MAX_TICKS,
     TM_PERIOD_NS,
+    TM_PHASE_NS,
     TM_SENSOR_TICKS,
     TM_SPIN_NS,
     TM_WINDOW_TICKS,
@@ -182,9 +184,12 @@ def paced_loop(
     applied = safe_v
     pending = safe_v
     last_sample_slot = -1
+    last_sample_t = 0.0
     late_prev = 0  # the previous tick's lateness within its slot, ns
     sensor_run = 0
     start = now_ns() + period
+    if timing[TM_PHASE_NS] >= 0:  # at the phase of the driver's sample clock
+        start += (timing[TM_PHASE_NS] - start) % period
     slot = 0
     tick = 0
     store_release(ctl, CTL_STATE, LOOP_RUNNING)
@@ -228,7 +233,12 @@ def paced_loop(
                 sensor_run = 0
             tripped = still_tripped
             cc = freeze_gains(gains)
-        y, status = read_position(fstate, istate, slot)
+        y, status, sample_ns = read_position(fstate, istate, slot)
+        # The sample's time in the loop's seconds: the slot's start, unless the driver
+        # says when it was measured (rtctl.driver.base); then that, plus the latency the
+        # predictor compensates (C_LATENCY: it takes the sample as that much older than
+        # the tick's time).
+        t_s = t if sample_ns < 0 else (sample_ns - start) * 1e-9 + cc[C_LATENCY] * dt
         sensor_run, reason, value, limit, unit = check_sample(
             y, status, sensor_run, stats, sensor_ticks, pos_limit
         )
@@ -237,11 +247,16 @@ def paced_loop(
         flags = 0
         if not tripped and reason == TRIP_NONE and sensor_run == 0:
             slots = slot - last_sample_slot if last_sample_slot >= 0 else 1
+            elapsed = slots * dt
+            if sample_ns >= 0 and last_sample_slot >= 0:
+                elapsed = t_s - last_sample_t
             last_sample_slot = slot
+            last_sample_t = t_s
             u, s, xd, v_hat, flags, reason, value, limit, unit = run_control(
-                t,
+                t_s,
                 dt,
                 slots,
+                elapsed,
                 skip > 0,
                 y,
                 status,
@@ -282,8 +297,9 @@ def paced_loop(
         live[LV_U] = u
         live[LV_Y] = y
         live[LV_XD] = xd
-        live[LV_T] = t
+        live[LV_T] = t_s
         compute = now_ns() - wake
+        age_ns = wake + compute - sample_ns if sample_ns >= 0 and sensor_run == 0 else -1
         reason, value, limit, unit = account_timing(
             g,
             stats,
@@ -299,6 +315,7 @@ def paced_loop(
             late,
             wake_late,
             compute,
+            age_ns,
         )
         if reason != TRIP_NONE and not tripped:
             tripped = True
@@ -314,7 +331,7 @@ def paced_loop(
             ring_ctrl,
             tick,
             slot,
-            t,
+            t_s,
             y,
             xd,
             v_hat,
