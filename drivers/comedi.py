@@ -48,6 +48,7 @@ __all__ = [
     "InsnList",
     "RangeInfo",
     "TimedCommand",
+    "buffer_kernels",
     "cr_pack",
     "from_phys",
     "insnlist_kernels",
@@ -326,6 +327,35 @@ def insnlist_kernels(lib: ComediLibrary) -> tuple[Any, Any]:
 
         _KERNELS[key] = (do_insnlist, last_errno)
     return _KERNELS[key]
+
+
+_BUFFER_KERNELS: dict[int, tuple[Any, Any]] = {}
+
+
+def buffer_kernels(lib: ComediLibrary) -> tuple[Any, Any]:
+    """(buffer_contents(dev_addr, subdev) -> int, mark_buffer_read(dev_addr, subdev,
+    n_bytes) -> int) as nopython functions bound to ``lib``, for a tick that follows a
+    running command's buffer (comedi_get_buffer_contents, comedi_mark_buffer_read; -1 on
+    failure, comedi_errno then says why: EBUF_OVR after an overrun)."""
+    key = id(lib)
+    if key not in _BUFFER_KERNELS:
+        contents_fn = lib.lib["comedi_get_buffer_contents"]
+        contents_fn.argtypes = [ctypes.c_int64, ctypes.c_uint32]
+        contents_fn.restype = ctypes.c_int
+        mark_fn = lib.lib["comedi_mark_buffer_read"]
+        mark_fn.argtypes = [ctypes.c_int64, ctypes.c_uint32, ctypes.c_uint32]
+        mark_fn.restype = ctypes.c_int
+
+        @io_kernel
+        def buffer_contents(dev_addr: int, subdev: int) -> int:
+            return contents_fn(dev_addr, subdev)  # type: ignore[no-any-return]
+
+        @io_kernel
+        def mark_buffer_read(dev_addr: int, subdev: int, n_bytes: int) -> int:
+            return mark_fn(dev_addr, subdev, n_bytes)  # type: ignore[no-any-return]
+
+        _BUFFER_KERNELS[key] = (buffer_contents, mark_buffer_read)
+    return _BUFFER_KERNELS[key]
 
 
 class InsnList:

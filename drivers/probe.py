@@ -73,18 +73,22 @@ def _measure(
     fs: np.ndarray,
     is_: np.ndarray,
     period_ns: int,
+    phase_ns: int,
     io_ns: np.ndarray,
     y_m: np.ndarray,
     status: np.ndarray,
     age_ns: np.ndarray,
 ) -> None:
-    """The tick's I/O (read, then write of the safe 0 V) at the loop's rate."""
+    """The tick's I/O (read, then write of the safe 0 V) at the loop's rate, each tick at
+    ``phase_ns`` of the period as the loop would be (-1: anywhere)."""
     t_next = now_ns()
+    if phase_ns >= 0:
+        t_next += (phase_ns - t_next) % period_ns
     for k in range(io_ns.size):
         t_next += period_ns
         wait_until_ns(t_next, 20000)
         t0 = now_ns()
-        y, st = read(fs, is_, k)
+        y, st, _ = read(fs, is_, k)
         st_w = write(fs, is_, k, 0.0)
         io_ns[k] = now_ns() - t0
         y_m[k] = y
@@ -142,11 +146,15 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
         # As the engine does: compile on dry copies, then arm (a stream reconnects there,
         # so the seconds of compiling leave no backlog), then measure.
         one = np.zeros(1, dtype=np.int64)
-        _measure(read, write, *driver.compile_state(), period_ns, one, np.zeros(1), one, one)
-        driver.arm()
+        dry = driver.compile_state()
+        _measure(read, write, *dry, period_ns, -1, one, np.zeros(1), one, one)
+        driver.arm()  # a hardware-timed card starts its pacer here
+        phase = driver.sample_phase_ns(period_ns)
         frames0 = driver.stream_state().copy()
         t0 = time.monotonic()
-        _measure(read, write, driver.fstate, driver.istate, period_ns, io_ns, y_m, status, age_ns)
+        fs, is_ = driver.fstate, driver.istate
+        _measure(read, write, fs, is_, period_ns, -1 if phase is None else phase, io_ns, y_m,
+                 status, age_ns)  # fmt: skip
         elapsed_s = time.monotonic() - t0
         good = (status == DS_OK) | (status == DS_HELD)  # a held value is a usable read
         report.io = {
@@ -155,6 +163,8 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
         }
         report.io.update(driver.io_stats())
         report.laser["source"] = cfg.driver.options("rig").laser.source
+        if driver.acquisition:
+            report.add("acquisition", True, _acquisition_detail(driver))
         report.laser["good_reads"] = int(good.sum())
         if good.any():
             report.laser["position_mean_um"] = float(y_m[good].mean() * 1e6)
@@ -173,6 +183,17 @@ def _tick_io(report: ProbeReport, cfg: RtctlConfig, ticks: int) -> None:
         driver.close()
 
 
+def _acquisition_detail(driver: RigDriver) -> str:
+    io = driver.io_stats()
+    if driver.acquisition != "hardware":
+        return "software-timed: one AI instruction per tick, sampled when the tick runs"
+    return (
+        f"hardware-timed: the card's pacer, a scan a period; {io['scans']:.0f} scans read, "
+        f"{io['scans_skipped']:.0f} skipped, {io['scan_underruns']:.0f} underruns, "
+        f"{io['buffer_overruns']:.0f} overruns"
+    )
+
+
 def _stream_figures(
     report: ProbeReport, driver: RigDriver, before: np.ndarray, elapsed_s: float, age_ns: np.ndarray
 ) -> None:
@@ -187,12 +208,17 @@ def _stream_figures(
         {"frames": frames, "lost": lost, "rate_hz": rate_hz, "want_rate_hz": want_hz}
     )
     report.laser.update({f"age_{k}_us": v for k, v in _percentiles(age_ns, 1e-3).items()})
+    stats = driver.io_stats()
+    report.laser["latency_mean_us"] = stats.get("latency_mean_us", 0.0)
+    report.laser["latency_max_us"] = stats.get("latency_max_us", 0.0)
     ok = lost == 0 and abs(rate_hz - want_hz) < 0.1 * want_hz
     report.add(
         "laser stream",
         ok,
         f"{rate_hz:.0f} frames/s (MEASRATE {want_hz:.0f}), {lost} lost, value age p50 "
-        f"{report.laser.get('age_p50_us', 0):.0f} us",
+        f"{report.laser.get('age_p50_us', 0):.0f} us, latency (arrival - measuring instant, "
+        f"the configured sensor latency included) mean {report.laser['latency_mean_us']:.0f}"
+        f" us, max {report.laser['latency_max_us']:.0f} us",
         "" if ok else "check MEASRATE, the network (a direct cable), and the data port",
     )
 

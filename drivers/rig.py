@@ -12,11 +12,23 @@ DAC holds 0 V from the card's attach until then: with a bias circuit that is -bi
 amplifier's input, so power the amplifier after the daemon is up); then it connects the
 laser and waits for its first value. Any failure closes what was opened and raises a
 DriverError saying what is missing and how to fix it.
+
+Hardware-timed acquisition (``[driver.rig.daq] acquisition``, the analog laser): open
+checks that the AI takes the command (SDF_CMD_READ: the card has its IRQ; the pacer can
+make the loop's period); arm starts it (the engine compiles for tens of seconds between
+open and arm: a command started at open would pile those seconds up in its buffer), maps
+its buffer and measures scan 0's time by polling the buffer for a few ms (the pacer's
+first edge comes one period after the comedi_command call, but the call's own duration
+blurs that); :meth:`RigDriver.sample_phase_ns` then puts each slot's start
+``scan_margin_us`` after its scan. The estimate errs late by the scan's delivery and one
+poll, a constant that shifts every sample time alike; the spacing of the samples is the
+pacer's, exact. close cancels the command and unmaps the buffer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import mmap
 import socket
 import time
 from collections.abc import Callable
@@ -26,14 +38,19 @@ import numpy as np
 
 from drivers.comedi import (
     AREF,
+    BYTES_PER_SAMPLE,
+    SDF_CMD_READ,
     SUBD_AI,
     SUBD_AO,
     ComediDevice,
     InsnList,
     RangeInfo,
+    TimedCommand,
+    buffer_kernels,
     cr_pack,
     insnlist_kernels,
     load_library,
+    timed_ai_command,
 )
 from drivers.ild_commands import IldCommandClient
 from drivers.ild_rs422 import (
@@ -79,7 +96,10 @@ from drivers.rig_kernels import (
     I_AGE_SUM_NS,
     I_AI_DATA,
     I_AI_N,
+    I_AI_SUB,
     I_AO_DATA,
+    I_BACKLOG,
+    I_BUF_ERRNO,
     I_BUF_OFF,
     I_BUF_WORDS,
     I_CALLS,
@@ -89,23 +109,45 @@ from drivers.rig_kernels import (
     I_ETHERNET,
     I_FD,
     I_HEADER,
+    I_HW,
     I_IO_ERRORS,
     I_IO_NS_MAX,
     I_IO_NS_SUM,
     I_LAST_ERRNO,
+    I_LAT_COUNT,
+    I_LAT_MAX_NS,
+    I_LAT_NS,
+    I_LAT_SUM_NS,
+    I_LATENCY_NS,
     I_LOG_LEN,
     I_LOG_OFF,
+    I_MARGIN_NS,
     I_MAX_AGE_NS,
+    I_NEXT_SCAN,
     I_OUT_OF_RANGE,
+    I_OVERRUNS,
     I_PENDING,
+    I_PERIOD_NS,
     I_PS_LEN,
     I_PS_OFF,
     I_READ_LIST,
     I_READ_N,
     I_REPEATED,
+    I_RING_ADDR,
+    I_RING_BYTES,
+    I_RING_OFF,
     I_RS422,
+    I_SAMPLE_NS,
+    I_SCAN_BYTES,
+    I_SCAN_MID_NS,
+    I_SCANS,
     I_SINGLE,
+    I_SKIPPED,
     I_STALE,
+    I_STARTED,
+    I_T0_NS,
+    I_UNDERRUNS,
+    I_WAIT_NS,
     I_WRITE_LIST,
     dac_code,
     rig_kernels,
@@ -156,6 +198,11 @@ class RigDriver(Driver):
         self._kernels: tuple[Any, Any] | None = None
         self._output_only = False
         self._serial: Rs422Port | None = None
+        # hardware-timed acquisition: "hardware", "software" (analog laser), "" (none)
+        self.acquisition = ""
+        self._command: TimedCommand | None = None
+        self._ring: mmap.mmap | None = None
+        self._ring_view: np.ndarray | None = None
 
     @classmethod
     def from_config(cls, cfg: RtctlConfig, *_: Any, **__: Any) -> RigDriver:
@@ -165,7 +212,7 @@ class RigDriver(Driver):
     def kernels(self) -> tuple[Any, Any]:
         if self._kernels is None:
             lib = load_library(self._daq.library)
-            self._kernels = rig_kernels(*insnlist_kernels(lib))
+            self._kernels = rig_kernels(*insnlist_kernels(lib), *buffer_kernels(lib))
         return self._kernels
 
     def compile_state(self) -> tuple[np.ndarray, np.ndarray]:
@@ -210,6 +257,8 @@ class RigDriver(Driver):
         so the loop starts on fresh values, not on a backlog."""
         if self._output_only:
             raise DriverError(self.backend, "opened with open_output(): the output only")
+        if self.acquisition == "hardware" and self._opened:
+            self._start_command()
         if self._laser.source == "ethernet" and self._opened:
             self._connect_stream()
         elif self._laser.source == "rs422" and self._serial is not None:
@@ -260,6 +309,8 @@ class RigDriver(Driver):
         is_[I_DEV] = dev.handle
         is_[I_SINGLE] = 1 if daq.io == "single" else 0
         is_[I_MAX_AGE_NS] = round(laser.max_age_us * 1e3)
+        is_[I_LATENCY_NS] = round(laser.latency_us * 1e3)
+        is_[I_SAMPLE_NS] = -1
         main = InsnList()
         self._lists = [main]
         ao_spec = cr_pack(daq.ao_channel, ao_rng.index, AREF["ground"])
@@ -272,8 +323,13 @@ class RigDriver(Driver):
             is_[I_WRITE_LIST] = write.address
         if laser.source == "analog":
             ai = self._analog_input(dev, fs)
-            is_[I_AI_DATA] = main.add_read(ai[0], ai[1], daq.ai_samples)
             is_[I_AI_N] = daq.ai_samples
+            self.acquisition = self._acquisition_mode(dev, ai[0])
+            if self.acquisition == "hardware":
+                self._command = self._check_command(dev, ai[0], ai[1])
+                is_[I_AI_SUB] = ai[0]
+            else:
+                is_[I_AI_DATA] = main.add_read(ai[0], ai[1], daq.ai_samples)
         elif laser.source == "ethernet":
             is_[I_ETHERNET] = 1
         else:
@@ -292,6 +348,115 @@ class RigDriver(Driver):
         fs[F_AI_MAXDATA] = dev.maxdata(sub, daq.ai_channel)
         self._ai_desc = f"AI{daq.ai_channel} {rng.min_v:g}..{rng.max_v:g} V {daq.ai_aref}"
         return sub, cr_pack(daq.ai_channel, rng.index, AREF[daq.ai_aref])
+
+    # -- hardware-timed acquisition ----------------------------------------------------
+    def _acquisition_mode(self, dev: ComediDevice, ai_sub: int) -> str:
+        want = self._daq.acquisition
+        has_cmd = bool(dev.subdevice_flags(ai_sub) & SDF_CMD_READ)
+        if want == "hardware" and not has_cmd:
+            raise DriverError(
+                self.backend,
+                f'driver.rig.daq.acquisition = "hardware": {dev.path}\'s analog input '
+                f"(subdevice {ai_sub}) takes no comedi commands: the card has no IRQ (or its "
+                "driver no command support)",
+                "give the card its interrupt (BIOS/PCI slot; dmesg | grep comedi shows the "
+                'IRQ at attach), or set driver.rig.daq.acquisition = "software" (or '
+                '"auto")',
+            )
+        return "hardware" if want == "hardware" or (want == "auto" and has_cmd) else "software"
+
+    def _check_command(self, dev: ComediDevice, sub: int, spec: int) -> TimedCommand:
+        """The command the loop's rate needs, checked (not started) against the card."""
+        n = self._daq.ai_samples
+        period_ns = round(1e9 / self._cfg.loop.rate_hz)
+        command = timed_ai_command(sub, [spec] * n, period_ns)
+        stage = dev.command_test(command.cmd)
+        if stage != 0:
+            stage = dev.command_test(command.cmd)  # corrected once: now as the card takes it
+        if stage != 0 or command.period_ns != period_ns:
+            raise DriverError(
+                self.backend,
+                f"the card's pacer cannot convert {n} sample(s) every {period_ns} ns "
+                f"(comedi_command_test proposes {int(command.cmd.convert_arg)} ns a "
+                f"conversion, stage {stage})",
+                "choose loop.rate_hz so that the period / driver.rig.daq.ai_samples is a "
+                "multiple of 100 ns and at least the board's conversion time, or set "
+                'driver.rig.daq.acquisition = "software"',
+            )
+        return command
+
+    def _start_command(self) -> None:
+        """Start the pacer (again, if a previous arm started it), map its buffer and put
+        the scan clock's estimate where the tick finds it."""
+        dev, command, is_ = self._dev, self._command, self.istate
+        assert dev is not None and command is not None
+        sub = int(command.cmd.subdev)
+        self._stop_command()
+        dev.command(command.cmd)
+        self._ring = dev.mmap_buffer(sub)
+        self._ring_view = np.frombuffer(self._ring, dtype=np.uint8)
+        n = command.n_channels
+        is_[I_RING_BYTES] = len(self._ring_view)
+        is_[I_RING_OFF] = dev.buffer_offset(sub)
+        is_[I_SCAN_BYTES] = BYTES_PER_SAMPLE * n
+        is_[I_NEXT_SCAN] = 0
+        is_[I_PERIOD_NS] = command.period_ns
+        convert_ns = int(command.cmd.convert_arg)
+        done_ns = self._scan_clock(dev, sub, command.period_ns, BYTES_PER_SAMPLE * n)
+        is_[I_T0_NS] = done_ns - (n - 1) * convert_ns  # its first conversion
+        is_[I_SCAN_MID_NS] = (n - 1) * convert_ns // 2
+        is_[I_WAIT_NS] = round(self._daq.scan_wait_us * 1e3)
+        is_[I_MARGIN_NS] = round(self._daq.scan_margin_us * 1e3)
+        is_[I_STARTED] = 0
+        is_[I_RING_ADDR] = self._ring_view.ctypes.data
+        is_[I_HW] = 1
+
+    def _scan_clock(self, dev: ComediDevice, sub: int, period_ns: int, scan_bytes: int) -> int:
+        """Scan 0's time, measured: poll the buffer for a few ms; a poll returning c scans
+        says scan c - 1 was in the buffer when it returned, so scan 0 came at most
+        (c - 1) periods before. The tightest such bound is the estimate: it errs late by
+        the delivery (the interrupt, ~us on the card, 0 emulated) and one poll's return,
+        a constant; the pacer's spacing is exact. (The time of the comedi_command call
+        says less: the call's own work, e.g. the emulator integrating the compile's gap,
+        lies between its entry and the pacer's start.)"""
+        best: int | None = None
+        deadline = time.monotonic_ns() + 3_000_000
+        while True:
+            got = dev.buffer_contents(sub) // scan_bytes
+            back = time.monotonic_ns()
+            if got > 0:
+                bound = back - (got - 1) * period_ns
+                best = bound if best is None else min(best, bound)
+            if back > deadline and (best is not None or back > deadline + 100_000_000):
+                break
+        if best is None:
+            raise DriverError(
+                self.backend,
+                f"{dev.path}: the AI command converts nothing (no scan in 0.1 s)",
+                "check the card's pacer and IRQ (dmesg), or set "
+                'driver.rig.daq.acquisition = "software"',
+            )
+        return best
+
+    def _stop_command(self) -> None:
+        is_ = self.istate
+        if is_.size > I_HW:
+            is_[I_HW] = 0
+            is_[I_RING_ADDR] = 0
+        if self._dev is not None and self._command is not None and self._ring is not None:
+            with contextlib.suppress(DriverError):
+                self._dev.cancel(int(self._command.cmd.subdev))
+        self._ring_view = None
+        if self._ring is not None:
+            self._ring.close()
+            self._ring = None
+
+    def sample_phase_ns(self, period_ns: int) -> int | None:
+        """Hardware-timed: slots start ``scan_margin_us`` after each scan's conversion."""
+        if self.acquisition != "hardware" or self.istate[I_HW] == 0:
+            return None
+        start = int(self.istate[I_T0_NS]) + int(self.istate[I_SCAN_MID_NS])
+        return (start + round(self._daq.scan_margin_us * 1e3)) % period_ns
 
     # -- the Ethernet stream -----------------------------------------------------------
     def _stream_words(self) -> int:
@@ -427,6 +592,9 @@ class RigDriver(Driver):
             where = f"Ethernet {laser.host}:{laser.data_port}"
         else:
             where = f"RS422 {laser.serial_device} at {laser.baud} baud"
+        if laser.source == "analog":  # the mode is known once the card is open
+            mode = self.acquisition or f"{daq.acquisition} (decided at open)"
+            where += f", {mode}-timed acquisition"
         return DriverInfo(
             backend=self.backend,
             description=f"{daq.board} on {daq.device} ({daq.io} I/O), optoNCDT 2300 via {where}",
@@ -450,6 +618,7 @@ class RigDriver(Driver):
             self.istate[I_DRY] = 1  # a stale call of the kernels touches nothing
         self._close_stream()
         self._close_serial()
+        self._stop_command()
         if self._dev is not None:
             self._dev.close()
             self._dev = None
@@ -476,7 +645,31 @@ class RigDriver(Driver):
             "value_age_mean_us": is_[I_AGE_SUM_NS] / 1e3 / ages if ages else 0.0,
             "value_age_max_us": is_[I_AGE_MAX_NS] / 1e3,
             "repeated_reads": int(is_[I_REPEATED]),
+            "last_sample_ns": int(is_[I_SAMPLE_NS]),
+            **self._timing_stats(),
         }
+
+    def _timing_stats(self) -> dict[str, float]:
+        is_ = self.istate
+        if self.acquisition == "hardware":
+            return {
+                "hardware_timed": 1,
+                "scans": int(is_[I_SCANS]),
+                "scans_skipped": int(is_[I_SKIPPED]),
+                "scan_underruns": int(is_[I_UNDERRUNS]),
+                "buffer_overruns": int(is_[I_OVERRUNS]),
+                "buffer_errno": int(is_[I_BUF_ERRNO]),
+                "scan_backlog_dropped": int(is_[I_BACKLOG]),
+                "scans_converted": int(is_[I_NEXT_SCAN]),
+            }
+        if self._laser.source == "ethernet":
+            n = int(is_[I_LAT_COUNT])
+            return {
+                "latency_us": is_[I_LAT_NS] / 1e3,
+                "latency_mean_us": is_[I_LAT_SUM_NS] / 1e3 / n if n else 0.0,
+                "latency_max_us": is_[I_LAT_MAX_NS] / 1e3,
+            }
+        return {"hardware_timed": 0} if self.acquisition == "software" else {}
 
     def health(self) -> dict[str, float]:
         out = {k: float(v) for k, v in self.io_stats().items()}

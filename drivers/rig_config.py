@@ -54,6 +54,29 @@ class RigDaqConfig:
     )
     ai_aref: str = choice("ground", AREFS, doc="AI reference")
     ai_samples: int = num(1, integer=True, ge=1, le=16, doc="conversions averaged per tick")
+    acquisition: str = choice(
+        "auto",
+        ("auto", "hardware", "software"),
+        doc="analog laser: hardware = the card's pacer converts one scan a loop period (a "
+        "comedi command, needs the card's IRQ); software = an instruction per tick; auto: "
+        "hardware if the AI offers commands (SDF_CMD_READ), else software",
+    )
+    scan_margin_us: float = num(
+        20.0,
+        unit="us",
+        ge=0,
+        le=10000,
+        doc="hardware timing: each slot starts this long after its scan's conversion "
+        "(the conversion, the interrupt and the copy into the buffer must fit)",
+    )
+    scan_wait_us: float = num(
+        10.0,
+        unit="us",
+        ge=0,
+        le=10000,
+        doc="hardware timing: a read that finds no new scan spins this long for it, then "
+        "reports no data",
+    )
 
 
 @dataclass(frozen=True)
@@ -76,6 +99,15 @@ class RigLaserConfig:
     stream_fields: str = text("distance", max_len=200, doc="selected output fields, in order")
     max_age_us: float = num(
         500.0, unit="us", gt=0, le=1e6, doc="an Ethernet value older than this is stale"
+    )
+    latency_us: float = num(
+        0.0,
+        unit="us",
+        ge=0,
+        le=100000,
+        doc="Ethernet: the sensor's own delay from measuring a value to sending it "
+        "(unverified; e.g. 2 measuring cycles): sample times are the frame's on-time "
+        "arrival minus this",
     )
     connect_timeout_s: float = num(2.0, unit="s", gt=0, le=60)
     serial_device: str = text("/dev/ttyUSB0", doc="RS422 adapter (source = rs422)")
@@ -189,6 +221,18 @@ def _check_baud(laser: RigLaserConfig) -> None:
         )
 
 
+def _check_acquisition(cfg: Any) -> None:
+    daq = cfg.driver.options("rig").daq
+    period_us = 1e6 / cfg.loop.rate_hz
+    if daq.scan_margin_us + daq.scan_wait_us >= period_us:
+        raise ConfigError(
+            "driver.rig.daq.scan_margin_us",
+            f"{daq.scan_margin_us:g} us + scan_wait_us {daq.scan_wait_us:g} us: together "
+            f"they must leave the tick time within the loop period ({period_us:g} us at "
+            f"loop.rate_hz = {cfg.loop.rate_hz:g}); allowed < {period_us:g} us",
+        )
+
+
 def check_rig_config(cfg: Any) -> None:
     """Every check of the rig that needs more than its own section (``cfg`` is a whole
     RtctlConfig); raises ConfigError naming the field to change."""
@@ -201,6 +245,7 @@ def check_rig_config(cfg: Any) -> None:
         )
     _check_output(cfg)
     _check_laser(cfg)
+    _check_acquisition(cfg)
     want = 1 if rig.daq.io == "single" else 0
     if cfg.loop.computation_delay_samples != want:
         raise ConfigError(

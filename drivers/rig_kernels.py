@@ -16,6 +16,21 @@ frame; see drivers.ild_stream) is no new data (DS_NO_DATA, counted in I_REPEATED
 an advancing frame arrives: the loop's sensor-fault trip fires after
 ``loop.sensor_fault_ticks`` such ticks, whatever ``max_age_us`` allows.
 
+Sample times (the contract's ``sample_ns``): with ``acquisition = "hardware"`` the card's
+pacer converts one scan per loop period into a running comedi command's buffer; the read
+takes its slot's scan from the mmap'd ring (the newest converted at least
+``scan_margin_us`` ago; comedi_get_buffer_contents and comedi_mark_buffer_read called from
+here, the samples loaded by address) and returns ``t0 + k * period`` (plus half the scan's
+conversions) for scan k, t0 the driver's measure of scan 0's conversion (drivers.rig).
+That scan not in the buffer: it spins up to I_WAIT_NS for it, then DS_NO_DATA (an
+underrun); a scan older than ``max_age_us`` (a stalled pacer) is DS_NO_DATA too (stale);
+a failed buffer call (an overrun ended the command) is DS_SENSOR_ERROR. Scans of slots
+the loop had no tick for are dropped and counted (I_SKIPPED).
+Software-timed, the sample time is the midpoint of the tick's comedi_do_insnlist; on
+Ethernet it is the frame's measuring instant from its counter (the parser's on-time
+clock PS_CLOCK_NS + seq x period, minus the configured sensor latency); RS422 gives -1
+(the slot's start).
+
 The voltage is clamped to the configured limits once more here, after the controller's
 own clamp, and the code to the DAC's 0..maxdata: whatever the loop asks, the output stays
 inside its limits. ``I_DRY`` set (the engine's compile tick, a closed driver) makes both
@@ -39,10 +54,13 @@ from drivers.ild_rs422 import (
     rs422_poll,
 )
 from drivers.ild_stream import (
+    PS_CLOCK_NS,
     PS_CONN,
+    PS_FRAME_NS,
     PS_LAST_COUNTER,
     PS_NEW,
     PS_REPEAT_RUN,
+    PS_SEQ,
     PS_VALUE_ERROR,
     PS_VALUE_LATE_NS,
     PS_VALUE_NM,
@@ -52,7 +70,7 @@ from drivers.ild_stream import (
 from rtctl.kernels.clock import now_ns
 from rtctl.kernels.jit import io_kernel
 from rtctl.kernels.layout import DS_HELD, DS_NO_DATA, DS_OK, DS_SENSOR_ERROR, DS_WRITE_FAILED
-from rtctl.kernels.rawmem import peek_u32, poke_u32
+from rtctl.kernels.rawmem import peek_u16, peek_u32, poke_u32
 
 __all__ = ["rig_kernels"]
 
@@ -109,7 +127,35 @@ I_AGE_SUM_NS = 30
 I_AGE_COUNT = 31
 I_RS422 = 32  # 1: position from the sensor's RS422 output (parse state at I_PS_OFF)
 I_REPEATED = 33  # reads whose newest Ethernet frame repeated an earlier one (no new data)
-I_HEADER = 40
+I_CALL_MID_NS = 34  # midpoint of the last comedi_do_insnlist (software-timed sample time)
+I_SAMPLE_NS = 35  # sample time of the last value returned, -1 before one
+# hardware-timed acquisition (a comedi command on the AI; set by the driver's arm)
+I_HW = 36  # 1: the AI comes from a running command's buffer
+I_AI_SUB = 37  # the AI subdevice
+I_RING_ADDR = 38  # address of the mmap'd buffer (0: not mapped)
+I_RING_BYTES = 39  # its size
+I_RING_OFF = 40  # read offset in it (bytes), followed here
+I_SCAN_BYTES = 41  # one scan: 2 bytes x I_AI_N
+I_NEXT_SCAN = 42  # index k of the oldest unread scan
+I_T0_NS = 43  # CLOCK_MONOTONIC estimate of scan 0's first conversion
+I_PERIOD_NS = 44  # scan period (= the loop period)
+I_SCAN_MID_NS = 45  # from a scan's first conversion to its middle
+I_WAIT_NS = 46  # how long a read spins for a scan that is not there yet
+I_SCANS = 47  # scans the reads used
+I_SKIPPED = 48  # newer scans came: older ones dropped unread (the loop fell behind)
+I_UNDERRUNS = 49  # reads that found no new scan in time
+I_OVERRUNS = 50  # failed buffer calls (the command ended: buffer or FIFO overrun)
+I_BUF_ERRNO = 51  # comedi_errno of the last failed buffer call
+I_STARTED = 52  # 1 once a read took a scan (its backlog is dropped, not counted)
+I_BACKLOG = 53  # scans the first read dropped (converted between arm and the first tick)
+# Ethernet: the sensor's latency and what the host measures of it
+I_LATENCY_NS = 54  # configured: measuring instant to the frame's on-time arrival
+I_LAT_NS = 55  # arrival - sample time of the newest new frame
+I_LAT_SUM_NS = 56
+I_LAT_COUNT = 57
+I_LAT_MAX_NS = 58
+I_MARGIN_NS = 59  # hardware timing: a slot starts this long after its scan (scan_margin_us)
+I_HEADER = 64
 
 
 @io_kernel
@@ -147,6 +193,13 @@ def _fresh(is_: np.ndarray, value_ns: int) -> bool:
 
 
 @io_kernel
+def _code_position(fs: np.ndarray, is_: np.ndarray, mean_code: float) -> tuple[float, int]:
+    """Tip position from the mean AI code of a tick's conversions."""
+    volts = fs[F_AI_MIN] + mean_code * fs[F_AI_SPAN] / fs[F_AI_MAXDATA]
+    return _from_distance(fs, is_, (volts - fs[F_LASER_V0]) * fs[F_LASER_M_PER_V])
+
+
+@io_kernel
 def _analog_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     n = is_[I_AI_N]
     maxdata = fs[F_AI_MAXDATA]
@@ -157,8 +210,38 @@ def _analog_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
             is_[I_OUT_OF_RANGE] += 1
             return math.nan, DS_SENSOR_ERROR
         total += raw
-    volts = fs[F_AI_MIN] + (total / n) * fs[F_AI_SPAN] / maxdata
-    return _from_distance(fs, is_, (volts - fs[F_LASER_V0]) * fs[F_LASER_M_PER_V])
+    return _code_position(fs, is_, total / n)
+
+
+@io_kernel
+def _scan_position(fs: np.ndarray, is_: np.ndarray, off: int) -> tuple[float, int]:
+    """The scan at byte ``off`` of the ring (its samples may wrap at the ring's end)."""
+    n = is_[I_AI_N]
+    ring = is_[I_RING_BYTES]
+    maxdata = fs[F_AI_MAXDATA]
+    total = 0.0
+    for j in range(n):
+        raw = float(peek_u16(is_[I_RING_ADDR] + (off + 2 * j) % ring))
+        if raw <= 0.0 or raw >= maxdata:
+            is_[I_OUT_OF_RANGE] += 1
+            return math.nan, DS_SENSOR_ERROR
+        total += raw
+    return _code_position(fs, is_, total / n)
+
+
+@io_kernel
+def _frame_time(is_: np.ndarray, ps: np.ndarray) -> int:
+    """The newest frame's measuring instant: on time by its counter, minus the sensor's
+    latency; a new frame's measured latency (arrival - that instant) is accounted."""
+    sample_ns = ps[PS_CLOCK_NS] + ps[PS_SEQ] * ps[PS_FRAME_NS] - is_[I_LATENCY_NS]
+    if ps[PS_NEW] != 0:
+        lat = ps[PS_VALUE_NS] - sample_ns
+        is_[I_LAT_NS] = lat
+        is_[I_LAT_SUM_NS] += lat
+        is_[I_LAT_COUNT] += 1
+        if lat > is_[I_LAT_MAX_NS]:
+            is_[I_LAT_MAX_NS] = lat
+    return sample_ns
 
 
 @io_kernel
@@ -183,6 +266,7 @@ def _ethernet_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     y, status = _from_distance(fs, is_, ps[PS_VALUE_NM] * 1e-9)
     if status == DS_OK and ps[PS_NEW] == 0:  # the value an earlier read returned
         status = DS_HELD
+    is_[I_SAMPLE_NS] = _frame_time(is_, ps)
     ps[PS_NEW] = 0
     return y, status
 
@@ -212,9 +296,12 @@ def _rs422_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
 _KERNELS: dict[int, tuple[Any, Any]] = {}
 
 
-def rig_kernels(do_insnlist: Any, last_errno: Any) -> tuple[Any, Any]:
+def rig_kernels(
+    do_insnlist: Any, last_errno: Any, buffer_contents: Any, mark_buffer_read: Any
+) -> tuple[Any, Any]:
     """(read_position, write_voltage) calling comedi through these compiled functions
-    (:func:`drivers.comedi.insnlist_kernels`); built once per library."""
+    (:func:`drivers.comedi.insnlist_kernels`, :func:`drivers.comedi.buffer_kernels`);
+    built once per library."""
     key = id(do_insnlist)
     if key in _KERNELS:
         return _KERNELS[key]
@@ -224,6 +311,7 @@ def rig_kernels(do_insnlist: Any, last_errno: Any) -> tuple[Any, Any]:
         t0 = now_ns()
         done = do_insnlist(is_[I_DEV], list_addr)
         spent = now_ns() - t0
+        is_[I_CALL_MID_NS] = t0 + spent // 2
         is_[I_CALLS] += 1
         is_[I_IO_NS_SUM] += spent
         if spent > is_[I_IO_NS_MAX]:
@@ -237,22 +325,75 @@ def rig_kernels(do_insnlist: Any, last_errno: Any) -> tuple[Any, Any]:
         return True
 
     @io_kernel
-    def rig_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int]:
+    def buffer_failed(is_: np.ndarray) -> tuple[float, int]:
+        is_[I_OVERRUNS] += 1
+        is_[I_BUF_ERRNO] = last_errno()
+        return math.nan, DS_SENSOR_ERROR
+
+    @io_kernel
+    def scan_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
+        """The scan of this tick's slot, its time in I_SAMPLE_NS. The slot's scan is the
+        newest one converted at least half of I_MARGIN_NS ago (the loop starts its slots that
+        long after their scans): a tick that runs late takes its own slot's scan, not
+        the next slot's, which stays in the buffer for the next tick."""
+        dev, sub, scan = is_[I_DEV], is_[I_AI_SUB], is_[I_SCAN_BYTES]
+        period, first = is_[I_PERIOD_NS], is_[I_NEXT_SCAN]
+        # half the margin: a tick a little early (or t0 a little off) still finds its own
+        due = now_ns() - is_[I_T0_NS] - is_[I_SCAN_MID_NS] - is_[I_MARGIN_NS] // 2
+        want = due // period  # floor (negative before scan 0's margin)
+        if want < first:  # this slot's scan was taken already: nothing new for it
+            is_[I_UNDERRUNS] += 1
+            return fs[F_LAST_Y], DS_NO_DATA
+        need = (want - first + 1) * scan
+        n = buffer_contents(dev, np.uint32(sub))
+        if n < need:  # the scan is late (its interrupt): wait a little for it
+            deadline = now_ns() + is_[I_WAIT_NS]
+            while n < need and n >= 0 and now_ns() < deadline:
+                n = buffer_contents(dev, np.uint32(sub))
+            if n < 0:
+                return buffer_failed(is_)
+            if n < need:
+                is_[I_UNDERRUNS] += 1
+                return fs[F_LAST_Y], DS_NO_DATA
+        if is_[I_STARTED] != 0:
+            is_[I_SKIPPED] += want - first  # scans of slots the loop had no tick for
+        else:
+            is_[I_STARTED] = 1
+            is_[I_BACKLOG] = want - first
+        off = (is_[I_RING_OFF] + (want - first) * scan) % is_[I_RING_BYTES]
+        y, status = _scan_position(fs, is_, off)
+        if mark_buffer_read(dev, np.uint32(sub), np.uint32(need)) < 0:
+            return buffer_failed(is_)
+        is_[I_RING_OFF] = (is_[I_RING_OFF] + need) % is_[I_RING_BYTES]
+        is_[I_NEXT_SCAN] = want + 1
+        is_[I_SCANS] += 1
+        sample_ns = is_[I_T0_NS] + want * period + is_[I_SCAN_MID_NS]
+        is_[I_SAMPLE_NS] = sample_ns
+        if not _fresh(is_, sample_ns):  # e.g. the pacer stood still: its scans come late
+            return fs[F_LAST_Y], DS_NO_DATA
+        return y, status
+
+    @io_kernel
+    def rig_read_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int, int]:
         if is_[I_DRY] != 0:
-            return fs[F_LAST_Y], DS_OK
+            return fs[F_LAST_Y], DS_OK, -1
         if is_[I_SINGLE] != 0:
             poke_u32(is_[I_AO_DATA], is_[I_PENDING])
         if is_[I_READ_N] > 0 and not call(is_, is_[I_READ_LIST], is_[I_READ_N]):
-            return math.nan, DS_SENSOR_ERROR
-        if is_[I_ETHERNET] != 0:
+            return math.nan, DS_SENSOR_ERROR, -1
+        if is_[I_HW] != 0:
+            y, status = scan_position(fs, is_)
+        elif is_[I_ETHERNET] != 0:
             y, status = _ethernet_position(fs, is_)
         elif is_[I_RS422] != 0:
+            is_[I_SAMPLE_NS] = -1  # the slot's start (the line's timing is not modelled)
             y, status = _rs422_position(fs, is_)
         else:
+            is_[I_SAMPLE_NS] = is_[I_CALL_MID_NS]  # the conversion, inside the call
             y, status = _analog_position(fs, is_)
         if status in (DS_OK, DS_HELD):
             fs[F_LAST_Y] = y
-        return y, status
+        return y, status, is_[I_SAMPLE_NS]
 
     @io_kernel
     def rig_write_voltage(fs: np.ndarray, is_: np.ndarray, slot: int, volts: float) -> int:

@@ -181,7 +181,7 @@ def _closed_loop(read: Any, write: Any, fs: Any, is_: Any, dt: float, obs: Any, 
     """The paced loop's tick sequence without its pacing: read, control, write."""
     u_prev = applied = pending = 0.0
     for k in range(out.shape[0]):
-        y, _ = read(fs, is_, k)
+        y, _, _ = read(fs, is_, k)
         u, _, xd, _, _ = control_tick(k * dt, dt, y, applied, u_prev, obs, refs, c, m)
         write(fs, is_, k, u)
         applied, pending = pending, u  # one sample of delay (io = "single")

@@ -23,7 +23,7 @@ from llvmlite import ir
 
 types: Any = numba.core.types
 
-__all__ = ["borrow", "peek_i32", "peek_u32", "poke_u32"]
+__all__ = ["borrow", "peek_i32", "peek_u16", "peek_u32", "poke_u32"]
 
 
 def _intrinsic(defn: Callable[..., Any]) -> Any:
@@ -34,14 +34,14 @@ def _ptr(builder: Any, addr: Any, bits: int) -> Any:
     return builder.inttoptr(addr, ir.IntType(bits).as_pointer())
 
 
-def _peek(result: Any) -> Callable[..., Any]:
+def _peek(result: Any, bits: int = 32) -> Callable[..., Any]:
     def typer(typingctx: Any, addr: Any) -> Any:
         if not isinstance(addr, types.Integer):
             return None
         sig = result(types.int64)
 
         def codegen(context: Any, builder: Any, sig: Any, args: Any) -> Any:
-            load = builder.load(_ptr(builder, args[0], 32))
+            load = builder.load(_ptr(builder, args[0], bits))
             load.volatile = True
             return load
 
@@ -70,6 +70,9 @@ def _named(name: str, typer: Callable[..., Any]) -> Any:
 
 peek_u32 = _named("peek_u32", _peek(types.uint32))  # the unsigned 32-bit word at addr
 peek_i32 = _named("peek_i32", _peek(types.int32))  # the signed 32-bit word at addr (errno)
+# the unsigned 16-bit word at addr (a sampl_t in a comedi command's mmap'd buffer, which
+# the card's interrupt writes while the loop reads: volatile, as every access here)
+peek_u16 = _named("peek_u16", _peek(types.uint16, 16))
 poke_u32 = _named("poke_u32", _poke)  # store a 32-bit word at addr
 
 
