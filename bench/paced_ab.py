@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from functools import partial
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -70,7 +71,9 @@ def quantile_ns(hist: np.ndarray, bin_ns: int, q: float) -> float:
 
 def one_run(loop: Any, seconds: float) -> tuple[dict[str, float], float]:
     """Run ``loop`` (a paced_loop) through the engine; its compute figures and CPU time."""
-    engine_module.paced_loop = loop  # type: ignore[attr-defined]  # the engine calls it by name
+    # The engine takes its loop from loop_for (rtctl.engine.loopcache): this one instead,
+    # compiled in this process for the driver's kernels.
+    engine_module.loop_for = lambda read, write: partial(loop, read, write)  # type: ignore[attr-defined]
     cfg = load_config(tomllib.loads(LENIENT_LOOP_TOML))
     caught: list[Engine] = []
     cpu0 = time.process_time()

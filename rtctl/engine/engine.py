@@ -21,11 +21,12 @@ import numpy as np
 from rtctl.config import ControllerConfig, LimitsConfig, RtctlConfig
 from rtctl.driver.base import Driver
 from rtctl.engine.arrays import COMPUTE_BIN_NS, LATE_BIN_NS, LoopArrays
+from rtctl.engine.loopcache import LoopFunction, loop_for
 from rtctl.engine.loopstats import LoopStats, loop_stats
 from rtctl.engine.params import LoopParams, ParamState
 from rtctl.errors import ConfigError, EngineError
 from rtctl.kernels import layout
-from rtctl.kernels.paced import control_load, control_store, paced_loop
+from rtctl.kernels.paced import control_load, control_store
 from rtctl.physics.controller import gain_array
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import (
@@ -175,6 +176,7 @@ class Engine:
         self.error: BaseException | None = None
         self.ticks_run = 0
         self.compile_s = 0.0
+        self._loop: LoopFunction | None = None  # chosen at compile (rtctl.engine.loopcache)
         self._thread: threading.Thread | None = None
         self._done = threading.Event()
         self._t_start = 0.0
@@ -195,13 +197,14 @@ class Engine:
         """Compile the loop for this driver (seconds taken), by running one tick on copies
         of every array: the real driver state and statistics are not touched. The first
         call in a process compiles (the loop is specialised on the driver's kernels and
-        cannot come from numba's cache); later calls return at once."""
+        cannot come from numba's cache unless the driver's kernels are cached kernels:
+        rtctl.engine.loopcache); later calls return at once."""
         t0 = time.perf_counter()
         scratch = self.arrays.scratch(*self.driver.compile_state(), max_ticks=1)
         control_store(scratch.ctl, layout.CTL_STOP, 0)  # compile Python's control-word
         control_load(scratch.ctl, layout.CTL_STATE)  # helpers now: a stop never waits
-        read, write = self.driver.kernels()
-        paced_loop(read, write, *scratch.args())
+        self._loop = loop_for(*self.driver.kernels())
+        self._loop(*scratch.args())
         # Compile the Python side's helpers too (drain, counters, publish), so no call from
         # the service ever waits for the compiler, also after privileges were dropped.
         scratch.ring.drain()
@@ -241,8 +244,8 @@ class Engine:
         setup = apply_realtime(self.realtime)
         self.setup = setup
         try:
-            read, write = self.driver.kernels()
-            self.ticks_run = paced_loop(read, write, *self.arrays.args())
+            assert self._loop is not None  # start() compiles first
+            self.ticks_run = self._loop(*self.arrays.args())
         except BaseException as exc:  # the loop thread must never die silently
             self.error = exc
         finally:

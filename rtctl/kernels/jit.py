@@ -70,10 +70,13 @@ def driver_kernel(fn: Any) -> Any:
 
     Not cached: numba types a function argument by the identity of its dispatcher, which
     is new in every process, so a cached entry could never be loaded again, and stale
-    entries make numba fail when it saves the cache index. It is compiled once per
-    process (Engine.compile) instead.
+    entries make numba fail when it saves the cache index. Called from Python, it is
+    compiled once per process (Engine.compile). Called from a kernel that names the
+    driver's functions as globals (rtctl.engine.loopcache), it is inlined there at numba
+    IR level: passed to a real call, a dispatcher would be a Python object's address in
+    the machine code, which numba refuses to cache.
     """
-    return _compile(fn, "never", cache=False)
+    return _compile(fn, "always", cache=False)
 
 
 def inline_kernel(fn: Any) -> Any:
