@@ -122,37 +122,68 @@ def error_figures(
     )
 
 
-def _count(flags: np.ndarray, bit: int) -> int:
-    return int(np.count_nonzero(flags.astype(np.int64) & bit))
+def _window(t_s: np.ndarray, start: float) -> slice | np.ndarray:
+    """The samples with ``t_s >= start``: as a slice (views, no gather) when they are the
+    record's tail, as a closed_loop trace's are, else the boolean mask."""
+    mask = t_s >= start
+    first = int(np.argmax(mask))  # 0 when none is: then the count below is 0, not n
+    if int(np.count_nonzero(mask)) == t_s.shape[0] - first and (first > 0 or bool(mask[0])):
+        return slice(first, None)
+    return mask
+
+
+def _peak_abs(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x)))
+
+
+def _rms(x: np.ndarray) -> float:
+    """sqrt(mean(x**2)) as numpy computes it (the same pairwise sum, divided by the
+    count, both correctly rounded), without np.mean's Python-level overhead."""
+    return math.sqrt(float(np.add.reduce(x * x)) / x.shape[0])
 
 
 def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Metrics:
-    """The metrics over the steady-state window of a closed_loop trace."""
+    """The metrics over the steady-state window of a closed_loop trace (the same figures
+    as error_figures on its error, computed over views of the window)."""
     col = TRACE_COLUMNS.index
-    t = trace[:, col("t_s")]
-    e = error_figures(t, trace[:, col("x_m")] - trace[:, col("xd_m")], traj, seconds)
-    win = t >= e.window_start_s
-    v = trace[win, col("v_m_s")]
-    dv = v - trace[win, col("v_hat_m_s")]
-    v_peak = float(np.max(np.abs(v)))
+    start, end, periods = steady_window(traj, seconds)
+    win = _window(trace[:, col("t_s")], start)
+    tail = trace[win]  # the window's rows: a view when it is the tail
+    err = tail[:, col("x_m")] - tail[:, col("xd_m")]
+    if err.size == 0:
+        raise ConfigError("sim.seconds", "no sample falls in the steady-state window")
+    peak = _peak_abs(err)
+    rms = _rms(err)
+    amp_m = traj.amplitude_for_metric_um() * 1e-6
+    scale = 100.0 / amp_m if amp_m > 0 else math.nan
+    v = tail[:, col("v_m_s")]
+    dv = v - tail[:, col("v_hat_m_s")]
+    v_peak = _peak_abs(v)
     v_scale = 100.0 / v_peak if v_peak > _MIN_VELOCITY_M_S else math.nan
-    u = trace[:, col("u_v")]
-    u_win = u[win]
+    u_win = tail[:, col("u_v")]
     flags = trace[:, col("flags")]
+    if flags.any():
+        bits = flags.astype(np.int64)
+        clamped, slewed, faults = (
+            int(np.count_nonzero(bits & b))
+            for b in (F_CLAMPED, F_SLEWED, F_BAD_SAMPLE | F_BAD_STATE)
+        )
+    else:  # no flag anywhere (the usual run): every count is 0
+        clamped = slewed = faults = 0
     return Metrics(
-        peak_error_pct=e.peak_pct,
-        rms_error_pct=e.rms_pct,
-        peak_error_nm=e.peak_nm,
-        rms_error_nm=e.rms_nm,
-        peak_velocity_error_pct=float(np.max(np.abs(dv))) * v_scale,
-        rms_velocity_error_pct=float(np.sqrt(np.mean(dv**2))) * v_scale,
-        peak_voltage_v=float(np.max(np.abs(u))),
-        peak_voltage_steady_v=float(np.max(np.abs(u_win))),
-        max_step_v=float(np.max(np.abs(np.diff(u_win)))) if u_win.size > 1 else 0.0,
-        clamped_samples=_count(flags, F_CLAMPED),
-        slewed_samples=_count(flags, F_SLEWED),
-        fault_samples=_count(flags, F_BAD_SAMPLE | F_BAD_STATE),
-        window_start_s=e.window_start_s,
-        window_end_s=e.window_end_s,
-        window_periods=e.window_periods,
+        peak_error_pct=peak * scale,
+        rms_error_pct=rms * scale,
+        peak_error_nm=peak * 1e9,
+        rms_error_nm=rms * 1e9,
+        peak_velocity_error_pct=_peak_abs(dv) * v_scale,
+        rms_velocity_error_pct=_rms(dv) * v_scale,
+        peak_voltage_v=_peak_abs(trace[:, col("u_v")]),
+        peak_voltage_steady_v=_peak_abs(u_win),
+        max_step_v=_peak_abs(u_win[1:] - u_win[:-1]) if u_win.size > 1 else 0.0,
+        clamped_samples=clamped,
+        slewed_samples=slewed,
+        fault_samples=faults,
+        window_start_s=start,
+        window_end_s=end,
+        window_periods=periods,
     )

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from rtctl.errors import ConfigError, SimulationError
 from rtctl.kernels.closedloop import TRACE_COLUMNS, TRACE_UNITS, closed_loop
 from rtctl.kernels.layout import O_SIZE
 from rtctl.physics.controller import gain_array
+from rtctl.physics.memo import IdentityMemo
 from rtctl.physics.metrics import Metrics, steady_window, tracking_metrics
 from rtctl.physics.model import ModalModel, modal_model
 from rtctl.physics.reference import Trajectory, reference_array, reference_pair
@@ -52,13 +54,36 @@ class SimConfig(PlantEnvironment):
     seconds: float = num(0.1, unit="s", gt=0, le=3600, doc="simulated duration")
 
 
-@dataclass
 class SimResult:
-    """A finished run: the trace (TRACE_COLUMNS) and its metrics."""
+    """A finished run: the trace (TRACE_COLUMNS), its metrics and its metadata.
 
-    trace: np.ndarray
-    metrics: Metrics
-    meta: dict[str, Any]
+    ``meta`` may be given as a zero-argument callable: it is then called on first access
+    (simulate() passes one, so a run whose metadata nobody reads does not build it), and
+    every result gets its own dict.
+    """
+
+    def __init__(
+        self,
+        trace: np.ndarray,
+        metrics: Metrics,
+        meta: dict[str, Any] | Callable[[], dict[str, Any]],
+    ) -> None:
+        self.trace = trace
+        self.metrics = metrics
+        self._meta = meta
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        if not isinstance(self._meta, dict):
+            self._meta = self._meta()
+        return self._meta
+
+    @meta.setter
+    def meta(self, value: dict[str, Any]) -> None:
+        self._meta = value
+
+    def __repr__(self) -> str:
+        return f"SimResult(trace={self.trace!r}, metrics={self.metrics!r}, meta={self.meta!r})"
 
     def column(self, name: str) -> np.ndarray:
         return self.trace[:, TRACE_COLUMNS.index(name)]
@@ -71,6 +96,49 @@ class SimResult:
         np.savez_compressed(Path(path), **arrays)
 
 
+@dataclass(frozen=True)
+class _RunMeta:
+    """A run's metadata, built when first read (a picklable callable, not a closure)."""
+
+    cfg: RtctlConfig
+    traj: Trajectory
+    sim: SimConfig
+    plant: ModelConfig
+
+    def __call__(self) -> dict[str, Any]:
+        return {
+            "config": to_dict(self.cfg),
+            "trajectory": to_dict(self.traj),
+            "sim": to_dict(self.sim),
+            "plant": to_dict(self.plant),
+            "units": dict(TRACE_UNITS),
+        }
+
+
+@dataclass(frozen=True)
+class _KernelInputs:
+    """Everything closed_loop reads that depends only on the (frozen) inputs of a run.
+
+    Shared between the runs of one memo entry: the arrays go to closed_loop only, which
+    never writes them (tests/test_sim_overhead.py checks it), and are never handed out.
+    They stay writeable because numba types a read-only array differently (a new
+    compilation of the whole loop). ``beam`` is a template: each run gets a copy.
+    """
+
+    n_ticks: int
+    beam: np.ndarray
+    plant_m: np.ndarray
+    plant_x: np.ndarray
+    model_m: np.ndarray
+    gains: np.ndarray
+    refs: np.ndarray
+    env: np.ndarray
+
+
+_DEFAULT_SIM = SimConfig()  # frozen: one shared default keeps the memo hitting
+_INPUTS: IdentityMemo[_KernelInputs] = IdentityMemo(size=32)
+
+
 def simulate(
     cfg: RtctlConfig,
     traj: Trajectory,
@@ -78,40 +146,50 @@ def simulate(
     plant: ModelConfig | None = None,
 ) -> SimResult:
     """Run the closed loop unpaced; ``plant`` defaults to the controller's own model."""
-    sim = sim or SimConfig()
+    sim = sim or _DEFAULT_SIM
     plant = plant or cfg.model
-    # Refuse what cannot be evaluated or would be meaningless before computing anything.
-    steady_window(traj, sim.seconds)
-    ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
-    model = modal_model(cfg.model)
-    _check_excursion(traj, model)
-    plant_model = modal_model(plant)
-    check_substeps(plant_model, cfg.loop.dt_s, sim.substeps)
-    n = round(sim.seconds * cfg.loop.rate_hz)
-    trace = np.zeros((n, len(TRACE_COLUMNS)))
+    inputs = _INPUTS.get((cfg, traj, sim, plant), lambda: _kernel_inputs(cfg, traj, sim, plant))
+    trace = np.zeros((inputs.n_ticks, len(TRACE_COLUMNS)))
     closed_loop(
-        n,
-        beam_state(plant_model, traj.offset_um * 1e-6),  # at rest where the reference starts
-        plant_model.kernel_array(),
-        beam_array(plant_model, cfg.loop.dt_s, sim),
-        model.kernel_array(),
-        gain_array(cfg, model),
-        reference_pair(ref),
-        environment_array(cfg, sim, plant_model),
+        inputs.n_ticks,
+        inputs.beam.copy(),
+        inputs.plant_m,
+        inputs.plant_x,
+        inputs.model_m,
+        inputs.gains,
+        inputs.refs,
+        inputs.env,
         np.zeros(O_SIZE),
         sim.seed,
         trace,
     )
     if not np.all(np.isfinite(trace[:, TRACE_COLUMNS.index("x_m")])):
         raise SimulationError("the simulated plant diverged (non-finite position)")
-    meta = {
-        "config": to_dict(cfg),
-        "trajectory": to_dict(traj),
-        "sim": to_dict(sim),
-        "plant": to_dict(plant),
-        "units": dict(TRACE_UNITS),
-    }
-    return SimResult(trace=trace, metrics=tracking_metrics(trace, traj, sim.seconds), meta=meta)
+    metrics = tracking_metrics(trace, traj, sim.seconds)
+    return SimResult(trace=trace, metrics=metrics, meta=_RunMeta(cfg, traj, sim, plant))
+
+
+def _kernel_inputs(
+    cfg: RtctlConfig, traj: Trajectory, sim: SimConfig, plant: ModelConfig
+) -> _KernelInputs:
+    """closed_loop's inputs for one run, after refusing what cannot be evaluated or would
+    be meaningless (in this order)."""
+    steady_window(traj, sim.seconds)
+    ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
+    model = modal_model(cfg.model)
+    _check_excursion(traj, model)
+    plant_model = model if plant is cfg.model else modal_model(plant)
+    check_substeps(plant_model, cfg.loop.dt_s, sim.substeps)
+    return _KernelInputs(
+        n_ticks=round(sim.seconds * cfg.loop.rate_hz),
+        beam=beam_state(plant_model, traj.offset_um * 1e-6),  # at rest where the reference starts
+        plant_m=plant_model.kernel_array(),
+        plant_x=beam_array(plant_model, cfg.loop.dt_s, sim),
+        model_m=model.kernel_array(),
+        gains=gain_array(cfg, model),
+        refs=reference_pair(ref),
+        env=environment_array(cfg, sim, plant_model),
+    )
 
 
 def _check_excursion(traj: Trajectory, model: ModalModel) -> None:
