@@ -109,6 +109,7 @@ from drivers.rig_kernels import (
     I_ETHERNET,
     I_FD,
     I_HEADER,
+    I_HELD,
     I_HW,
     I_IO_ERRORS,
     I_IO_NS_MAX,
@@ -140,6 +141,7 @@ from drivers.rig_kernels import (
     I_SAMPLE_NS,
     I_SCAN_BYTES,
     I_SCAN_MID_NS,
+    I_SCAN_OFFSET,
     I_SCANS,
     I_SINGLE,
     I_SKIPPED,
@@ -151,6 +153,7 @@ from drivers.rig_kernels import (
     I_WRITE_LIST,
     dac_code,
     rig_kernels,
+    scan_clock_kernel,
 )
 from rtctl.config import RtctlConfig
 from rtctl.driver.base import Driver, DriverInfo
@@ -257,6 +260,12 @@ class RigDriver(Driver):
         so the loop starts on fresh values, not on a backlog."""
         if self._output_only:
             raise DriverError(self.backend, "opened with open_output(): the output only")
+        if self._opened:
+            # The output at its safe value once more, from here: the first call after the
+            # compile's gap does that gap's work here, not in the loop's first tick (the
+            # emulated card integrates its beam over the gap, ms under its lock, which
+            # also held up the laser emulator's snapshots of it: stale frames, a trip).
+            self.safe()
         if self.acquisition == "hardware" and self._opened:
             self._start_command()
         if self._laser.source == "ethernet" and self._opened:
@@ -328,6 +337,10 @@ class RigDriver(Driver):
             if self.acquisition == "hardware":
                 self._command = self._check_command(dev, ai[0], ai[1])
                 is_[I_AI_SUB] = ai[0]
+                # compiled now, not in arm with the pacer running (idle: returns at once)
+                scan_clock_kernel(buffer_kernels(load_library(daq.library))[0])(
+                    dev.handle, ai[0], BYTES_PER_SAMPLE, self._command.period_ns, 0
+                )
             else:
                 is_[I_AI_DATA] = main.add_read(ai[0], ai[1], daq.ai_samples)
         elif laser.source == "ethernet":
@@ -408,35 +421,29 @@ class RigDriver(Driver):
         is_[I_WAIT_NS] = round(self._daq.scan_wait_us * 1e3)
         is_[I_MARGIN_NS] = round(self._daq.scan_margin_us * 1e3)
         is_[I_STARTED] = 0
+        is_[I_SCAN_OFFSET] = 0
         is_[I_RING_ADDR] = self._ring_view.ctypes.data
         is_[I_HW] = 1
 
     def _scan_clock(self, dev: ComediDevice, sub: int, period_ns: int, scan_bytes: int) -> int:
-        """Scan 0's time, measured: poll the buffer for a few ms; a poll returning c scans
-        says scan c - 1 was in the buffer when it returned, so scan 0 came at most
-        (c - 1) periods before. The tightest such bound is the estimate: it errs late by
-        the delivery (the interrupt, ~us on the card, 0 emulated) and one poll's return,
-        a constant; the pacer's spacing is exact. (The time of the comedi_command call
-        says less: the call's own work, e.g. the emulator integrating the compile's gap,
-        lies between its entry and the pacer's start.)"""
-        best: int | None = None
-        deadline = time.monotonic_ns() + 3_000_000
-        while True:
-            got = dev.buffer_contents(sub) // scan_bytes
-            back = time.monotonic_ns()
-            if got > 0:
-                bound = back - (got - 1) * period_ns
-                best = bound if best is None else min(best, bound)
-            if back > deadline and (best is not None or back > deadline + 100_000_000):
-                break
-        if best is None:
+        """Scan 0's arrival in the buffer, measured: a compiled loop polls the buffer for
+        a few ms and averages the arrivals it brackets (drivers.rig_kernels.
+        scan_clock_kernel; within a fraction of a microsecond on the emulator). It errs
+        late by the delivery (the interrupt: ~us on the card, 0 emulated), a constant
+        that shifts every sample time alike; the pacer's spacing is exact. (The time of
+        the comedi_command call says less: the call's own work, e.g. the emulator
+        integrating the compile's gap, lies between its entry and the pacer's start.)"""
+        lib = load_library(self._daq.library)
+        clock = scan_clock_kernel(buffer_kernels(lib)[0])
+        t_ns, n = clock(dev.handle, sub, scan_bytes, period_ns, 3_000_000)
+        if n == 0:
             raise DriverError(
                 self.backend,
                 f"{dev.path}: the AI command converts nothing (no scan in 0.1 s)",
                 "check the card's pacer and IRQ (dmesg), or set "
                 'driver.rig.daq.acquisition = "software"',
             )
-        return best
+        return int(t_ns)
 
     def _stop_command(self) -> None:
         is_ = self.istate
@@ -657,6 +664,7 @@ class RigDriver(Driver):
                 "scans": int(is_[I_SCANS]),
                 "scans_skipped": int(is_[I_SKIPPED]),
                 "scan_underruns": int(is_[I_UNDERRUNS]),
+                "scans_held": int(is_[I_HELD]),
                 "buffer_overruns": int(is_[I_OVERRUNS]),
                 "buffer_errno": int(is_[I_BUF_ERRNO]),
                 "scan_backlog_dropped": int(is_[I_BACKLOG]),

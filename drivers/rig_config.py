@@ -98,7 +98,12 @@ class RigLaserConfig:
     measrate_khz: float = num(20.0, unit="kHz", gt=0, le=50, doc="one of the MEASRATE values")
     stream_fields: str = text("distance", max_len=200, doc="selected output fields, in order")
     max_age_us: float = num(
-        500.0, unit="us", gt=0, le=1e6, doc="an Ethernet value older than this is stale"
+        500.0,
+        unit="us",
+        gt=0,
+        le=1e6,
+        doc="an Ethernet value older than this (from its measuring instant: its on-time "
+        "arrival less latency_us) is stale",
     )
     latency_us: float = num(
         0.0,

@@ -18,14 +18,15 @@ an advancing frame arrives: the loop's sensor-fault trip fires after
 
 Sample times (the contract's ``sample_ns``): with ``acquisition = "hardware"`` the card's
 pacer converts one scan per loop period into a running comedi command's buffer; the read
-takes its slot's scan from the mmap'd ring (the newest converted at least
-``scan_margin_us`` ago; comedi_get_buffer_contents and comedi_mark_buffer_read called from
-here, the samples loaded by address) and returns ``t0 + k * period`` (plus half the scan's
+takes its slot's scan from the mmap'd ring (slot + an offset the reads measure: see
+scan_position; comedi_get_buffer_contents and comedi_mark_buffer_read called from here,
+the samples loaded by address) and returns ``t0 + k * period`` (plus half the scan's
 conversions) for scan k, t0 the driver's measure of scan 0's conversion (drivers.rig).
-That scan not in the buffer: it spins up to I_WAIT_NS for it, then DS_NO_DATA (an
-underrun); a scan older than ``max_age_us`` (a stalled pacer) is DS_NO_DATA too (stale);
-a failed buffer call (an overrun ended the command) is DS_SENSOR_ERROR. Scans of slots
-the loop had no tick for are dropped and counted (I_SKIPPED).
+That scan not in the buffer: it spins up to I_WAIT_NS for it, then takes the newest scan
+there is, or, none new, returns the previous one as DS_HELD (an underrun, counted); a scan
+older than ``max_age_us`` (a stalled pacer: its scans' times fall behind) is DS_NO_DATA
+(stale); a failed buffer call (an overrun ended the command) is DS_SENSOR_ERROR. Scans of
+slots the loop had no tick for are dropped and counted (I_SKIPPED).
 Software-timed, the sample time is the midpoint of the tick's comedi_do_insnlist; on
 Ethernet it is the frame's measuring instant from its counter (the parser's on-time
 clock PS_CLOCK_NS + seq x period, minus the configured sensor latency); RS422 gives -1
@@ -62,7 +63,6 @@ from drivers.ild_stream import (
     PS_REPEAT_RUN,
     PS_SEQ,
     PS_VALUE_ERROR,
-    PS_VALUE_LATE_NS,
     PS_VALUE_NM,
     PS_VALUE_NS,
     stream_poll,
@@ -72,7 +72,7 @@ from rtctl.kernels.jit import io_kernel
 from rtctl.kernels.layout import DS_HELD, DS_NO_DATA, DS_OK, DS_SENSOR_ERROR, DS_WRITE_FAILED
 from rtctl.kernels.rawmem import peek_u16, peek_u32, poke_u32
 
-__all__ = ["rig_kernels"]
+__all__ = ["rig_kernels", "scan_clock_kernel"]
 
 # fstate: scaling and limits (float64).
 F_AO_SCALE = 0  # DAC codes per actuator volt
@@ -155,6 +155,8 @@ I_LAT_SUM_NS = 56
 I_LAT_COUNT = 57
 I_LAT_MAX_NS = 58
 I_MARGIN_NS = 59  # hardware timing: a slot starts this long after its scan (scan_margin_us)
+I_SCAN_OFFSET = 60  # slot s's scan is s + this (measured by the reads: scan_position)
+I_HELD = 61  # reads that found no new scan and returned the previous one (DS_HELD)
 I_HEADER = 64
 
 
@@ -257,8 +259,11 @@ def _ethernet_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     if ps[PS_REPEAT_RUN] > 0:  # frames arrive but their counter stands still
         is_[I_REPEATED] += 1
         return fs[F_LAST_Y], DS_NO_DATA
-    # since it arrived, plus how late it arrived (a frame that waited in a backlog)
-    if not _fresh(is_, ps[PS_VALUE_NS] - ps[PS_VALUE_LATE_NS]):
+    # The value's age is its sample's: since its measuring instant (the on-time arrival
+    # by its counter, less the sensor's latency), as the sample time the loop gets; a
+    # frame that waited in a backlog is as old as its counter says.
+    sample_ns = _frame_time(is_, ps)
+    if not _fresh(is_, sample_ns):
         return fs[F_LAST_Y], DS_NO_DATA
     if ps[PS_VALUE_ERROR] != 0:
         is_[I_ERROR_VALUES] += 1
@@ -266,7 +271,7 @@ def _ethernet_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
     y, status = _from_distance(fs, is_, ps[PS_VALUE_NM] * 1e-9)
     if status == DS_OK and ps[PS_NEW] == 0:  # the value an earlier read returned
         status = DS_HELD
-    is_[I_SAMPLE_NS] = _frame_time(is_, ps)
+    is_[I_SAMPLE_NS] = sample_ns
     ps[PS_NEW] = 0
     return y, status
 
@@ -294,6 +299,66 @@ def _rs422_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
 
 
 _KERNELS: dict[int, tuple[Any, Any]] = {}
+_CLOCKS: dict[int, Any] = {}
+
+
+def scan_clock_kernel(buffer_contents: Any) -> Any:
+    """``scan_clock(dev, sub, scan_bytes, period_ns, window_ns) -> (t_ns, n)``, compiled:
+    the time scan 0 entered the buffer, measured by polling comedi_get_buffer_contents in
+    a tight loop for ``window_ns`` (from the first scan on; 100 ms at most for it).
+
+    Each poll that finds one more scan than the one before brackets that scan's arrival
+    between the two polls; the midpoint of the two polls' midpoints, less (scans - 1)
+    periods, is one estimate of scan 0's arrival, and the mean over the window's
+    arrivals (about window / period of them) is the result, n the arrivals it averaged
+    (0: no scan came). Polls a few hundred ns apart put each estimate within about one
+    poll of the truth, and the mean much closer: issue 14's per-period error is about
+    0.035 um per microsecond of sample-time error at 20 um and 2500 rad/s, so a Python
+    poll loop (1-2 us a poll, and the smallest bound of them, which errs late) was not
+    good enough. The arrival is the scan's conversion plus the delivery (the interrupt;
+    on the emulator nothing)."""
+    key = id(buffer_contents)
+    if key in _CLOCKS:
+        return _CLOCKS[key]
+
+    @io_kernel
+    def scan_clock(
+        dev: int, sub: int, scan_bytes: int, period_ns: int, window_ns: int
+    ) -> tuple[int, int]:
+        sub32 = np.uint32(sub)
+        a_prev = now_ns()
+        n_prev = buffer_contents(dev, sub32)
+        b_prev = now_ns()
+        if n_prev < 0:
+            return 0, 0
+        first_deadline = b_prev + 100_000_000
+        end = -1
+        base = 0
+        total = 0
+        count = 0
+        while True:
+            a = now_ns()
+            n = buffer_contents(dev, sub32)
+            b = now_ns()
+            if n < 0:
+                break
+            if n // scan_bytes == n_prev // scan_bytes + 1:
+                mid = (a_prev + b_prev + a + b) // 4
+                est = mid - (n // scan_bytes - 1) * period_ns
+                if count == 0:
+                    base = est
+                    end = b + window_ns
+                total += est - base
+                count += 1
+            n_prev, a_prev, b_prev = n, a, b
+            if (end >= 0 and b > end) or (count == 0 and b > first_deadline):
+                break
+        if count == 0:
+            return 0, 0
+        return base + total // count, count
+
+    _CLOCKS[key] = scan_clock
+    return scan_clock
 
 
 def rig_kernels(
@@ -331,35 +396,57 @@ def rig_kernels(
         return math.nan, DS_SENSOR_ERROR
 
     @io_kernel
-    def scan_position(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
-        """The scan of this tick's slot, its time in I_SAMPLE_NS. The slot's scan is the
-        newest one converted at least half of I_MARGIN_NS ago (the loop starts its slots that
-        long after their scans): a tick that runs late takes its own slot's scan, not
-        the next slot's, which stays in the buffer for the next tick."""
+    def held_scan(fs: np.ndarray, is_: np.ndarray) -> tuple[float, int]:
+        """No new scan for this read: the previous one again (DS_HELD, its own time), while
+        it is fresh; a scan older than I_MAX_AGE_NS (a stalled pacer) is DS_NO_DATA."""
+        is_[I_UNDERRUNS] += 1
+        if is_[I_STARTED] == 0 or not _fresh(is_, is_[I_SAMPLE_NS]):
+            return fs[F_LAST_Y], DS_NO_DATA
+        is_[I_HELD] += 1
+        return fs[F_LAST_Y], DS_HELD
+
+    @io_kernel
+    def scan_position(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int]:
+        """The scan of this tick's slot, its time in I_SAMPLE_NS.
+
+        Slot s's scan is s + I_SCAN_OFFSET. The offset is measured at each read from the
+        clock, as the newest scan converted at least half of I_MARGIN_NS ago minus the
+        slot, and the smallest such figure is kept: the loop starts its slots I_MARGIN_NS
+        after their scans, so a read on time gives the true offset and a late one (by
+        more than the period less half the margin) one more, never less. So a tick that
+        runs late still takes its own slot's scan, not the next slot's (which the next
+        tick would then miss), and skipped slots drop their scans (counted, I_SKIPPED).
+        The slot's scan not in the buffer yet: spin up to I_WAIT_NS for it, then take the
+        newest scan there is (an underrun, I_UNDERRUNS); none new at all: the previous
+        scan again, DS_HELD while fresh (held_scan)."""
         dev, sub, scan = is_[I_DEV], is_[I_AI_SUB], is_[I_SCAN_BYTES]
         period, first = is_[I_PERIOD_NS], is_[I_NEXT_SCAN]
-        # half the margin: a tick a little early (or t0 a little off) still finds its own
         due = now_ns() - is_[I_T0_NS] - is_[I_SCAN_MID_NS] - is_[I_MARGIN_NS] // 2
-        want = due // period  # floor (negative before scan 0's margin)
-        if want < first:  # this slot's scan was taken already: nothing new for it
-            is_[I_UNDERRUNS] += 1
-            return fs[F_LAST_Y], DS_NO_DATA
-        need = (want - first + 1) * scan
+        offset = due // period - slot  # floor: the true offset, or more for a late read
+        if is_[I_STARTED] == 0 or offset < is_[I_SCAN_OFFSET]:
+            is_[I_SCAN_OFFSET] = offset
+        want = slot + is_[I_SCAN_OFFSET]
+        if want < first:  # an earlier tick took this slot's scan (the offset was high)
+            return held_scan(fs, is_)
         n = buffer_contents(dev, np.uint32(sub))
-        if n < need:  # the scan is late (its interrupt): wait a little for it
+        if 0 <= n < (want - first + 1) * scan:  # not in yet (its interrupt): wait a little
             deadline = now_ns() + is_[I_WAIT_NS]
-            while n < need and n >= 0 and now_ns() < deadline:
+            while 0 <= n < (want - first + 1) * scan and now_ns() < deadline:
                 n = buffer_contents(dev, np.uint32(sub))
-            if n < 0:
-                return buffer_failed(is_)
-            if n < need:
-                is_[I_UNDERRUNS] += 1
-                return fs[F_LAST_Y], DS_NO_DATA
+        if n < 0:
+            return buffer_failed(is_)
+        newest = first + n // scan - 1
+        if newest < want:
+            if newest < first:  # nothing new at all
+                return held_scan(fs, is_)
+            is_[I_UNDERRUNS] += 1  # late: the newest there is, not the slot's
+            want = newest
         if is_[I_STARTED] != 0:
             is_[I_SKIPPED] += want - first  # scans of slots the loop had no tick for
         else:
             is_[I_STARTED] = 1
             is_[I_BACKLOG] = want - first
+        need = (want - first + 1) * scan
         off = (is_[I_RING_OFF] + (want - first) * scan) % is_[I_RING_BYTES]
         y, status = _scan_position(fs, is_, off)
         if mark_buffer_read(dev, np.uint32(sub), np.uint32(need)) < 0:
@@ -382,7 +469,7 @@ def rig_kernels(
         if is_[I_READ_N] > 0 and not call(is_, is_[I_READ_LIST], is_[I_READ_N]):
             return math.nan, DS_SENSOR_ERROR, -1
         if is_[I_HW] != 0:
-            y, status = scan_position(fs, is_)
+            y, status = scan_position(fs, is_, slot)
         elif is_[I_ETHERNET] != 0:
             y, status = _ethernet_position(fs, is_)
         elif is_[I_RS422] != 0:

@@ -106,7 +106,9 @@
  *   realtime clock; the emulated time_s on the virtual clock; the last slot edge on the
  *   slots clock), out[1] = x_m, out[2] = v_m_s, read together under the device's mutex.
  *   It does not advance the beam. 0, or -1 with EINVAL (errno and comedi_errno) for a bad
- *   handle or NULL out.
+ *   handle or NULL out. rtctl_emu_snapshot_now(dev, out[3]): the same after bringing the
+ *   beam (and a running command) up to now on the realtime clock (for the laser emulator:
+ *   a beam moves between the host's calls).
  *
  * LOCKS: comedi_lock/comedi_unlock take an open-file-description byte lock on the device
  * file (one byte per subdevice): a second handle's lock fails with EBUSY, as the kernel's
@@ -163,6 +165,7 @@
 double rtctl_emu_get(comedi_t *it, const char *key);
 int rtctl_emu_set(comedi_t *it, const char *key, double value);
 int rtctl_emu_snapshot(comedi_t *it, double out[3]);
+int rtctl_emu_snapshot_now(comedi_t *it, double out[3]);
 
 #define EMU_MAGIC 0x72746365u /* tells a live handle from a closed or foreign one */
 #define MAX_SUBDEVS 5
@@ -2194,6 +2197,28 @@ int rtctl_emu_set(comedi_t *it, const char *key, double value)
 	ret = set_locked(it, key, value);
 	pthread_mutex_unlock(&it->lock);
 	return ret;
+}
+
+/* The beam now, for a sensor emulator: as rtctl_emu_snapshot, but on the realtime clock
+ * the beam (and a running command) is first brought up to now with the AO held, as a
+ * real beam moves whether or not the host calls the card. (rtctl_emu_snapshot's state is
+ * the last call's: extrapolated by a laser emulator over a loop's stall of a few ms, it
+ * read hundreds of um off the beam.) Other clocks: rtctl_emu_snapshot's answer. */
+int rtctl_emu_snapshot_now(comedi_t *it, double out[3])
+{
+	if (!valid_dev(it) || out == NULL) {
+		errno = EINVAL;
+		return fail(EINVAL);
+	}
+	if (it->virtual_clock == CLOCK_REALTIME_) {
+		pthread_mutex_lock(&it->lock);
+		if (it->as.busy)
+			async_advance(it, now_ns());
+		else
+			beam_to(it, now_ns());
+		pthread_mutex_unlock(&it->lock);
+	}
+	return rtctl_emu_snapshot(it, out);
 }
 
 int rtctl_emu_snapshot(comedi_t *it, double out[3])

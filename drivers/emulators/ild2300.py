@@ -33,6 +33,14 @@ then, and the rest follow at the new rate. A client that stops reading fills the
 buffer: the C sender's send fails (EAGAIN) and the client is dropped (there is no
 back-pressure). :meth:`sender_stats` reports the connection's lateness and when its first
 value was measured.
+
+For a closed loop over it (tests/test_rig_ethernet_loop.py): take the comedi emulator's
+``rtctl_emu_snapshot_now`` as the Snapshot function (the beam brought up to each value's
+instant; ``rtctl_emu_snapshot`` is the card's last-call state, which the sender
+extrapolates linearly: hundreds of um off after a loop stall of a few ms), and
+``rt_priority`` > 0 where the process may: unprivileged beside a spinning loop on 2 cores
+the sender's sends were up to ms late. A rig driver that connects at open and then
+compiles for minutes is dropped (EAGAIN); drivers.rig reconnects at arm.
 """
 
 from __future__ import annotations
