@@ -21,7 +21,8 @@ beside ``rtctl.errors`` (the one exception tree), ``rtctl.schema`` and ``rtctl.c
 ``rtctl.protocol``. Backends (``drivers``, or any
 package's ``rtctl.drivers`` entry points) implement ``rtctl.driver`` from outside.
 
-The names below, the physics core's public API, are imported on first use (PEP 562), so
+The names below, the physics core's public API and the daemon's client API (``Client``,
+``Subscriber``: docs/api.md), are imported on first use (PEP 562), so
 ``import rtctl`` and the modules that only talk to a running daemon (``rtctl.client``,
 ``rtctl status``) never load numba. The version is declared once, in pyproject.toml, and
 read from the installed metadata (``rtctl.__version__``, on first use).
@@ -34,6 +35,13 @@ from typing import TYPE_CHECKING, Any
 
 # public name -> the module that defines it
 _EXPORTS = {
+    "Client": "rtctl.client",
+    "Mode": "rtctl.protocol.codes",
+    "Subscriber": "rtctl.protocol.telemetry",  # numpy: loaded on first use only
+    "TelemetryBatch": "rtctl.protocol.telemetry",
+    "CommandError": "rtctl.errors",
+    "ServiceUnavailableError": "rtctl.errors",
+    "TelemetryError": "rtctl.errors",
     "ConfigError": "rtctl.errors",
     "RtctlError": "rtctl.errors",
     "SimulationError": "rtctl.errors",
@@ -56,19 +64,26 @@ _EXPORTS = {
 }
 
 __all__ = [
+    "Client",
+    "CommandError",
     "ConfigError",
     "DisturbanceConfig",
     "Metrics",
     "Mismatch",
     "ModalModel",
+    "Mode",
     "ModelConfig",
     "RtctlConfig",
     "RtctlError",
     "SensorConfig",
+    "ServiceUnavailableError",
     "SimConfig",
     "SimResult",
     "SimulationError",
     "SineComponent",
+    "Subscriber",
+    "TelemetryBatch",
+    "TelemetryError",
     "Trajectory",
     "__version__",
     "load_config",
@@ -80,13 +95,23 @@ __all__ = [
 
 if TYPE_CHECKING:
     __version__: str
+    from rtctl.client import Client
     from rtctl.config import ModelConfig, RtctlConfig, load_config, load_model
-    from rtctl.errors import ConfigError, RtctlError, SimulationError
+    from rtctl.errors import (
+        CommandError,
+        ConfigError,
+        RtctlError,
+        ServiceUnavailableError,
+        SimulationError,
+        TelemetryError,
+    )
     from rtctl.physics.metrics import Metrics
     from rtctl.physics.mismatch import Mismatch, mismatched_plant
     from rtctl.physics.model import ModalModel, modal_model
     from rtctl.physics.reference import SineComponent, Trajectory
     from rtctl.physics.sim import DisturbanceConfig, SensorConfig, SimConfig, SimResult, simulate
+    from rtctl.protocol.codes import Mode
+    from rtctl.protocol.telemetry import Subscriber, TelemetryBatch
 
 
 def _version() -> str:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from typing import Any
+from typing import Any, TypedDict, cast
 
 import zmq
 
@@ -46,12 +46,70 @@ __all__ = [
     "MAX_STALE_REPLIES",
     "READ_ONLY_COMMANDS",
     "Client",
+    "LoopState",
+    "ParamInfo",
+    "PingResult",
+    "StatusResult",
+    "TripInfo",
     "check_request",
 ]
 
 DEFAULT_MAX_MESSAGE_BYTES = 1 << 20  # the daemon's default [service] max_message_bytes
 MAX_STALE_REPLIES = 100
 READ_ONLY_COMMANDS = frozenset({"ping", "status", "config"})
+
+
+# -- typed results (docs/protocol.md; the wire is unchanged: these only name its fields) --
+class PingResult(TypedDict):
+    """``ping``'s result."""
+
+    pong: bool
+    protocol: int
+    version: str
+
+
+class TripInfo(TypedDict):
+    """``status.trip``: value, limit and unit are None while untripped."""
+
+    reason: str
+    tick: int
+    value: float | None
+    limit: float | None
+    unit: str | None
+
+
+class ParamInfo(TypedDict):
+    """``status.param``: the last parameter set the loop took, and the tick it took it."""
+
+    seq: int
+    tick: int
+
+
+class StatusResult(TypedDict):
+    """``status``'s result (docs/protocol.md, "The status reply")."""
+
+    state: str
+    mode: str
+    armed: bool
+    tick: int
+    trip: TripInfo
+    param: ParamInfo
+    stats: dict[str, float]
+    trajectory: dict[str, Any]
+    gains: dict[str, Any]
+    realtime: list[dict[str, Any]]
+    driver: str
+    driver_health: dict[str, Any]
+
+
+class LoopState(TypedDict):
+    """``result["loop"]`` of every change: the loop once the change was taken."""
+
+    state: str
+    mode: str
+    armed: bool
+    trip: dict[str, Any]
+    output_follows: bool
 
 
 def check_request(cmd: str, args: dict[str, Any]) -> None:
@@ -69,7 +127,12 @@ def check_request(cmd: str, args: dict[str, Any]) -> None:
 
 
 class Client(Closeable):
-    """One connection (a DEALER socket, so a lost reply never wedges it)."""
+    """One connection (a DEALER socket, so a lost reply never wedges it).
+
+    ``endpoint`` None connects to the default (``cmd.sock`` in the runtime directory:
+    $RTCTL_RUNTIME_DIR, $RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/rtctl or /tmp/rtctl-$UID).
+    ``last_tick`` is the tick the last call's reply carried.
+    """
 
     def __init__(
         self,
@@ -188,11 +251,13 @@ class Client(Closeable):
         return result
 
     # -- the commands -------------------------------------------------------------------
-    def ping(self) -> dict[str, Any]:
-        return self.call("ping")
+    def ping(self) -> PingResult:
+        """Whether the daemon answers, and its protocol and package versions."""
+        return cast(PingResult, self.call("ping"))
 
-    def status(self) -> dict[str, Any]:
-        return self.call("status")
+    def status(self) -> StatusResult:
+        """The loop's state, trip, statistics, trajectory, gains and driver."""
+        return cast(StatusResult, self.call("status"))
 
     def config(self) -> dict[str, Any]:
         """The daemon's whole configuration (the ``config`` command's ``config`` field)."""
@@ -200,12 +265,16 @@ class Client(Closeable):
         return result
 
     def set_trajectory(self, **trajectory: Any) -> dict[str, Any]:
+        """A new position reference (``kind`` required; optional ``blend_s``), blended in;
+        result ``trajectory``, ``loop`` and maybe ``warning`` (or ``unchanged``)."""
         return self.call("set_trajectory", **trajectory)
 
     def set_gains(self, **gains: Any) -> dict[str, Any]:
+        """New controller gains (any subset); result ``gains``, ``loop``."""
         return self.call("set_gains", **gains)
 
     def set_voltage(self, **wave: Any) -> dict[str, Any]:
+        """The open-loop voltage reference (``kind`` required); result ``voltage``, ``loop``."""
         return self.call("set_voltage", **wave)
 
     def set_mode(self, mode: str | Mode) -> dict[str, Any]:
@@ -216,16 +285,21 @@ class Client(Closeable):
         return self.call("set_mode", mode=mode)
 
     def arm(self) -> dict[str, Any]:
+        """Allow the loop to drive the output; result ``loop``."""
         return self.call("arm")
 
     def disarm(self) -> dict[str, Any]:
+        """Hold the output at its safe value; result ``loop``."""
         return self.call("disarm")
 
     def clear_trip(self) -> dict[str, Any]:
+        """Leave the tripped state (re-trips at once if the fault persists)."""
         return self.call("clear_trip")
 
     def reset_stats(self) -> dict[str, Any]:
+        """Zero the timing statistics and histograms."""
         return self.call("reset_stats")
 
     def safe_off(self) -> dict[str, Any]:
+        """Mode off and disarm, in one change."""
         return self.call("safe_off")

@@ -259,11 +259,11 @@ def test_the_flags_the_compiled_loop_writes_unpack_into_what_it_did(
         rows = _rows_after(engine, int(client.last_tick or 0) + 1)
         assert rows.shape[0] > 0
         batch = decode_batch(encode_batch(rows))  # the way a subscriber reads them
-        assert set(batch.mode().tolist()) == {mode}, mode
-        assert set(batch.armed().tolist()) == {armed}
-        assert set(batch.trip_reason().tolist()) == {codes.Trip.NONE}
-        assert set(batch.driver_status().tolist()) <= {int(s) for s in codes.DriverStatus}
-        assert not np.any(batch.control_flags() & ~int(sum(codes.Flag)))
+        assert set(batch.mode.tolist()) == {mode}, mode
+        assert set(batch.armed.tolist()) == {armed}
+        assert set(batch.trip_reason.tolist()) == {codes.Trip.NONE}
+        assert set(batch.driver_status.tolist()) <= {int(s) for s in codes.DriverStatus}
+        assert not np.any(batch.control_flags & ~int(sum(codes.Flag)))
         last = codes.unpack_flags(int(batch.flags[-1]))
         st = client.status()
         assert (codes.mode_name(last.mode), last.armed) == (st["mode"], st["armed"])

@@ -76,11 +76,11 @@ def test_flags_word_round_trips_through_the_wire_codec() -> None:
     rows[:, TEL_SEQ] = [7, 8, 9]
     rows[:, TEL_FLAGS] = words
     batch = decode_batch(encode_batch(rows))
-    assert list(batch.mode()) == [2, 1, 0]
-    assert list(batch.trip_reason()) == [0, 9, 6]
-    assert list(batch.driver_status()) == [0, 4, 3]
-    assert list(batch.control_flags()) == [4, 4, 4]
-    assert list(batch.armed()) == [True, False, True]
+    assert list(batch.mode) == [2, 1, 0]
+    assert list(batch.trip_reason) == [0, 9, 6]
+    assert list(batch.driver_status) == [0, 4, 3]
+    assert list(batch.control_flags) == [4, 4, 4]
+    assert list(batch.armed) == [True, False, True]
     assert [codes.unpack_flags(w) for w in words][1] == (4, 4, 9, 1, False)
     assert codes.mode_name(2) == "closed_loop" and codes.trip_name(9) == "predicted position"
     assert codes.mode_code("open_loop") is codes.Mode.OPEN_LOOP

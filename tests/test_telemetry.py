@@ -131,11 +131,11 @@ def test_flags_unpack_into_their_fields() -> None:
     rows = ring_rows(0, 4)
     rows[2, COLUMN_INDEX["flags"]] = TRIP_POSITION << 16
     batch = decode_batch(encode_batch(rows))
-    assert batch.control_flags().tolist() == [F_CLAMPED, F_CLAMPED, 0, F_CLAMPED]
-    assert batch.driver_status().tolist() == [DS_NO_DATA, DS_NO_DATA, 0, DS_NO_DATA]
-    assert batch.trip_reason().tolist() == [0, 0, TRIP_POSITION, 0]
-    assert batch.mode().tolist() == [MODE_CLOSED_LOOP, MODE_CLOSED_LOOP, 0, MODE_CLOSED_LOOP]
-    assert batch.armed().tolist() == [True, True, False, True]
+    assert batch.control_flags.tolist() == [F_CLAMPED, F_CLAMPED, 0, F_CLAMPED]
+    assert batch.driver_status.tolist() == [DS_NO_DATA, DS_NO_DATA, 0, DS_NO_DATA]
+    assert batch.trip_reason.tolist() == [0, 0, TRIP_POSITION, 0]
+    assert batch.mode.tolist() == [MODE_CLOSED_LOOP, MODE_CLOSED_LOOP, 0, MODE_CLOSED_LOOP]
+    assert batch.armed.tolist() == [True, True, False, True]
     f = unpack_flags(FLAGS)
     assert (f.control, f.status, f.trip, f.mode, f.armed) == (
         F_CLAMPED,

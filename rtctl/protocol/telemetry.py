@@ -25,7 +25,7 @@ import numpy as np
 import zmq
 
 from rtctl.closing import Closeable
-from rtctl.errors import TelemetryError
+from rtctl.errors import ConfigError, TelemetryError
 from rtctl.kernels.layout import TEL_SEQ, TEL_SIZE
 from rtctl.protocol.codec import (
     decode_event,
@@ -67,6 +67,7 @@ __all__ = [
     "Subscriber",
     "TelemetryBatch",
     "TelemetryError",
+    "concat_batches",
     "decode_batch",
     "decode_message",
     "default_endpoint",
@@ -138,25 +139,36 @@ class TelemetryBatch:
     def flags(self) -> np.ndarray:
         return self.columns["flags"]
 
+    # The flags word's fields, decoded per row: properties like the columns themselves.
+    @property
     def control_flags(self) -> np.ndarray:
         """Flag bits of every row (bad sample, bad state, clamped, slewed)."""
         return np.asarray(flags_control(self.flags))
 
+    @property
     def driver_status(self) -> np.ndarray:
-        """DriverStatus of every row."""
+        """DriverStatus code of every row (0: ok)."""
         return np.asarray(flags_status(self.flags))
 
+    @property
     def trip_reason(self) -> np.ndarray:
-        """Trip of every row (0: not tripped); names in TRIP_NAMES."""
+        """Trip code of every row (0: not tripped); names in TRIP_NAMES."""
         return np.asarray(flags_trip(self.flags))
 
+    @property
     def mode(self) -> np.ndarray:
-        """Mode of every row."""
+        """Mode code of every row (0 off, 1 open_loop, 2 closed_loop)."""
         return np.asarray(flags_mode(self.flags))
 
+    @property
     def armed(self) -> np.ndarray:
         """True where the loop was armed."""
         return np.asarray(flags_armed(self.flags), dtype=bool)
+
+    @property
+    def last_seq(self) -> int:
+        """The tick of the batch's last row (seq0 - 1 for an empty batch)."""
+        return self.seq0 + self.n - 1 if self.n == 0 else int(self.seq[-1])
 
     def rows(self) -> np.ndarray:
         """The batch as float64 ring rows (n, TEL_SIZE), the layout the engine writes."""
@@ -164,6 +176,16 @@ class TelemetryBatch:
         for name, idx in COLUMN_INDEX.items():
             out[:, idx] = self.columns[name]
         return out
+
+
+def concat_batches(batches: Iterable[TelemetryBatch]) -> TelemetryBatch:
+    """One batch holding the rows of ``batches`` in order (a recorded window); gaps stay
+    visible in ``seq``. TelemetryError for no batches at all."""
+    parts = [b for b in batches if b.n]
+    if not parts:
+        raise TelemetryError("concat_batches: no rows to join")
+    columns = {name: np.concatenate([b.columns[name] for b in parts]) for name in COLUMNS}
+    return TelemetryBatch(seq0=parts[0].seq0, n=sum(b.n for b in parts), columns=columns)
 
 
 def encode_batch(rows: np.ndarray) -> bytes:
@@ -299,7 +321,9 @@ Message = tuple[str, TelemetryBatch | dict[str, Any]]
 class Subscriber(Closeable):
     """A SUB socket on the daemon's telemetry, decoding and gap-counting what it receives.
 
-    Use as a context manager. PUB/SUB has a slow-joiner window: messages published before
+    ``endpoint`` None connects to :func:`telemetry_endpoint`'s default ($RTCTL_TELEMETRY,
+    else ``telemetry.sock`` in the runtime directory), the daemon a bare ``rtctl serve``
+    binds. Use as a context manager. PUB/SUB has a slow-joiner window: messages published before
     the connection completes are never seen; ``gaps`` counts only what went missing after
     the first batch. Meant for one publisher per topic (seq numbers are per daemon).
     """
@@ -327,8 +351,7 @@ class Subscriber(Closeable):
         self.received: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.rows: dict[str, int] = dict.fromkeys(BATCH_TOPICS, 0)
         self.closed = False
-        if endpoint is not None:
-            self.connect(endpoint)
+        self.connect(telemetry_endpoint(endpoint))
 
     def connect(self, endpoint: str) -> None:
         """Connect to a publisher (returns at once; ZMQ completes the connection, and
@@ -392,6 +415,51 @@ class Subscriber(Closeable):
                 self._trackers[topic].update(decoded.seq)
                 self.rows[topic] += decoded.n
             return topic, decoded
+
+    def next_batch(self, timeout_s: float, topic: str = "samples") -> TelemetryBatch:
+        """The next ``topic`` batch (other messages are skipped); TelemetryError naming the
+        endpoint if none comes within ``timeout_s``."""
+        if topic not in BATCH_TOPICS or topic not in self.topics:
+            raise TelemetryError(
+                f"topic {topic!r}: not a subscribed batch topic; subscribed {list(self.topics)}"
+            )
+        deadline = time.monotonic() + timeout_s
+        while True:
+            msg = self.recv(max(0.0, deadline - time.monotonic()))
+            if msg is None:
+                raise TelemetryError(
+                    f"no {topic!r} telemetry from {', '.join(self.endpoints)} within "
+                    f"{timeout_s:g} s (is the daemon running?)"
+                )
+            if msg[0] == topic and isinstance(msg[1], TelemetryBatch):
+                return msg[1]
+
+    def wait_for_tick(self, tick: int, timeout_s: float, topic: str = "samples") -> TelemetryBatch:
+        """The first ``topic`` batch that reaches loop tick ``tick`` (its last seq >= tick):
+        waits on the telemetry itself, never by sleeping. TelemetryError after
+        ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            batch = self.next_batch(max(0.0, deadline - time.monotonic()), topic)
+            if batch.n and batch.last_seq >= tick:
+                return batch
+
+    def record(self, ticks: int, timeout_s: float, topic: str = "samples") -> TelemetryBatch:
+        """A window of at least ``ticks`` consecutive-in-time rows of ``topic``, from the
+        next batch on, joined into one batch (gaps, if any, show in its ``seq``).
+        TelemetryError after ``timeout_s``; ConfigError for ``ticks`` < 1."""
+        if ticks < 1:
+            raise ConfigError("ticks", f"expected an integer >= 1, got {ticks}")
+        deadline = time.monotonic() + timeout_s
+        batches: list[TelemetryBatch] = []
+        rows = 0
+        while rows < ticks:
+            batch = self.next_batch(max(0.0, deadline - time.monotonic()), topic)
+            batches.append(batch)
+            rows += batch.n
+        joined = concat_batches(batches)
+        columns = {name: col[:ticks] for name, col in joined.columns.items()}
+        return TelemetryBatch(seq0=joined.seq0, n=ticks, columns=columns)
 
     def close(self) -> None:
         if not self.closed:
