@@ -114,7 +114,7 @@ def _capability(bit: int, status_file: Path = Path("/proc/self/status")) -> bool
     except OSError:
         return False
     match = re.search(r"^CapEff:\s*([0-9a-fA-F]+)", text, re.M)
-    return bool(match) and bool(int(match.group(1), 16) >> bit & 1)
+    return match is not None and bool(int(match.group(1), 16) >> bit & 1)
 
 
 _CAP_IPC_LOCK = 14
