@@ -9,6 +9,10 @@ and cyclictest at the same interval, policy and priority. Both measure the wake-
 the intended time; both skip the periods a late wake-up overran. Prints per-round and
 combined figures, the ratios rtctl/cyclictest against the 1.2x targets, and for rtctl its
 compute time, telemetry and tracking. Exit 0 even when a target is missed: a measurement.
+
+The first line is ``rtctl jitter``'s verdict (rtctl.engine.verdict): the default
+configuration's overrun rules replayed over the "rtctl" runs, which ran with them off.
+The progress lines are printed after it, so they come at the end of the run.
 """
 
 from __future__ import annotations
@@ -36,8 +40,9 @@ from rtctl.config import RtctlConfig
 from rtctl.engine.engine import COMPUTE_BIN_NS, LATE_BIN_NS, Engine
 from rtctl.engine.loopstats import histogram_quantile_ns
 from rtctl.engine.runner import RunReport, run_paced
+from rtctl.engine.verdict import Replay, TripRules, replay_trips, verdict_line
 from rtctl.errors import RtctlError
-from rtctl.kernels.layout import TEL_LATE_NS, TEL_SLOT, TEL_T, TEL_XD, TEL_Y
+from rtctl.kernels.layout import TEL_LATE_NS, TEL_SEQ, TEL_SLOT, TEL_T, TEL_XD, TEL_Y
 from rtctl.physics.metrics import SETTLE_S
 from rtctl.physics.reference import Trajectory
 from rtctl.physics.sim import SimConfig, json_safe, simulate
@@ -193,6 +198,7 @@ class RtctlRun:
     report: RunReport
     error_m: np.ndarray  # y - xd after the ramp and settling, every tick
     stall_s: np.ndarray  # intended deadline of each stall's first late wake-up
+    replay: Replay  # the default configuration's overrun rules over this run's ticks
 
 
 def bench_config(spin_margin_us: float | None) -> RtctlConfig:
@@ -231,7 +237,32 @@ def run_rtctl(cfg: RtctlConfig, rt: RealtimeConfig, seconds: float) -> RtctlRun:
     keep = steady & np.isfinite(rows[:, TEL_XD])
     error = rows[keep, TEL_Y] - rows[keep, TEL_XD]
     stalls = stall_times(rows, round(1e9 / cfg.loop.rate_hz))
-    return RtctlRun(hist, eng.hist_compute.copy(), report, error, stalls)
+    rules = TripRules.from_config(RtctlConfig())
+    late_ns, compute_ns = rows[:, TEL_LATE_NS], st.compute_p50_us * 1e3
+    replay = replay_trips(rules, rows[:, TEL_SEQ], late_ns, compute_ns)
+    return RtctlRun(hist, eng.hist_compute.copy(), report, error, stalls, replay)
+
+
+def combined_replay(runs: list[RtctlRun]) -> Replay:
+    """The rounds' replays as one: each round is a fresh loop, so trips add up."""
+    return Replay(
+        sum(r.replay.ticks for r in runs),
+        [t for r in runs for t in r.replay.trips],
+        max(r.replay.longest_miss_slots for r in runs),
+        max(r.replay.max_density for r in runs),
+        sum(r.replay.missed_ticks for r in runs),
+        sum(r.replay.skipped_slots for r in runs),
+    )
+
+
+def bench_verdict(b: Bench, c: dict[str, Any]) -> str:
+    """rtctl jitter's first line, for the default configuration's "rtctl" runs."""
+    base = RtctlConfig()
+    figs = c["figures"]
+    ct = figs["cyclictest"]["p99_us"] if "cyclictest" in figs else None
+    replay = combined_replay(b.rtctl_runs["rtctl"])
+    rules = TripRules.from_config(base)
+    return verdict_line(base.loop.rate_hz, rules, replay, b.seconds, figs["rtctl"]["p99_us"], ct)
 
 
 def _recurring(t: np.ndarray, lag_s: float) -> tuple[np.ndarray, int]:
@@ -457,7 +488,8 @@ def print_rtctl(name: str, s: dict[str, Any], period_us: int, offline_peak_pct: 
 
 NOTES = (
     "rtctl: default config, overrun trip disabled for the measurement (trip_consecutive_misses 0,"
-    " max_miss_fraction 1.0), sim driver, 20 um sin(2500 t), telemetry drained and kept",
+    " max_miss_fraction 1.0), sim driver, 20 um sin(2500 t), telemetry drained and kept; the"
+    " first line replays the default overrun rules over those ticks (rtctl.engine.verdict)",
     "lateness = wake-up time minus the intended time, for both; rtctl (hybrid) sleeps until "
     "spin_margin_us before the deadline, then spins, so its p50 is ~0; cyclictest and "
     "'rtctl sleep-only' (spin_margin_us 0) only sleep: compare those like for like, and the "
@@ -484,10 +516,10 @@ def main() -> int:
     period_us = round(1e6 / base.loop.rate_hz)
     exe = None if args.no_cyclictest else shutil.which("cyclictest")
     b = Bench(args.seconds, args.rounds, args.cpu, exe)
+    progress: list[str] = []  # printed after the verdict, which needs the whole run
 
     def say(text: str) -> None:
-        if not args.json:
-            print(text, flush=True)
+        progress.append(text)
 
     say(format_machine(info))
     say(f"cyclictest: {exe or 'not run' + ('' if args.no_cyclictest else ' (not installed)')}")
@@ -497,12 +529,20 @@ def main() -> int:
         measure(b, rt, period_us, say)
         offline = simulate(bench_config(None), TRAJ, SimConfig(seconds=0.1)).metrics
     except (BenchError, RtctlError, OSError, subprocess.SubprocessError) as exc:
+        if not args.json:
+            print("\n".join(progress))
         print(f"jitter: {exc}", file=sys.stderr)
         return 2
     c = comparison(b, period_us)
     first = b.rtctl_runs["rtctl"][0].report
+    verdict = bench_verdict(b, c)
+    replay = combined_replay(b.rtctl_runs["rtctl"])
     if args.json:
         doc = {
+            "verdict": verdict,
+            "would_trip": bool(replay.trips),
+            "trips_by_rule": replay.trips_by_rule(),
+            "longest_miss_slots": replay.longest_miss_slots,
             "machine": info,
             "notes": NOTES,
             "seconds": args.seconds,
@@ -518,6 +558,8 @@ def main() -> int:
         }
         print(json.dumps(json_safe(doc), indent=2, allow_nan=False))
     else:
+        print(verdict)
+        print("\n".join(progress))
         print_comparison(c, period_us, offline.peak_error_pct)
         print(f"\n(loop compiled in {first.compile_s:.1f} s before the first round)")
     return 0
