@@ -40,7 +40,7 @@ from rtctl.config import RtctlConfig
 from rtctl.engine.engine import COMPUTE_BIN_NS, LATE_BIN_NS, Engine
 from rtctl.engine.loopstats import histogram_quantile_ns
 from rtctl.engine.runner import RunReport, run_paced
-from rtctl.engine.verdict import Replay, TripRules, replay_trips, verdict_line
+from rtctl.engine.verdict import Replay, TripRules, reconcile, replay_trips, verdict_line
 from rtctl.errors import RtctlError
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_SEQ, TEL_SLOT, TEL_T, TEL_XD, TEL_Y
 from rtctl.physics.metrics import SETTLE_S
@@ -240,6 +240,7 @@ def run_rtctl(cfg: RtctlConfig, rt: RealtimeConfig, seconds: float) -> RtctlRun:
     rules = TripRules.from_config(RtctlConfig())
     late_ns, compute_ns = rows[:, TEL_LATE_NS], st.compute_p50_us * 1e3
     replay = replay_trips(rules, rows[:, TEL_SEQ], late_ns, compute_ns)
+    replay = reconcile(rules, replay, st.max_consecutive_missed, st.max_late_fraction)
     return RtctlRun(hist, eng.hist_compute.copy(), report, error, stalls, replay)
 
 

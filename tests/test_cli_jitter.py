@@ -12,7 +12,7 @@ import pytest
 
 from rtctl.cli import jitter
 from rtctl.config import NO_TIMING_TRIPS, RtctlConfig
-from rtctl.engine.verdict import Replay, TripRules, replay_trips, verdict_line
+from rtctl.engine.verdict import Replay, TripRules, reconcile, replay_trips, verdict_line
 from rtctl.errors import ConfigError
 from rtctl.kernels import layout
 from rtctl.schema import replace
@@ -185,6 +185,15 @@ def test_the_replay_longest_run_and_density_are_the_loops_counters() -> None:
     assert loop == [] and r.trips == []
     assert r.longest_miss_slots == st[layout.ST_MAX_CONSECUTIVE] > 200
     assert int(r.max_density * 1e6) == st[layout.ST_MAX_LATE_PPM]
+
+
+def test_the_loops_own_counters_add_a_trip_the_replay_missed() -> None:
+    r = reconcile(DEFAULT, Replay(1000, longest_miss_slots=199), 200, 0.3)
+    trips = [(t.tick, t.rule, t.value, t.limit) for t in r.trips]
+    assert trips == [(-1, "consecutive", 200.0, 200)]
+    r = reconcile(DEFAULT, Replay(1000), 150, 0.61)
+    assert [(t.rule, t.value) for t in r.trips] == [("density", 0.61)]
+    assert reconcile(DEFAULT, Replay(1000), 199, 0.6).trips == []
 
 
 def test_verdict_lines() -> None:

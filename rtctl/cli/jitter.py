@@ -163,14 +163,15 @@ def run_loop(cfg: RtctlConfig, rt: RealtimeConfig, seconds: float) -> tuple[RunR
 
 def judge(cfg: RtctlConfig, report: RunReport, rows: Any) -> tuple[TripRules, Replay]:
     """The configuration's rules replayed over the recorded ticks."""
-    from rtctl.engine.verdict import TripRules, replay_trips
+    from rtctl.engine.verdict import TripRules, reconcile, replay_trips
     from rtctl.kernels.layout import TEL_LATE_NS, TEL_SEQ
 
     rules = TripRules.from_config(cfg)
     if rows.size == 0:
         return rules, replay_trips(rules, np.zeros(0), np.zeros(0))
-    compute_ns = report.stats.compute_p50_us * 1e3
-    return rules, replay_trips(rules, rows[:, TEL_SEQ], rows[:, TEL_LATE_NS], compute_ns)
+    st = report.stats
+    replay = replay_trips(rules, rows[:, TEL_SEQ], rows[:, TEL_LATE_NS], st.compute_p50_us * 1e3)
+    return rules, reconcile(rules, replay, st.max_consecutive_missed, st.max_late_fraction)
 
 
 def rules_text(rules: TripRules, cfg: RtctlConfig) -> str:
@@ -267,7 +268,7 @@ def format_jitter(d: dict[str, Any], rules_desc: str) -> str:
     else:
         lines.append(f"  {d['cyclictest_note']}")
     lacks = "; ".join(d["realtime_lacks"]) or "nothing"
-    lines.append(f"  realtime lacks: {lacks}")
+    lines.append(f"  realtime {d['realtime']}: lacks {lacks}")
     lines.append(
         f"  telemetry: {d['telemetry_rows']} rows, {d['telemetry_gaps']} gaps, "
         f"{d['telemetry_dropped']} dropped (a tick not recorded counts as on time)"
@@ -293,6 +294,7 @@ def _cmd_jitter(args: argparse.Namespace) -> int:
     if not args.no_cyclictest:
         ct, note = run_cyclictest(rt, max(1, round(seconds * cfg.loop.rate_hz)), period_us)
     d = figures(cfg, seconds, report, rules, replay, ct, note)
+    d["realtime"] = "off (--no-realtime)" if args.no_realtime else "as configured ([realtime])"
     if args.json:
         print(json.dumps(json_safe(d), indent=2, allow_nan=False))
     else:

@@ -33,7 +33,15 @@ from rtctl.config import RtctlConfig
 from rtctl.engine.arrays import limits_array, timing_array
 from rtctl.kernels import layout
 
-__all__ = ["Replay", "Trip", "TripRules", "format_rate", "replay_trips", "verdict_line"]
+__all__ = [
+    "Replay",
+    "Trip",
+    "TripRules",
+    "format_rate",
+    "reconcile",
+    "replay_trips",
+    "verdict_line",
+]
 
 RULES = ("consecutive", "window", "density")
 
@@ -169,6 +177,21 @@ def replay_trips(
             state.clear()
         last_tick, prev_miss = t, t
     return out
+
+
+def reconcile(
+    rules: TripRules, r: Replay, loop_longest_slots: int, loop_max_density: float
+) -> Replay:
+    """Add one trip (tick -1: not located) when the replay found none but the loop's own
+    exact counters of the same run (run with no trip, so never cleared) crossed a limit:
+    the replay's one-compute-for-all can miss a tick's own late output."""
+    if r.trips:
+        return r
+    if 0 < rules.consecutive_slots <= loop_longest_slots:
+        r.trips.append(Trip(-1, "consecutive", float(loop_longest_slots), rules.consecutive_slots))
+    elif loop_max_density > rules.max_density:
+        r.trips.append(Trip(-1, "density", loop_max_density, rules.max_density))
+    return r
 
 
 def format_rate(rate_hz: float) -> str:
