@@ -50,7 +50,10 @@ def _lines(out: str) -> dict[str, str]:
 
 @pytest.fixture(autouse=True)
 def _own_runtime_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A runtime directory of the test's own, and no service user (whether user rtctl
+    exists on the test machine decides whether a venv in /root is a warning or a fail)."""
     monkeypatch.setenv("RTCTL_RUNTIME_DIR", str(tmp_path / "run"))
+    monkeypatch.setattr(dc, "_service_user_exists", lambda user: user == "root")
 
 
 def test_sim_example_can_run_and_lists_every_check(capsys: pytest.CaptureFixture[str]) -> None:

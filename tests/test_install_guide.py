@@ -17,6 +17,7 @@ from support import REPO
 
 from rtctl.cli import doctor
 from rtctl.config import load_config
+from rtctl.service import doctor_checks
 
 GUIDE = REPO / "docs" / "install.md"
 UNIT = REPO / "systemd" / "rtctl.service"
@@ -162,6 +163,8 @@ def test_the_guides_doctor_command_passes_on_the_sim_example(
     capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("RTCTL_RUNTIME_DIR", str(tmp_path / "run"))
+    # a developer's run: no service user yet, so a venv in /root is a warning (step 4)
+    monkeypatch.setattr(doctor_checks, "_service_user_exists", lambda user: False)
     (argv,) = [
         a
         for a in _commands()
