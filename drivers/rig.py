@@ -615,7 +615,10 @@ class RigDriver(Driver):
         """Write the safe value (0 V at the actuator) now, from Python."""
         if not self._opened or self._dev is None:
             raise DriverError(self.backend, "driver is not open", "call open() first")
-        code = int(dac_code(self.fstate, 0.0))
+        # The kernel's Python body: compiling it on a first call would hold the open
+        # card's previous output (a 1710's power-up 0 V: -5 V at the amplifier through
+        # its 5 V bias) for the seconds of the compile.
+        code = int(dac_code.py_func(self.fstate, 0.0))
         self.istate[I_PENDING] = code
         sub, chan, rng = self._ao
         self._dev.data_write(sub, chan, rng, AREF["ground"], code)
