@@ -7,13 +7,20 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from rtctl.errors import ServiceUnavailableError
+from rtctl.protocol.endpoints import ipc_path
 from rtctl.schema import replace, to_dict
 
 if TYPE_CHECKING:
     from rtctl.config import RtctlConfig
     from rtctl.rt.realtime import RealtimeConfig
 
-__all__ = ["SIM_OPTIONS", "apply_model_option", "realtime_option"]
+__all__ = ["SIM_OPTIONS", "START_HINT", "apply_model_option", "realtime_option", "require_socket"]
+
+START_HINT = (
+    "start the service with `systemctl start rtctl`, `rtctl serve --config FILE`, "
+    "or `make serve` in a checkout"
+)
 
 # CLI option -> dotted path inside {"config", "trajectory", "sim", "plant"}; "plant" options
 # change the simulated plant (the controller's model unless --plant or [plant] give one).
@@ -59,3 +66,13 @@ def realtime_option(cfg: RtctlConfig, args: argparse.Namespace) -> RealtimeConfi
     if args.cpu:
         rt = replace(rt, {"cpus": args.cpu}, "realtime")
     return rt
+
+
+def require_socket(endpoint: str) -> None:
+    """ServiceUnavailableError at once when an ``ipc://`` endpoint's socket file does not
+    exist: no daemon serves there, and waiting out a timeout would only hide why."""
+    path = ipc_path(endpoint)
+    if path is not None and not path.exists():
+        raise ServiceUnavailableError(
+            f"{path} does not exist: no rtctl daemon is serving {endpoint}; {START_HINT}"
+        )

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -20,7 +21,18 @@ from rtctl.cli import telemetry as cli_telemetry
 from rtctl.cli.common import SIM_OPTIONS
 from rtctl.errors import CommandError, ConfigError, RtctlError, ServiceUnavailableError
 
-__all__ = ["main"]
+__all__ = ["HANDLERS", "main"]
+
+_SIGPIPE_EXIT = 141  # 128 + SIGPIPE: what a shell reports for a writer whose reader left
+
+
+class _Parser(argparse.ArgumentParser):
+    """A parser that takes no option prefixes (``--amp`` for ``--amplitude-um``): a prefix
+    that is unique today means another option once one is added. Subparsers inherit it."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
 
 class _VersionAction(argparse.Action):
@@ -48,7 +60,7 @@ def _add_run_inputs(p: argparse.ArgumentParser, plant_help: str) -> None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rtctl", description=__doc__.splitlines()[0])
+    p = _Parser(prog="rtctl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action=_VersionAction)
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -89,7 +101,41 @@ def _parser() -> argparse.ArgumentParser:
         module.add_parsers(sub)
         for name in set(sub.choices) - before:
             sub.choices[name].set_defaults(handler_module=module.__name__)
+    c = sub.add_parser(
+        "completion",
+        help="print a shell completion script",
+        description='Print the completion script: eval "$(rtctl completion bash)" in ~/.bashrc, '
+        "or rtctl completion zsh > a file named _rtctl in a directory of $fpath.",
+    )
+    c.add_argument("shell", choices=("bash", "zsh"), help="the shell to complete in")
+    c.set_defaults(handler_module="rtctl.cli.main")
     return p
+
+
+_FILE_COMPLETION = {"bash": "_shtab_compgen_files", "zsh": "_files"}  # shtab.FILE
+
+
+def _cmd_completion(args: argparse.Namespace) -> int:
+    """The completion script of the whole parser; shtab is imported only here."""
+    import shtab
+
+    parser = _parser()
+    _complete_paths(parser)
+    print(shtab.complete(parser, shell=args.shell))
+    return 0
+
+
+def _complete_paths(parser: argparse.ArgumentParser) -> None:
+    """Options and arguments that take a Path complete file names."""
+    for action in parser._actions:
+        if action.type is Path:
+            action.complete = _FILE_COMPLETION  # type: ignore[attr-defined]
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                _complete_paths(child)
+
+
+HANDLERS: dict[str, Callable[[argparse.Namespace], int]] = {"completion": _cmd_completion}
 
 
 _OPTION_OF_FIELD = {
@@ -118,7 +164,21 @@ def _failure(exc: RtctlError) -> tuple[str, int]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the process exit code."""
+    """Entry point of the console script; returns the process exit code. A reader that
+    closed the pipe early (``rtctl config-schema | head``) ends it quietly, as the Python
+    documentation of SIGPIPE recommends: no traceback, exit 141 like a killed writer."""
+    try:
+        code = _run(argv)
+        sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the exit's own flush must not fail again
+        return _SIGPIPE_EXIT
+    return code
+
+
+def _run(argv: Sequence[str] | None) -> int:
+    """Parse, run the chosen command, turn an RtctlError into its message and code."""
     args = _parser().parse_args(argv)
     try:
         # Only the chosen command's module is imported: talking to a daemon loads no numba.

@@ -13,6 +13,7 @@ from typing import Any, TextIO
 import numpy as np
 import zmq
 
+from rtctl.errors import ServiceUnavailableError
 from rtctl.protocol.codes import Mode, Trip, flags_mode, flags_trip
 from rtctl.protocol.telemetry import (
     Subscriber,
@@ -45,6 +46,13 @@ def _amplitude_um(status: dict[str, Any] | None) -> float | None:
     except (RtctlError, TypeError, ValueError):
         return None
     return amp if amp > 0 else None
+
+
+def _silent(endpoint: str, waited_s: float) -> ServiceUnavailableError:
+    return ServiceUnavailableError(
+        f"no telemetry from {endpoint} within {waited_s:g} s: the daemon is not publishing "
+        "there (see rtctl status)"
+    )
 
 
 def _table(doc: dict[str, Any], key: str) -> dict[str, Any]:
@@ -230,22 +238,29 @@ def monitor(
     *,
     refresh_s: float = REFRESH_S,
     context: zmq.Context[Any] | None = None,
+    wait_s: float | None = None,
 ) -> int:
     """Show the daemon's state every ``refresh_s`` until ``seconds`` pass or Ctrl-C.
 
     Waits only on the socket (with the time to the next refresh as timeout), so a
-    refresh is never late by more than one message's decoding.
+    refresh is never late by more than one message's decoding. ServiceUnavailableError
+    when no message came within ``wait_s`` (or ``seconds``, if shorter): a daemon that
+    does not publish must not look like a quiet one (None: wait as long as it runs).
     """
     out = sys.stdout if out is None else out
     tty = out.isatty()
     view = _MonitorView(endpoint)
     start = time.monotonic()
     end = None if seconds is None else start + seconds
+    limits_s = [x for x in (wait_s, seconds) if x is not None]
+    give_up = start + min(limits_s) if limits_s else None
     next_draw = start + refresh_s
     with Subscriber(endpoint, ("stats", "decimated", "event"), context=context) as sub:
         try:
             while True:
                 now = time.monotonic()
+                if give_up is not None and not view.messages and now >= give_up:
+                    raise _silent(endpoint, give_up - start)
                 if end is not None and now >= end:
                     break
                 wake = next_draw if end is None else min(next_draw, end)

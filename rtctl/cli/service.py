@@ -12,44 +12,54 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from rtctl.cli.common import require_socket
 from rtctl.client import Client
 from rtctl.errors import ConfigError
-from rtctl.kernels.layout import R_WAVE_MAX
+from rtctl.kernels.layout import R_MAX_COMPONENTS, R_WAVE_MAX
 from rtctl.protocol.codes import MODE_NAMES
+from rtctl.protocol.endpoints import default_endpoint
 
 if TYPE_CHECKING:
     from rtctl.config import RtctlConfig
 
-__all__ = ["HANDLERS", "add_parsers", "read_samples_file"]
+__all__ = ["HANDLERS", "add_parsers", "merge_trajectory", "read_samples_file"]
 
-_TRAJ_FIELDS: dict[str, type] = {
-    "kind": str,
-    "amplitude_um": float,
-    "freq_rad_s": float,
-    "phase_rad": float,
-    "offset_um": float,
-    "target_um": float,
-    "ramp_s": float,
-    "period_s": float,
-    "blend_s": float,
+# option -> (type, help). The ranges are rtctl.trajectory's and rtctl.config's, written
+# out so that building the parser imports no numpy (tests/test_cli_polish.py compares them).
+_TRAJ_KINDS = ("sine", "multisine", "waveform", "hold", "step")
+_TRAJ_FIELDS: dict[str, tuple[type, str]] = {
+    "amplitude_um": (float, "sine amplitude, [0, 500] um"),
+    "freq_rad_s": (float, "sine frequency, (0, 100000] rad/s"),
+    "phase_rad": (float, "sine phase, [-6.28319, 6.28319] rad"),
+    "offset_um": (float, "hold value, step start, or the centre of the motion; [-500, 500] um"),
+    "target_um": (float, "step end, [-500, 500] um"),
+    "ramp_s": (float, "ramp-in (sine, multisine, waveform) or the step's time; (0, 3600] s"),
+    "period_s": (float, "waveform period, (0, 3600] s"),
+    "blend_s": (float, "blend from the trajectory in use over [0.002, 60] s (default: ramp_s)"),
 }
-_GAIN_FIELDS: dict[str, type] = {
-    "lambda_rad_s": float,
-    "switching_gain_mm_s2": float,
-    "boundary_layer_mm_s": float,
-    "observer_gain_rad_s": float,
-    "b_min_ratio": float,
-    "b_max_ratio": float,
+_GAIN_FIELDS: dict[str, tuple[type, str]] = {
+    "lambda_rad_s": (float, "sliding surface slope, (0, 100000] rad/s"),
+    "switching_gain_mm_s2": (float, "K of eq. (31), (0, 1e+09] mm/s^2 (tip)"),
+    "boundary_layer_mm_s": (float, "Phi, the saturation's width, (0, 1e+06] mm/s (tip)"),
+    "observer_gain_rad_s": (float, "h of eq. (38), (0, 1e+06] rad/s"),
+    "b_min_ratio": (float, "lower bound of the input gain b / the model's, (0, 1]"),
+    "b_max_ratio": (float, "upper bound of the input gain b / the model's, [1, 100]"),
 }
-_VOLTAGE_FIELDS: dict[str, type] = {
-    "kind": str,
-    "amplitude_v": float,
-    "freq_rad_s": float,
-    "phase_rad": float,
-    "offset_v": float,
-    "target_v": float,
-    "ramp_s": float,
+_VOLTAGE_KINDS = ("sine", "hold", "step")
+_VOLTAGE_FIELDS: dict[str, tuple[type, str]] = {
+    "amplitude_v": (float, "sine amplitude, [0, 10000] V"),
+    "freq_rad_s": (float, "sine frequency, (0, 100000] rad/s"),
+    "phase_rad": (float, "sine phase, [-6.28319, 6.28319] rad"),
+    "offset_v": (float, "hold value / step start, [-10000, 10000] V"),
+    "target_v": (float, "step end, [-10000, 10000] V"),
+    "ramp_s": (float, "sine ramp-in / step transition, (0, 3600] s"),
 }
+_LIST_FIELDS = ("components", "samples_um")  # belong to one kind: dropped when it changes
+_SET_RULE = """\
+Fields left out keep their value in the trajectory in use (read from status first):
+`rtctl set --amplitude-um 35` changes the amplitude only. Components and samples are
+kept only while the kind stays multisine or waveform. With --defaults, fields left out
+take the [trajectory] defaults instead (and --kind is required)."""
 _SIMPLE = {
     "arm": "allow the loop to drive the output",
     "disarm": "output the safe value (ramped)",
@@ -70,9 +80,24 @@ def _client_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output")
 
 
-def _fields(p: argparse.ArgumentParser, fields: dict[str, type]) -> None:
-    for name, typ in fields.items():
-        p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ)
+def _fields(p: argparse.ArgumentParser, fields: dict[str, tuple[type, str]]) -> None:
+    for name, (typ, text) in fields.items():
+        p.add_argument("--" + name.replace("_", "-"), dest=name, type=typ, help=text)
+
+
+def _component(text: str) -> dict[str, float]:
+    """One multisine term from ``AMPLITUDE_UM:FREQ_RAD_S[:PHASE_RAD]``."""
+    parts = text.split(":")
+    if len(parts) not in (2, 3):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected AMPLITUDE_UM:FREQ_RAD_S[:PHASE_RAD]")
+    values: list[float] = []
+    for part in parts:
+        try:
+            values.append(float(part))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: {part!r} is not a number") from None
+    values += [0.0] * (3 - len(values))
+    return dict(zip(("amplitude_um", "freq_rad_s", "phase_rad"), values, strict=True))
 
 
 def add_parsers(sub: Any) -> None:
@@ -81,21 +106,56 @@ def add_parsers(sub: Any) -> None:
     s.add_argument("--config", type=Path, help="rtctl TOML config")
     s.add_argument("--driver", help="override [driver] backend")
     s.add_argument("--model", type=Path, help="controller model TOML (rtctl identify's)")
-    s.add_argument("--log-level", default="INFO")
+    s.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="logging threshold (default INFO)",
+    )
     st = sub.add_parser("status", help="the daemon's state, trip and timing")
     _client_args(st)
-    t = sub.add_parser("set", help="set the position trajectory (blended in, no jump)")
+    t = sub.add_parser(
+        "set",
+        help="set the position trajectory (blended in, no jump)",
+        description="Set the position trajectory, blended in from the one in use.",
+        epilog=_SET_RULE,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _client_args(t)
+    t.add_argument(
+        "--kind",
+        choices=_TRAJ_KINDS,
+        help="default: the kind in use; multisine with --component, waveform with --samples-*",
+    )
     _fields(t, _TRAJ_FIELDS)
-    t.add_argument("--samples-um", type=_floats, help="waveform: one period, comma-separated")
+    t.add_argument(
+        "--component",
+        dest="components",
+        type=_component,
+        action="append",
+        metavar="AMPLITUDE_UM:FREQ_RAD_S[:PHASE_RAD]",
+        help=f"multisine: one sine term (repeatable, 1 to {R_MAX_COMPONENTS}); amplitude "
+        "[0, 500] um, frequency (0, 100000] rad/s, phase [-6.28319, 6.28319] rad (default 0)",
+    )
+    t.add_argument(
+        "--defaults",
+        action="store_true",
+        help="fields left out take the [trajectory] defaults, not the trajectory in use",
+    )
+    t.add_argument(
+        "--samples-um",
+        type=_floats,
+        help=f"waveform: one period, comma-separated, 4 to {R_WAVE_MAX} values in [-500, 500] um",
+    )
     t.add_argument(
         "--samples-file", type=Path, help="waveform: one period, one value (um) per line"
     )
     g = sub.add_parser("gains", help="set controller gains (unset ones stay)")
     _client_args(g)
     _fields(g, _GAIN_FIELDS)
-    v = sub.add_parser("voltage", help="set the open-loop voltage reference")
+    v = sub.add_parser("voltage", help="set the open-loop voltage reference (mode open_loop)")
     _client_args(v)
+    v.add_argument("--kind", choices=_VOLTAGE_KINDS, required=True, help="the wave to play")
     _fields(v, _VOLTAGE_FIELDS)
     m = sub.add_parser("mode", help=f"{', '.join(MODE_NAMES[:-1])} or {MODE_NAMES[-1]}")
     _client_args(m)
@@ -124,8 +184,16 @@ def _print(args: argparse.Namespace, result: dict[str, Any], tick: int | None) -
         print(f"rtctl: warning: {result['warning']}", file=sys.stderr)
 
 
+def _connect(args: argparse.Namespace) -> Client:
+    """A client of ``--endpoint`` (default: this machine's daemon); ServiceUnavailableError
+    at once, saying how to start the service, when its socket file does not exist."""
+    endpoint = args.endpoint or default_endpoint("cmd")
+    require_socket(endpoint)
+    return Client(endpoint, args.timeout_s, retries=max(0, args.retries))
+
+
 def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
-    with Client(args.endpoint, args.timeout_s, retries=max(0, args.retries)) as client:
+    with _connect(args) as client:
         result = client.call(cmd, **fields)
         if cmd == "status" and not args.json:
             print(_format_status(result))
@@ -134,7 +202,29 @@ def _call(args: argparse.Namespace, cmd: str, **fields: Any) -> int:
     return 0
 
 
-def _given(args: argparse.Namespace, fields: dict[str, type]) -> dict[str, Any]:
+def merge_trajectory(in_use: dict[str, Any], given: dict[str, Any]) -> dict[str, Any]:
+    """The set_trajectory request: ``given`` over the trajectory in use, so that a field
+    left out keeps its value (not the [trajectory] default). ``components`` and
+    ``samples_um`` are kept only while the kind stays; empty lists are not sent."""
+    kind = given.get("kind", in_use.get("kind"))
+    same_kind = kind == in_use.get("kind")
+    merged = {k: v for k, v in in_use.items() if k not in _LIST_FIELDS or same_kind}
+    merged.update(given)
+    return {k: v for k, v in merged.items() if not (k in _LIST_FIELDS and not v)}
+
+
+def _cmd_set(args: argparse.Namespace) -> int:
+    fields = _trajectory_args(args)  # checked before any connection
+    with _connect(args) as client:
+        if not args.defaults:
+            in_use = client.call("status").get("trajectory")
+            if isinstance(in_use, dict):  # every daemon reports it; merge only if it did
+                fields = merge_trajectory(in_use, fields)
+        _print(args, client.call("set_trajectory", **fields), client.last_tick)
+    return 0
+
+
+def _given(args: argparse.Namespace, fields: dict[str, Any]) -> dict[str, Any]:
     return {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
 
 
@@ -193,8 +283,17 @@ def _sample(path: Path, line: int, token: str) -> float:
 
 
 def _trajectory_args(args: argparse.Namespace) -> dict[str, Any]:
-    """The set command's fields; an uploaded waveform from --samples-um or --samples-file."""
-    fields = _given(args, _TRAJ_FIELDS)
+    """The set command's fields; an uploaded waveform from --samples-um or --samples-file,
+    a multisine from --component."""
+    fields = _given(args, {"kind": str, **_TRAJ_FIELDS})
+    if args.components is not None:
+        if len(args.components) > R_MAX_COMPONENTS:
+            raise ConfigError(
+                "--component",
+                f"{len(args.components)} components: allowed 1 to {R_MAX_COMPONENTS}",
+            )
+        fields["components"] = args.components
+        fields.setdefault("kind", "multisine")
     samples = args.samples_um
     if args.samples_file is not None:
         samples = read_samples_file(args.samples_file)
@@ -215,6 +314,38 @@ def _format_trip(trip: dict[str, Any]) -> str:
     return text
 
 
+def _offset(t: dict[str, Any]) -> str:
+    return f", offset {t['offset_um']:g} um" if t.get("offset_um") else ""
+
+
+def _format_trajectory(t: dict[str, Any]) -> str:
+    """The trajectory in use in the fields its kind plays (a waveform has no sine):
+    'sine 20 um at 2500 rad/s', 'step 0 -> 10 um over 0.01 s', ..."""
+    kind = t.get("kind")
+    if kind == "sine":
+        phase = f", phase {t['phase_rad']:g} rad" if t.get("phase_rad") else ""
+        return f"sine {t['amplitude_um']:g} um at {t['freq_rad_s']:g} rad/s{phase}{_offset(t)}"
+    if kind == "multisine":
+        terms = [
+            f"{c['amplitude_um']:g} um at {c['freq_rad_s']:g} rad/s"
+            + (f" (phase {c['phase_rad']:g} rad)" if c.get("phase_rad") else "")
+            for c in t.get("components", [])
+        ]
+        return "multisine " + " + ".join(terms) + _offset(t)
+    if kind == "waveform":
+        samples = t.get("samples_um", [])
+        extent = f" ({min(samples):g} to {max(samples):g} um)" if samples else ""
+        return (
+            f"waveform of {len(samples)} samples{extent}, period "
+            f"{t['period_s'] * 1e3:g} ms{_offset(t)}"
+        )
+    if kind == "hold":
+        return f"hold at {t['offset_um']:g} um"
+    if kind == "step":
+        return f"step {t['offset_um']:g} -> {t['target_um']:g} um over {t['ramp_s']:g} s"
+    return str(kind)
+
+
 def _format_status(r: dict[str, Any]) -> str:
     s = r["stats"]
     trip = r["trip"]
@@ -226,8 +357,7 @@ def _format_status(r: dict[str, Any]) -> str:
         f"{s['late_max_us']:.1f} us; compute p50 {s['compute_p50_us']:.2f} us",
         f"missed {s['missed']} ticks, skipped {s['skipped_slots']} slots, telemetry dropped "
         f"{s['telemetry_dropped']}",
-        f"trajectory {r['trajectory']['kind']} {r['trajectory']['amplitude_um']:g} um at "
-        f"{r['trajectory']['freq_rad_s']:g} rad/s",
+        "trajectory " + _format_trajectory(r["trajectory"]),
         "realtime: "
         + ", ".join(f"{x['name']} {'ok' if x['ok'] else 'LACKING'}" for x in r["realtime"]),
     ]
@@ -287,9 +417,9 @@ def _cmd_safe_off(args: argparse.Namespace) -> int:
 HANDLERS = {
     "serve": _cmd_serve,
     "status": lambda a: _call(a, "status"),
-    "set": lambda a: _call(a, "set_trajectory", **_trajectory_args(a)),
+    "set": _cmd_set,
     "gains": lambda a: _call(a, "set_gains", **_given(a, _GAIN_FIELDS)),
-    "voltage": lambda a: _call(a, "set_voltage", **_given(a, _VOLTAGE_FIELDS)),
+    "voltage": lambda a: _call(a, "set_voltage", **_given(a, {"kind": str, **_VOLTAGE_FIELDS})),
     "mode": lambda a: _call(a, "set_mode", mode=a.mode),
     "arm": lambda a: _call(a, "arm"),
     "disarm": lambda a: _call(a, "disarm"),

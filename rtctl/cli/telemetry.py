@@ -18,7 +18,10 @@ from typing import Any
 
 from rtctl.protocol.endpoints import TELEMETRY_ENV
 
-__all__ = ["HANDLERS", "add_parsers", "cmd_monitor", "cmd_plot", "cmd_record"]
+__all__ = ["HANDLERS", "MONITOR_WAIT_S", "add_parsers", "cmd_monitor", "cmd_plot", "cmd_record"]
+
+# The daemon sends stats 4 times a second by default: 5 s of silence is no daemon.
+MONITOR_WAIT_S = 5.0
 
 
 def _positive_seconds(text: str) -> float:
@@ -47,6 +50,13 @@ def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     m.add_argument(
         "--seconds", type=_positive_seconds, help="stop after this long (default: Ctrl-C)"
     )
+    m.add_argument(
+        "--wait-s",
+        type=_positive_seconds,
+        default=MONITOR_WAIT_S,
+        help=f"give up (exit 4) when no telemetry came within this long (default "
+        f"{MONITOR_WAIT_S:g})",
+    )
     m.set_defaults(handler=cmd_monitor)
 
     r = subparsers.add_parser("record", help="record the daemon's telemetry to .npz or .h5")
@@ -70,7 +80,7 @@ def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
     )
     p.add_argument("--out", type=Path, metavar="FIG.png", help="default: IN_FILE with .png")
     p.add_argument(
-        "--amplitude-um", type=float, help="amplitude for the % error (default: the record's)"
+        "--amplitude-um", type=float, help="amplitude for the %% error (default: the record's)"
     )
     p.set_defaults(handler=cmd_plot)
 
@@ -79,10 +89,13 @@ def add_parsers(subparsers: argparse._SubParsersAction[argparse.ArgumentParser])
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    from rtctl.cli.common import require_socket
     from rtctl.cli.monitor import monitor
     from rtctl.protocol.telemetry import telemetry_endpoint
 
-    return monitor(telemetry_endpoint(args.telemetry), args.seconds)
+    endpoint = telemetry_endpoint(args.telemetry)
+    require_socket(endpoint)
+    return monitor(endpoint, args.seconds, wait_s=args.wait_s)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
