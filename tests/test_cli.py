@@ -176,16 +176,18 @@ _NO_HEAVY = """
 import sys
 from rtctl.cli import main
 code = main(sys.argv[1:])
-heavy = sorted(m for m in ("numba", "numpy", "llvmlite") if m in sys.modules)
+heavy = sorted(m for m in ("numba", "numpy", "llvmlite", "shtab") if m in sys.modules)
 print("heavy:", ",".join(heavy) or "none")
 sys.exit(code)
 """
 
 
-def test_status_loads_no_numba_or_numpy() -> None:
+@pytest.mark.parametrize("command", [["status"], ["set", "--component", "1:100"]])
+def test_status_loads_no_numba_or_numpy(command: list[str]) -> None:
     """rtctl status must answer in a fraction of a second: numba alone costs ~1 s of CPU to
-    import, so neither it nor numpy may be loaded on that path (``import rtctl`` is lazy)."""
-    argv = ["status", "--endpoint", "ipc:///nonexistent/cmd.sock", "--timeout-s", "0.05"]
+    import, so neither it nor numpy may be loaded on that path (``import rtctl`` is lazy);
+    nor shtab, which only ``rtctl completion`` needs."""
+    argv = [*command, "--endpoint", "ipc:///nonexistent/cmd.sock", "--timeout-s", "0.05"]
     done = subprocess.run(
         [sys.executable, "-c", _NO_HEAVY, *argv, "--retries", "0"],
         capture_output=True,

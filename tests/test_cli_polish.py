@@ -314,6 +314,7 @@ def test_status_shows_the_trajectory_in_use(trajectory: dict[str, Any], shown: s
 
 
 # -- against a real daemon ----------------------------------------------------------------
+@pytest.mark.slow
 @pytest.mark.usefixtures("margin_kernels")  # a daemon may judge its margins (conftest.py)
 def test_set_and_status_against_the_daemon(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]

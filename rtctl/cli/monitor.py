@@ -263,7 +263,7 @@ def monitor(
                     raise _silent(endpoint, give_up - start)
                 if end is not None and now >= end:
                     break
-                wake = next_draw if end is None else min(next_draw, end)
+                wake = min(x for x in (next_draw, end, give_up) if x is not None)
                 msg = sub.recv(max(0.0, wake - now))
                 now = time.monotonic()
                 if msg is not None:

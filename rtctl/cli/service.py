@@ -59,7 +59,8 @@ _SET_RULE = """\
 Fields left out keep their value in the trajectory in use (read from status first):
 `rtctl set --amplitude-um 35` changes the amplitude only. Components and samples are
 kept only while the kind stays multisine or waveform. With --defaults, fields left out
-take the [trajectory] defaults instead (and --kind is required)."""
+take the [trajectory] defaults instead, and a kind must be given (--kind,
+--component or --samples-*)."""
 _SIMPLE = {
     "arm": "allow the loop to drive the output",
     "disarm": "output the safe value (ramped)",
