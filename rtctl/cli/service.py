@@ -110,7 +110,7 @@ def add_parsers(sub: Any) -> None:
     s.add_argument(
         "--log-level",
         default="INFO",
-        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"),
         help="logging threshold (default INFO)",
     )
     st = sub.add_parser("status", help="the daemon's state, trip and timing")
