@@ -27,8 +27,6 @@ from pathlib import Path
 import pytest
 from support import LENIENT_TOML, READY_TIMEOUT_S, REPO, serve
 
-pytestmark = pytest.mark.usefixtures("margin_kernels")
-
 CONFIG = LENIENT_TOML + '\n[trajectory]\nkind = "hold"\noffset_um = 0.0\n'
 _BLOCK = re.compile(r"^([ \t]*)```(\w*)\n(.*?)^\1```", re.MULTILINE | re.DOTALL)
 
@@ -58,7 +56,7 @@ def _wait_ready(notify: socket.socket, proc: subprocess.Popen[str]) -> None:
 
 
 @pytest.fixture(scope="module")
-def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
+def daemon(tmp_path_factory: pytest.TempPathFactory, margin_kernels: None) -> Iterator[Daemon]:
     tmp = tmp_path_factory.mktemp("api-docs")
     proc, notify = serve(tmp, CONFIG)
     try:
@@ -90,6 +88,7 @@ def test_api_md_has_the_four_examples() -> None:
     assert len(code_blocks(REPO / "docs" / "api.md", "python")) == 4
 
 
+@pytest.mark.slow  # a real daemon
 def test_the_api_examples_run_and_print_what_the_daemon_did(env: Daemon) -> None:
     steps, wave, wait, record = (
         _run_python(b) for b in code_blocks(REPO / "docs" / "api.md", "python")
@@ -114,6 +113,7 @@ def test_the_api_examples_run_and_print_what_the_daemon_did(env: Daemon) -> None
     assert 0.0 <= rms_um < 1.0  # a 5 um hold on the simulated plant: nanometres of error
 
 
+@pytest.mark.slow  # a real daemon
 def test_readme_python_blocks_run(env: Daemon) -> None:
     for block in code_blocks(REPO / "README.md", "python"):  # none today
         _run_python(block)
@@ -125,6 +125,7 @@ def _daemon_block() -> list[str]:
     return [line.split("#")[0].strip() for line in block.splitlines() if line.strip()]
 
 
+@pytest.mark.slow  # a real daemon
 def test_readme_daemon_commands_run(env: Daemon, tmp_path: Path) -> None:
     lines = _daemon_block()
     assert lines[0].startswith(".venv/bin/rtctl status") and lines[-1].endswith("safe-off")

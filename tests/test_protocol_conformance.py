@@ -28,8 +28,6 @@ from rtctl.protocol import codes
 from rtctl.schema import describe
 from rtctl.trajectory import Trajectory, VoltageWave
 
-pytestmark = pytest.mark.usefixtures("margin_kernels")
-
 DOC = (REPO / "docs" / "protocol.md").read_text()
 CONFIG = (
     LENIENT_TOML
@@ -94,7 +92,7 @@ class Daemon:
 
 
 @pytest.fixture(scope="module")
-def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Daemon]:
+def daemon(tmp_path_factory: pytest.TempPathFactory, margin_kernels: None) -> Iterator[Daemon]:
     tmp = tmp_path_factory.mktemp("conformance")
     proc, notify = serve(tmp, CONFIG)
     try:
@@ -211,6 +209,7 @@ def test_column_table_is_the_wire_columns() -> None:
 
 
 # -- the document against the daemon ---------------------------------------------------------
+@pytest.mark.slow  # a real daemon
 def test_the_id_is_echoed_and_nil_when_unreadable(client: RawClient) -> None:
     ok = client.raw(msgpack.packb({"v": 1, "id": 424242, "cmd": "ping"}))
     assert (ok["id"], ok["ok"], ok["result"]["pong"], ok["result"]["protocol"]) == (
@@ -257,6 +256,7 @@ UNPROVOKABLE = {
 }
 
 
+@pytest.mark.slow  # a real daemon
 def test_every_documented_error_code_is_what_the_daemon_sends(client: RawClient) -> None:
     documented = {names(r[0]) for r in table("Error codes", "code")}
     bad = _bad_requests()
@@ -266,6 +266,7 @@ def test_every_documented_error_code_is_what_the_daemon_sends(client: RawClient)
         assert (error["code"], error["field"]) == (code, field), error
 
 
+@pytest.mark.slow  # a real daemon
 def test_status_fields_are_the_documented_ones(client: RawClient) -> None:
     status = client.result("status")
     assert set(status) == set(_field_table("The status reply"))
@@ -292,6 +293,7 @@ def _ranges(heading: str) -> Iterator[tuple[str, float]]:
         yield name, below
 
 
+@pytest.mark.slow  # a real daemon
 def test_every_trajectory_range_is_enforced_at_its_lower_edge(client: RawClient) -> None:
     checked = 0
     for name, value in _ranges("Trajectories (`set_trajectory`)"):
@@ -306,12 +308,14 @@ def test_every_trajectory_range_is_enforced_at_its_lower_edge(client: RawClient)
     assert checked >= 10
 
 
+@pytest.mark.slow  # a real daemon
 def test_every_voltage_range_is_enforced(client: RawClient) -> None:
     for name, value in _ranges("Voltage waves (`set_voltage`)"):
         error = client.request("set_voltage", {"kind": "sine", name: value})["error"]
         assert (error["code"], error["field"]) == ("bad_field", f"voltage.{name}"), error
 
 
+@pytest.mark.slow  # a real daemon
 def test_the_excursion_envelope(client: RawClient) -> None:
     # 100 and 40 um are each within their field's range; their sum, the peak, is beyond
     # the 130 um default position limit: refused by the envelope, not by a field range.
@@ -346,6 +350,7 @@ def _int64_le(column: bytes, n: int) -> list[int]:
     return [int.from_bytes(column[8 * i : 8 * i + 8], "little", signed=True) for i in range(n)]
 
 
+@pytest.mark.slow  # a real daemon
 def test_telemetry_flags_decode_the_documented_way(daemon: Daemon, client: RawClient) -> None:
     sock = _subscriber(daemon.telemetry, b"samples", b"stats")
     try:
@@ -374,6 +379,7 @@ def test_telemetry_flags_decode_the_documented_way(daemon: Daemon, client: RawCl
         assert f & 0xFF & ~0x0F == 0 and f >> 27 == 0
 
 
+@pytest.mark.slow  # a real daemon
 def test_events_carry_the_documented_detail(daemon: Daemon, client: RawClient) -> None:
     documented = {names(r[0]): braced_keys(r[1]) for r in table("Events", "kind")}
     sock = _subscriber(daemon.telemetry, b"event")
@@ -405,6 +411,7 @@ def test_events_carry_the_documented_detail(daemon: Daemon, client: RawClient) -
     }
 
 
+@pytest.mark.slow  # a real daemon
 def test_ping_result_is_documented(client: RawClient) -> None:
     row = next(r for r in table("Commands", "cmd") if names(r[0]) == "ping")
     assert set(client.result("ping")) == braced_keys(row[2])
