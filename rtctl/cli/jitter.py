@@ -19,8 +19,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from rtctl.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -94,6 +92,8 @@ def parse_cyclictest_p99(text: str) -> CyclictestFigures:
             bins[int(cols[0])] = int(cols[1])
     if not bins or "Max Latencies" not in summary:
         raise ValueError("cyclictest output without a histogram or '# Max Latencies'")
+    import numpy as np  # here, not at import: the CLI's other commands load no numpy
+
     counts = np.zeros(max(bins) + 2, dtype=np.int64)
     for b, c in bins.items():
         counts[b] = c
@@ -163,6 +163,8 @@ def run_loop(cfg: RtctlConfig, rt: RealtimeConfig, seconds: float) -> tuple[RunR
 
 def judge(cfg: RtctlConfig, report: RunReport, rows: Any) -> tuple[TripRules, Replay]:
     """The configuration's rules replayed over the recorded ticks."""
+    import numpy as np
+
     from rtctl.engine.verdict import TripRules, reconcile, replay_trips
     from rtctl.kernels.layout import TEL_LATE_NS, TEL_SEQ
 

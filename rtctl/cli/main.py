@@ -14,7 +14,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from rtctl.cli import doctor as cli_doctor
 from rtctl.cli import identify as cli_identify
+from rtctl.cli import jitter as cli_jitter
 from rtctl.cli import margins as cli_margins
 from rtctl.cli import service as cli_service
 from rtctl.cli import telemetry as cli_telemetry
@@ -96,7 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--json", action="store_true", help="machine-readable output")
     for name in list(sub.choices):
         sub.choices[name].set_defaults(handler_module="rtctl.cli.offline")
-    for module in (cli_service, cli_telemetry, cli_identify, cli_margins):
+    for module in (cli_service, cli_telemetry, cli_identify, cli_margins, cli_doctor, cli_jitter):
         before = set(sub.choices)
         module.add_parsers(sub)
         for name in set(sub.choices) - before:
