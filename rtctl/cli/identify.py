@@ -191,26 +191,23 @@ def _identify_daemon(args: argparse.Namespace, cfg: RtctlConfig, say: Any) -> An
 
 
 def _format(doc: dict[str, Any]) -> str:
+    from rtctl.ident.plot import SHORT_NAMES, parameter_text
+
     e = doc["errors"]
     d = doc["dynamics"]
     prior = doc["prior_dynamics"]
     rel = doc["rel_std"]
-    names = {
-        "natural_freq_rad_s": "wn",
-        "damping_ratio": "xi",
-        "k1_modal": "k1",
-        "k2_modal": "k2",
-        "mu1_modal": "mu1",
-    }
-    lines = ["identified (modal units of [model.dynamics]; +- one standard error):"]
-    for key, short in names.items():
+    lines = ["identified (model.toml's [model.dynamics], modal units; +- one standard error):"]
+    for key, short in SHORT_NAMES.items():
         held = short == "k2" and doc["k2_held"]
         r = rel.get(short)
         unc = "held" if held else (f"+- {r * 100:.2g} %" if r is not None else "undetermined")
-        lines.append(f"  {short:4s} {d[key]:12.5g}   {unc:12s} (prior {prior[key]:.5g})")
+        value = parameter_text(key, d[key])
+        lines.append(f"  {short:4s} {value:28s} {unc:12s} (prior {prior[key]:.5g})")
     if doc.get("gain_ratio", 1.0) != 1.0:
+        unc = f"+- {rel['gain'] * 100:.2g} %"
         lines.append(
-            f"  gain {doc['gain_ratio']:12.5g}   +- {rel['gain'] * 100:.2g} %      (b / the "
+            f"  gain {doc['gain_ratio']:<28.5g} {unc:12s} (b / the "
             "prior's b; the written [actuator] e31 carries it)"
         )
     lines.append(

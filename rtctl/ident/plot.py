@@ -14,6 +14,7 @@ rtctl.data.plot.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,7 +28,25 @@ if TYPE_CHECKING:
     from rtctl.ident.fit import FitResult
     from rtctl.ident.sweep import MeasuredPoint
 
-__all__ = ["plot_identification"]
+__all__ = ["MODAL_UNITS", "SHORT_NAMES", "parameter_text", "plot_identification"]
+
+# The units of [model.dynamics] (rtctl.config.Dynamics): model.toml holds these, and
+# `rtctl identify` prints them, so the figures' titles give the same quantities.
+MODAL_UNITS = {
+    "natural_freq_rad_s": "rad/s",
+    "damping_ratio": "",
+    "k1_modal": "1/(s^2 m^2 kg)",
+    "k2_modal": "1/(s^2 m^4 kg^2)",
+    "mu1_modal": "1/(s m^2 kg)",
+}
+SHORT_NAMES = {
+    "natural_freq_rad_s": "wn",
+    "damping_ratio": "xi",
+    "k1_modal": "k1",
+    "k2_modal": "k2",
+    "mu1_modal": "mu1",
+}
+_TITLE = ("natural_freq_rad_s", "damping_ratio", "k1_modal", "mu1_modal")
 
 FREQ_MARGIN = 0.05  # of the frequency, each side: wide enough to show the jumps' ends
 CURVE_POINTS = 400
@@ -85,20 +104,34 @@ def _lag_deg(lag_rad: np.ndarray) -> np.ndarray:
     return np.asarray(np.degrees(np.mod(lag_rad + 0.5 * math.pi, 2.0 * math.pi) - 0.5 * math.pi))
 
 
-def _title(fit: FitResult, what: str) -> str:
-    s = fit.summary()
+def parameter_text(key: str, value: float) -> str:
+    """``value`` of [model.dynamics] field ``key`` with its unit ("-6.94e+17 1/(s^2 m^2
+    kg)"): one spelling for the printed summary and the figures' titles."""
+    unit = MODAL_UNITS[key]
+    return f"{value:.5g} {unit}" if unit else f"{value:.5g}"
+
+
+def _params_line(fit: FitResult, dynamics: Mapping[str, float] | None) -> str:
+    """The fitted parameters as model.toml's [model.dynamics] has them; without it (a
+    caller that has no model) the tip coefficients, named as such."""
+    if dynamics is not None:
+        return ", ".join(f"{SHORT_NAMES[k]} = {parameter_text(k, dynamics[k])}" for k in _TITLE)
     p = fit.params
+    return (
+        f"wn = {p.wn_rad_s:.5g} rad/s, xi = {p.xi:.5g}, tip k1 = {p.k1_per_s2_m2:.5g} "
+        f"1/(s^2 m^2), tip mu1 = {p.mu1_per_s_m2:.5g} 1/(s m^2)"
+    )
+
+
+def _title(fit: FitResult, what: str, dynamics: Mapping[str, float] | None = None) -> str:
+    s = fit.summary()
     errors = (
         f"nonlinear model: amplitude error mean {s['amplitude_error_mean_pct']:.2f} %, max "
         f"{s['amplitude_error_max_pct']:.2f} %, phase error max {s['phase_error_max_deg']:.2f} deg"
     )
     if "linear_amplitude_error_max_pct" in s:
         errors += f" (linear model: amplitude max {s['linear_amplitude_error_max_pct']:.0f} %)"
-    params = (
-        f"wn = {p.wn_rad_s:.1f} rad/s, xi = {p.xi:.4f}, k1 = {p.k1_per_s2_m2:.3e} 1/(s^2 m^2), "
-        f"mu1 = {p.mu1_per_s_m2:.3e} 1/(s m^2)"
-    )
-    return f"{what}\n{errors}\n{params}"
+    return f"{what}\n{errors}\n{_params_line(fit, dynamics)}"
 
 
 def _figure(mpl: dict[str, Any], size_in: tuple[float, float]) -> Any:
@@ -141,7 +174,11 @@ def _top_um(measured_um: np.ndarray, models: list[_Pair], cap_m: float) -> float
 
 
 def _frequency_figure(
-    mpl: dict[str, Any], points: list[MeasuredPoint], fit: FitResult, cap_m: float
+    mpl: dict[str, Any],
+    points: list[MeasuredPoint],
+    fit: FitResult,
+    cap_m: float,
+    dynamics: Mapping[str, float] | None,
 ) -> tuple[Any, Any]:
     """Figures 2/4 (amplitude) and 5/6 (phase lag) of the paper; the model curves are at
     each level's mean applied voltage (the commanded one only groups the points)."""
@@ -175,13 +212,17 @@ def _frequency_figure(
         ax.grid(True, lw=0.3)
         fig.legend(handles=handles, loc="outside right upper", title="voltage amplitude")
         fig.legend(handles=_style_key(mpl), loc="outside right lower", fontsize=9)
-        ax.set_title(_title(fit, f"steady-state {what} against frequency"), fontsize=10)
+        ax.set_title(_title(fit, f"steady-state {what} against frequency", dynamics), fontsize=10)
         figs.append(fig)
     return figs[0], figs[1]
 
 
 def _voltage_figure(
-    mpl: dict[str, Any], points: list[MeasuredPoint], fit: FitResult, cap_m: float
+    mpl: dict[str, Any],
+    points: list[MeasuredPoint],
+    fit: FitResult,
+    cap_m: float,
+    dynamics: Mapping[str, float] | None,
 ) -> Any:
     """Figure 7 of the paper: amplitude against voltage, one panel per frequency."""
     freqs = sorted({round(pt.freq_rad_s, 9) for pt in points})
@@ -207,13 +248,23 @@ def _voltage_figure(
     for ax in axes[:, 0]:
         ax.set_ylabel("tip amplitude (um)")
     fig.legend(handles=_style_key(mpl, "tab:blue", "tab:red"), loc="outside lower center", ncols=4)
-    fig.suptitle(_title(fit, "steady-state amplitude against voltage"), fontsize=10)
+    fig.suptitle(_title(fit, "steady-state amplitude against voltage", dynamics), fontsize=10)
     return fig
 
 
-def plot_identification(points: list[MeasuredPoint], fit: FitResult, out_dir: Path) -> list[Path]:
+def plot_identification(
+    points: list[MeasuredPoint],
+    fit: FitResult,
+    out_dir: Path,
+    dynamics: Mapping[str, float] | None = None,
+) -> list[Path]:
     """Write amplitude.png, phase.png and amplitude_vs_voltage.png into ``out_dir`` (which
-    must exist) from the sweep's points and their fit; returns the paths written."""
+    must exist) from the sweep's points and their fit; returns the paths written.
+
+    ``dynamics``: the written model's [model.dynamics] (rtctl.ident.files.fitted_model),
+    whose modal k1 and mu1 the titles then give as `rtctl identify` prints them; without
+    it the titles give the fit's tip coefficients, labelled "tip".
+    """
     out_dir = Path(out_dir)
     if not out_dir.is_dir():
         raise PlotError(f"{out_dir}: not a directory (create it first)")
@@ -226,11 +277,11 @@ def plot_identification(points: list[MeasuredPoint], fit: FitResult, out_dir: Pa
         "cm": require_optional("matplotlib", "plot", _PURPOSE).colormaps,
     }
     cap_m = BRANCH_CAP * max(pt.amplitude_um for pt in points) * 1e-6
-    amplitude, phase = _frequency_figure(mpl, points, fit, cap_m)
+    amplitude, phase = _frequency_figure(mpl, points, fit, cap_m, dynamics)
     figures = {
         "amplitude.png": amplitude,
         "phase.png": phase,
-        "amplitude_vs_voltage.png": _voltage_figure(mpl, points, fit, cap_m),
+        "amplitude_vs_voltage.png": _voltage_figure(mpl, points, fit, cap_m, dynamics),
     }
     written = []
     for name, fig in figures.items():
