@@ -204,7 +204,7 @@ def fit_points(
         },
     }
     if plots:
-        files.update(_plots(points, fit, out_dir, say))
+        files.update(_plots(points, fit, out_dir, say, report["dynamics"]))
     write_report(files["report"], report)
     return Identification(points=points, fit=fit, files=files, report=report)
 
@@ -236,14 +236,19 @@ def _mode2_report(fit: FitResult) -> dict[str, Any] | None:
 
 
 def _plots(
-    points: list[MeasuredPoint], fit: FitResult, out_dir: Path, say: Progress
+    points: list[MeasuredPoint],
+    fit: FitResult,
+    out_dir: Path,
+    say: Progress,
+    dynamics: dict[str, float],
 ) -> dict[str, Path]:
     try:
         from rtctl.ident.plot import plot_identification
 
         # The figures draw mode 1's harmonic balance: the points with the latency, the
         # sensor's average and the higher modes' share taken out.
-        paths = plot_identification(mode1_points(points, fit), fit, out_dir)
+        # Titled with the written model's modal values, in the units rtctl identify prints.
+        paths = plot_identification(mode1_points(points, fit), fit, out_dir, dynamics)
     except RtctlError as exc:  # matplotlib missing: the fit stands, say what is absent
         say(f"no plots: {exc}")
         return {}
