@@ -3,28 +3,37 @@
     python bench/rig.py [--seconds 1.0] [--repeats 3] [--json]
 
 Every case runs the same compiled loop (paced, 20 kHz, no RT privileges asked beyond the
-timer slack) on the same trajectory (20 um at 2500 rad/s), one after the other, ``repeats``
-times; the figures are medians over the repeats:
+timer slack), one after the other, ``repeats`` times; the figures are medians over the
+repeats. The trajectory is 20 um at 2500 rad/s unless the case names a Table 3 row.
 
-* ``sim d0`` / ``sim d1``: the simulated backend (no delay / one sample of delay);
-* ``rig 1716``: the real binding and one comedi_do_insnlist per tick on the emulated
-  PCI-1716 (16-bit), laser on an analog input, beam integrated over real time (each
-  tick's wake-up jitter is a sampling-time error, as on a software-timed card);
-* ``rig 1716 clk``: the same with the emulator's ``clock = slots`` (a card that samples
-  on its own clock edges: the wake-up jitter no longer reaches the beam);
-* ``rig 1710``: the paper's PCI-1710 (12-bit, unipolar DAC with a 5 V bias);
-* ``rig eth``: PCI-1716 output, position from the optoNCDT emulator's 20 kHz Ethernet
-  stream (the emulator reads the emulated beam), io = "split" (no added delay);
-* ``rig eth d1``: the same with io = "single" and the one-sample delay compensation.
-  On this VM both trip (position limit): the emulator is a Python thread that reads the
-  beam when it sends, in bursts of several frames, so a frame's content is as old as the
-  burst, which the high-gain observer cannot take. A sensor samples on its own clock;
-  these rows measure the emulator, not the Ethernet path (its delivery and age figures
-  are bench/ild_stream.py's).
+* ``sim d0`` / ``sim d1``: the simulated backend (no delay / one sample of delay): the
+  baseline of the same run;
+* ``sim d1 card lsb``: the same with the sensor quantised to the PCI-1716's code (30.5 nm
+  over the laser's 2 mm in 0..10 V, against the sim sensor's 10 nm): the baseline with the
+  card's resolution, so that what remains between it and ``rig 1716 hw`` is timing;
+* ``rig 1716 sw``: the real binding and one comedi_do_insnlist per tick on the emulated
+  PCI-1716 (16-bit), laser on an analog input, beam integrated over real time: a
+  software-timed card samples when the tick runs, and the loop uses the measured time of
+  each conversion (the driver's sample time) instead of the slot's;
+* ``rig 1716 hw``: the same card hardware-timed (``acquisition = "hardware"``): a comedi
+  command converts on the card's pacer at the loop rate, the loop takes each scan from
+  the mmap'd buffer with its exact time on the card's clock, and its slots follow the
+  card's phase; the output stays one instruction per tick;
+* ``rig 1716 clk``: the emulator's ``clock = slots`` (every call lands on a clock edge):
+  the reference for what a card clock can give;
+* ``rig 1710 sw`` / ``rig 1710 hw``: the paper's PCI-1710 (12-bit, unipolar DAC with a
+  5 V bias), both ways;
+* ``eth T3 <um>/<rad/s>``: PCI-1716 output, position from the optoNCDT emulator's 20 kHz
+  Ethernet stream sent by its C sender (one frame per value, ``LATENCY_CYCLES`` measuring
+  cycles after the value was measured, the beam read through the comedi emulator's
+  snapshot), closed loop with the latency predictor, at each of the paper's five Table 3
+  trajectories; ``table3_peak_pct`` is the paper's row.
 
 Columns: RMS and peak error over the steady-state window (% of the amplitude), the median
 of the per-period RMS error (a VM stall spoils a few periods, not the median), missed
-slots, wake-up lateness p50, and the tick's I/O time (mean, max) from the driver.
+slots, wake-up lateness p50, the sample's age at its output (mean), and the tick's I/O
+time (mean, max) from the driver. The JSON has the same per case, and the issue-14
+targets checked against this run's own sim baseline.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ import sys
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +58,7 @@ from machine import format_machine, machine_info
 from drivers.comedi import load_library
 from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
 from drivers.emulators.ild2300 import Ild2300Emulator
+from drivers.emulators.ild_sender import Constant, Snapshot
 from drivers.rig import RigDriver
 from drivers.rig_kernels import I_DEV
 from drivers.sim import SimDriver, SimDriverConfig
@@ -55,21 +66,45 @@ from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.driver.base import Driver
 from rtctl.engine.runner import run_paced
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
+from rtctl.physics.metrics import TABLE3
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
 from rtctl.rt.realtime import NO_REALTIME
 
 TRAJ = Trajectory(amplitude_um=20.0, freq_rad_s=2500.0, ramp_s=0.01)
+LATENCY_CYCLES = 2  # the Ethernet sender's latency, measuring cycles
+# What the predictor compensates on Ethernet: the sender's latency, the half period a
+# value waits on average for the tick that reads it, and the transport.
+ETH_LATENCY_SAMPLES = LATENCY_CYCLES + 0.5
+ETH_FAULT_TICKS = 40  # 2 ms: the emulator's sender is a thread on a shared 2-core VM
+HW_MARGIN_SAMPLES = 0.4  # the rig's default scan_margin_us (20 us) in sample periods
+# The PCI-1716's 16-bit code over the 0..10 V input, through the laser's 2 mm per 10 V:
+# the quantum the rig's samples carry (the sim backend's sensor default is 10 nm).
+CARD_LSB_NM = 10.0 / 2**16 * (2e6 / 10.0)  # 30.5 nm
+SW_BASELINE_PERIOD_UM = 0.29  # issue 14's software-timed row before measured sample times
 LASER = {"laser_range_m": 2e-3, "laser_zero_m": 1e-3, "laser_v_min": 0.0, "laser_v_max": 10.0}
 PCI1716 = {"board": "pci1716", "ao_range_v": [-10.0, 10.0], "ao_bias_v": 0.0}
 
 Case = Callable[[], Any]  # a context manager yielding (cfg, driver)
 
 
-def _config(rig: dict[str, Any] | None, delay: int) -> RtctlConfig:
-    data: dict[str, Any] = {"loop": {"computation_delay_samples": delay, **NO_TIMING_TRIPS}}
+def _config(
+    rig: dict[str, Any] | None,
+    delay: int,
+    latency: float = 0.0,
+    fault_ticks: int = 1,
+    frozen_motion_um: float = 2.0,
+) -> RtctlConfig:
+    loop = {
+        "computation_delay_samples": delay,
+        "sensor_fault_ticks": fault_ticks,
+        "frozen_motion_um": frozen_motion_um,
+    }
+    data: dict[str, Any] = {"loop": {**loop, **NO_TIMING_TRIPS}}
     if rig is not None:
         data["driver"] = {"backend": "rig", "rig": rig}
+    if latency:
+        data["model"] = {"sensor": {"latency_samples": latency}}
     return load_config(data)
 
 
@@ -89,65 +124,90 @@ class Bench:
         return {"device": str(dev), "library": self.lib.path, **extra}
 
     @contextmanager
-    def sim(self, delay: int) -> Iterator[tuple[RtctlConfig, Driver]]:
+    def sim(
+        self, delay: int, resolution_nm: float | None = None
+    ) -> Iterator[tuple[RtctlConfig, Driver]]:
         cfg = _config(None, delay)
-        yield cfg, SimDriver(cfg, SimDriverConfig())
+        options = SimDriverConfig()
+        if resolution_nm is not None:
+            options = replace(options, sensor=replace(options.sensor, resolution_nm=resolution_nm))
+        yield cfg, SimDriver(cfg, options)
 
     @contextmanager
     def rig(
-        self, board: str, clock: str, daq: dict[str, Any]
+        self, board: str, clock: str, daq: dict[str, Any], acquisition: str = "software"
     ) -> Iterator[tuple[RtctlConfig, Driver]]:
         bias = daq.get("ao_bias_v", 5.0)
-        dev = self._device(f"{board}-{clock}", board, amp_bias_v=bias, clock=clock)
-        cfg = _config({"daq": self._daq(dev, daq)}, 1)
+        irq = 1 if acquisition == "hardware" else 0
+        name = f"{board}-{clock}-{acquisition}"
+        dev = self._device(name, board, amp_bias_v=bias, clock=clock, irq=irq)
+        # A hardware-timed sample is the scan margin old when its slot starts: the
+        # predictor takes it as that much older (docs/hardware.md).
+        latency = HW_MARGIN_SAMPLES if acquisition == "hardware" else 0.0
+        # On the 12-bit PCI-1710 the frozen-sample check's motion is 10 codes (5 um), as
+        # docs/safety.md says: its 0.49 um code holds for 3-4 samples at a turning point,
+        # while the check's averaged start velocity still says the beam moves.
+        motion_um = 5.0 if board == "pci1710" else 2.0
+        daq_cfg = self._daq(dev, {**daq, "acquisition": acquisition})
+        cfg = _config({"daq": daq_cfg}, 1, latency, frozen_motion_um=motion_um)
         yield cfg, RigDriver(cfg)
 
     @contextmanager
-    def ethernet(self, io: str = "split") -> Iterator[tuple[RtctlConfig, Driver]]:
+    def ethernet(self) -> Iterator[tuple[RtctlConfig, Driver]]:
         dev = self._device("eth", "pci1716", amp_bias_v=0.0)
-        handle: list[int] = []
-        get = self.lib.lib.rtctl_emu_get
-
-        def position_nm(_t: float) -> int:  # the laser looks at the emulated beam
-            x_m = float(get(handle[0], b"x_m")) if handle else 0.0
-            return round((1e-3 + x_m) * 1e9)
-
-        with Ild2300Emulator(measrate_hz=20000.0, position_nm=position_nm) as em:
+        snapshot = ctypes.cast(self.lib.lib.rtctl_emu_snapshot_now, ctypes.c_void_p).value
+        assert snapshot is not None
+        emulator = Ild2300Emulator(
+            measrate_hz=20000.0,
+            sender="c",
+            latency_cycles=LATENCY_CYCLES,
+            source=Constant(),
+            rt_priority=10,  # SCHED_FIFO where permitted: a sensor's timing, not a thread's
+        )
+        with emulator as em:
             laser = {
                 "source": "ethernet",
                 "host": "127.0.0.1",
                 "command_port": em.command_port,
                 "data_port": em.data_port,
                 "stream_fields": "counter,distance",
-                # the emulator is a Python thread reading the beam per frame: its bursts
-                # are longer than a sensor's, so the age limit is wider than the default
-                "max_age_us": 5000.0,
+                "latency_us": LATENCY_CYCLES * 50.0,  # the sensor's own delay, at 20 kHz
             }
-            daq = self._daq(dev, {**PCI1716, "io": io})
-            cfg = _config({"daq": daq, "laser": laser}, 1 if io == "single" else 0)
+            daq = self._daq(dev, {**PCI1716, "io": "split"})
+            cfg = _config({"daq": daq, "laser": laser}, 0, ETH_LATENCY_SAMPLES, ETH_FAULT_TICKS)
             drv = RigDriver(cfg)
             drv.open()
-            handle.append(int(drv.istate[I_DEV]))
+            # From now on the laser looks at the emulated beam (the handle exists now).
+            em.set_source(Snapshot(snapshot, int(drv.istate[I_DEV])))
             try:
                 yield cfg, drv
             finally:
+                em.set_source(Constant())  # returns once the sender no longer calls it
                 drv.close()
 
 
-def _period_rms_um(rows: np.ndarray) -> float:
-    period_s = 2 * np.pi / TRAJ.freq_rad_s
-    k = np.floor(rows[:, TEL_T] / period_s).astype(int)
-    e_um = (rows[:, TEL_Y] - rows[:, TEL_XD]) * 1e6
-    periods = [p for p in range(int(0.1 / period_s), k.max()) if np.count_nonzero(k == p) > 10]
-    return float(np.median([np.sqrt(np.mean(e_um[k == p] ** 2)) for p in periods]))
+def _period_rms_um(rows: np.ndarray, traj: Trajectory, age_s: float) -> float:
+    """The median over whole periods of the RMS error between each sample and the
+    reference at the time the sample was taken: the loop's TEL_XD is the reference
+    ``age_s`` (the latency its predictor compensates) after the sample, as in
+    rtctl.engine.runner's tracking figures."""
+    t = rows[:, TEL_T]
+    xd_at_sample = np.interp(t - age_s, t, rows[:, TEL_XD]) if age_s > 0 else rows[:, TEL_XD]
+    e_um = (rows[:, TEL_Y] - xd_at_sample) * 1e6
+    period_s = 2 * np.pi / traj.freq_rad_s
+    k = np.floor(t / period_s).astype(int)
+    first = int(0.1 / period_s) + 1  # whole periods after the ramp and the transient
+    full = [k == p for p in range(first, k.max()) if np.count_nonzero(k == p) > 10]
+    rms = [np.sqrt(np.mean(e_um[m] ** 2)) for m in full]
+    return float(np.nanmedian(rms)) if rms else float("nan")
 
 
-def _run(case: Case, seconds: float) -> dict[str, Any]:
+def _run(case: Case, traj: Trajectory, seconds: float) -> dict[str, Any]:
     with case() as (cfg, drv):
         if not drv.is_open:
             drv.open()
         try:
-            report, rows = run_paced(cfg, drv, TRAJ, seconds, NO_REALTIME)
+            report, rows = run_paced(cfg, drv, traj, seconds, NO_REALTIME)
             io = drv.io_stats() if isinstance(drv, RigDriver) else {}
         finally:
             drv.close()
@@ -155,57 +215,103 @@ def _run(case: Case, seconds: float) -> dict[str, Any]:
     return {
         "rms_pct": track.rms_pct if track else float("nan"),
         "peak_pct": track.peak_pct if track else float("nan"),
-        "period_rms_um": _period_rms_um(rows),
+        "period_rms_um": _period_rms_um(
+            rows, traj, cfg.model.sensor.total_latency_samples * cfg.loop.dt_s
+        ),
         "missed": float(report.stats.missed),
         "late_p50_us": float(np.percentile(rows[:, TEL_LATE_NS], 50) / 1e3),
         "io_mean_us": float(io.get("io_mean_us", 0.0)),
         "io_max_us": float(io.get("io_max_us", 0.0)),
         "calls_per_tick": io.get("insnlist_calls", 0) / max(1, rows.shape[0]),
         "age_mean_us": float(io.get("value_age_mean_us", 0.0)),
+        "sample_age_mean_us": report.stats.sample_age_mean_us,
         "stale": float(io.get("stale_reads", 0)),
         "tripped": float(report.status.trip_reason != "none"),
         "trip": report.status.trip_reason,
     }
 
 
+def _cases(b: Bench) -> dict[str, tuple[Case, Trajectory]]:
+    cases: dict[str, tuple[Case, Trajectory]] = {
+        "sim d0": (lambda: b.sim(0), TRAJ),
+        "sim d1": (lambda: b.sim(1), TRAJ),
+        "sim d1 card lsb": (lambda: b.sim(1, CARD_LSB_NM), TRAJ),
+        "rig 1716 sw": (lambda: b.rig("pci1716", "realtime", PCI1716), TRAJ),
+        "rig 1716 hw": (lambda: b.rig("pci1716", "realtime", PCI1716, "hardware"), TRAJ),
+        "rig 1716 clk": (lambda: b.rig("pci1716", "slots", PCI1716), TRAJ),
+        "rig 1710 sw": (lambda: b.rig("pci1710", "realtime", {}), TRAJ),
+        "rig 1710 hw": (lambda: b.rig("pci1710", "realtime", {}, "hardware"), TRAJ),
+    }
+    for amplitude_um, freq_rad_s, _ in TABLE3:
+        traj = Trajectory(amplitude_um=amplitude_um, freq_rad_s=freq_rad_s, ramp_s=0.01)
+        cases[f"eth T3 {amplitude_um:g}/{freq_rad_s:g}"] = (b.ethernet, traj)
+    return cases
+
+
+def _targets(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Issue 14's targets, each against this run's own figures."""
+    sim = table["sim d1"]["period_rms_um"]  # the rig cases compensate one sample, as d1
+    hw = table["rig 1716 hw"]["period_rms_um"]
+    sw = table["rig 1716 sw"]["period_rms_um"]
+    eth = {name: r for name, r in table.items() if name.startswith("eth T3")}
+    card = table["sim d1 card lsb"]["period_rms_um"]
+    return {
+        "hardware_timed_within_2x_sim": {
+            "ratio": hw / sim,
+            "ratio_to_sim_at_card_lsb": hw / card,
+            "met": hw <= 2.0 * sim,
+        },
+        "software_timed_3x_below_0.29_um": {
+            "period_rms_um": sw,
+            "met": sw * 3.0 <= SW_BASELINE_PERIOD_UM,
+        },
+        "ethernet_table3_no_trip_peak_at_or_below_paper": {
+            "met": all(
+                not r["trips"] and r["peak_pct"] <= r["table3_peak_pct"] for r in eth.values()
+            )
+        },
+    }
+
+
 def main() -> int:
     args = bench_args(__doc__, seconds=1.0, repeats=3)
     with tempfile.TemporaryDirectory() as tmp:
-        b = Bench(Path(tmp))
-        cases: dict[str, Case] = {
-            "sim d0": lambda: b.sim(0),
-            "sim d1": lambda: b.sim(1),
-            "rig 1716": lambda: b.rig("pci1716", "realtime", PCI1716),
-            "rig 1716 clk": lambda: b.rig("pci1716", "slots", PCI1716),
-            "rig 1710": lambda: b.rig("pci1710", "realtime", {}),
-            "rig eth": b.ethernet,
-            "rig eth d1": lambda: b.ethernet("single"),
-        }
+        cases = _cases(Bench(Path(tmp)))
         runs: dict[str, list[dict[str, Any]]] = {name: [] for name in cases}
         for _ in range(args.repeats):
-            for name, case in cases.items():
-                runs[name].append(_run(case, args.seconds))
+            for name, (case, traj) in cases.items():
+                runs[name].append(_run(case, traj, args.seconds))
     table: dict[str, dict[str, Any]] = {
         name: {k: float(np.median([r[k] for r in rs])) for k in rs[0] if k != "trip"}
         for name, rs in runs.items()
     }
     for name, rs in runs.items():
         table[name]["trips"] = sorted({str(r["trip"]) for r in rs} - {"none"})
+    for amplitude_um, freq_rad_s, peak_pct in TABLE3:
+        table[f"eth T3 {amplitude_um:g}/{freq_rad_s:g}"]["table3_peak_pct"] = peak_pct
+    targets = _targets(table)
     if args.json:
-        print(json.dumps({"machine": machine_info(), "cases": table}, indent=2))
+        out = {"machine": machine_info(), "cases": table, "targets": targets}
+        print(json.dumps(out, indent=2))
         return 0
     print(format_machine())
-    print(f"trajectory 20 um at 2500 rad/s, {args.seconds:g} s per run, median of {args.repeats}")
-    head = f"{'case':14s} {'rms %':>7s} {'peak %':>7s} {'per-period um':>14s} {'missed':>7s}"
-    print(
-        head + f" {'late p50 us':>12s} {'io mean us':>11s} {'io max us':>10s} {'calls/tick':>11s}"
-    )
+    print(f"{args.seconds:g} s per run, median of {args.repeats}")
+    head = f"{'case':20s} {'rms %':>7s} {'peak %':>7s} {'per-period um':>14s} {'missed':>7s}"
+    print(head + f" {'late p50 us':>12s} {'age us':>7s} {'io mean us':>11s} {'io max us':>10s}")
     for name, r in table.items():
+        paper = f"  (paper {r['table3_peak_pct']:g} %)" if "table3_peak_pct" in r else ""
         print(
-            f"{name:14s} {r['rms_pct']:7.2f} {r['peak_pct']:7.2f} {r['period_rms_um']:14.3f} "
-            f"{r['missed']:7.0f} {r['late_p50_us']:12.1f} {r['io_mean_us']:11.2f} "
-            f"{r['io_max_us']:10.1f} {r['calls_per_tick']:11.3f} {r['age_mean_us']:7.1f} "
-            f"{r['stale']:6.0f}" + (f"  tripped: {', '.join(r['trips'])}" if r["trips"] else "")
+            f"{name:20s} {r['rms_pct']:7.2f} {r['peak_pct']:7.2f} {r['period_rms_um']:14.3f} "
+            f"{r['missed']:7.0f} {r['late_p50_us']:12.1f} {r['sample_age_mean_us']:7.1f} "
+            f"{r['io_mean_us']:11.2f} {r['io_max_us']:10.1f}"
+            + paper
+            + (f"  tripped: {', '.join(r['trips'])}" if r["trips"] else "")
+        )
+    for name, t in targets.items():
+        detail = ", ".join(f"{k} {v:.3g}" for k, v in t.items() if k != "met")
+        print(
+            f"target {name}: {'met' if t['met'] else 'NOT met'}"
+            + (f" ({detail})" if detail else "")
         )
     return 0
 
