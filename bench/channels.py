@@ -1,21 +1,27 @@
 """The service's channels, measured on a daemon running the simulated plant.
 
-    python bench/channels.py [--seconds 60] [--commands 500] [--json]
+    python bench/channels.py [--seconds 60] [--commands 500] [--interval-ms 10] [--json]
 
 * command round trip (ping) and time-to-apply (set_trajectory: the reply comes once the
-  loop took the change), p50 and p99, from a separate client process's point of view;
+  loop took the change), p50, p99 and max, from a separate client process's point of view,
+  one request every ``--interval-ms``; next to them, the baseline: a bare pyzmq
+  DEALER -> ROUTER echo (the daemon's socket pattern, the same request bytes as ping) in
+  a third process, its requests interleaved with the daemon's pings in the same run, so a
+  shared machine's load weighs on both alike;
 * full-rate telemetry over N seconds: rows received, sequence gaps, rows the ring or the
   socket dropped, and the CPU the telemetry thread used (its OS thread is named
   rtctl-telemetry; utime + stime from /proc) as a percentage of one core;
 * loop jitter with the service running (telemetry subscribed, commands arriving) against
   the same loop without it (``rtctl run``), back to back: p99 lateness and missed slots.
 
-Targets (issue 4): apply p99 < 2 ms, zero telemetry loss, telemetry < 2 % of a core,
-jitter with the service within 1.1x of without.
+Targets (issue 16): ping p99 at most 3x the echo's, apply p99 < 1 ms (on a quiet
+machine), zero telemetry loss, telemetry < 1 % of a core, jitter with the service within
+1.1x of without (issue 4).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -66,11 +72,39 @@ def _thread_cpu_s(pid: int, comm: str) -> float:
     raise RuntimeError(f"no thread {comm!r} in process {pid}")
 
 
+def _busy_other_threads_s(pid: int) -> float:
+    """CPU seconds so far of the threads of ``pid`` that are not the daemon's named ones
+    (rtctl-*): the main thread, and the margin check (a Python thread: no OS name)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):  # the thread ended meanwhile
+            if (task / "comm").read_text().startswith("rtctl-"):
+                continue
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            total += int(fields[11]) + int(fields[12])
+    return total / hz
+
+
+def _wait_quiet(pid: int, timeout_s: float) -> float:
+    """Seconds until the daemon's unnamed threads use under 5 % of a core over a second
+    (the margin check has finished compiling), at most ``timeout_s``."""
+    t0 = time.monotonic()
+    before = _busy_other_threads_s(pid)
+    while time.monotonic() - t0 < timeout_s:
+        time.sleep(1.0)
+        now = _busy_other_threads_s(pid)
+        if now - before < 0.05:
+            break
+        before = now
+    return time.monotonic() - t0
+
+
 def _start_daemon(tmp: Path) -> tuple[subprocess.Popen[bytes], str, str]:
     (tmp / "rtctl.toml").write_text(CONFIG)
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(tmp / "notify.sock"))
-    notify.settimeout(120)
+    notify.settimeout(900)  # a cold start compiles the kernels for minutes
     env = dict(
         os.environ, RTCTL_RUNTIME_DIR=str(tmp / "run"), NOTIFY_SOCKET=str(tmp / "notify.sock")
     )
@@ -102,20 +136,72 @@ def _percentiles_ms(samples: list[float]) -> dict[str, float]:
     }
 
 
-def _commands(endpoint: str, n: int) -> dict[str, Any]:
-    rtt, apply = [], []
-    with Client(endpoint) as c:
-        for _ in range(n):
+# The baseline: ZeroMQ's own round trip, in a process of its own as the daemon is.
+_ECHO_SERVER = """
+import sys, zmq
+ctx = zmq.Context()
+sock = ctx.socket(zmq.ROUTER)
+sock.linger = 0
+sock.bind(sys.argv[1])
+print("bound", flush=True)
+while True:
+    sock.send_multipart(sock.recv_multipart())
+"""
+
+
+def _start_echo(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
+    endpoint = f"ipc://{tmp}/echo.sock"
+    proc = subprocess.Popen([sys.executable, "-c", _ECHO_SERVER, endpoint], stdout=subprocess.PIPE)
+    assert proc.stdout is not None
+    if proc.stdout.readline().strip() != b"bound":
+        proc.kill()
+        raise RuntimeError("the echo server did not start")
+    return proc, endpoint
+
+
+def _pause_until(t: float) -> None:
+    """Sleep to the next request's start (a request every interval, as a client would)."""
+    dt = t - time.perf_counter()
+    if dt > 0:
+        time.sleep(dt)
+
+
+def _commands(endpoint: str, echo: str, n: int, interval_s: float) -> dict[str, Any]:
+    ctx: zmq.Context[Any] = zmq.Context.instance()
+    body = msgpack.packb({"v": 1, "id": 1, "cmd": "ping", "args": {}})
+    rtt, bare, apply = [], [], []
+    with Client(endpoint) as c, ctx.socket(zmq.DEALER) as raw:
+        raw.linger = 0
+        raw.connect(echo)
+        c.ping()  # connections made before the clock starts
+        raw.send_multipart([b"", body])
+        raw.recv_multipart()
+        start = time.perf_counter()
+        for i in range(n):  # interleaved: the same moments' load on both
+            _pause_until(start + 2 * i * interval_s)
+            t0 = time.perf_counter()
+            raw.send_multipart([b"", body])
+            raw.recv_multipart()
+            bare.append(time.perf_counter() - t0)
+            _pause_until(start + (2 * i + 1) * interval_s)
             t0 = time.perf_counter()
             c.ping()
             rtt.append(time.perf_counter() - t0)
+        start = time.perf_counter()
         for i in range(n):
+            _pause_until(start + i * interval_s)
             t0 = time.perf_counter()
             c.set_trajectory(
                 kind="sine", amplitude_um=20.0 + (i % 2), freq_rad_s=2500.0, ramp_s=0.002
             )
             apply.append(time.perf_counter() - t0)
-    return {"ping": _percentiles_ms(rtt), "apply": _percentiles_ms(apply), "n": n}
+    return {
+        "echo": _percentiles_ms(bare),
+        "ping": _percentiles_ms(rtt),
+        "apply": _percentiles_ms(apply),
+        "n": n,
+        "interval_ms": interval_s * 1e3,
+    }
 
 
 def _telemetry(pid: int, endpoint: str, cmd: str, seconds: float) -> dict[str, Any]:
@@ -197,12 +283,20 @@ def met(ok: bool) -> str:
 
 
 def main() -> int:
-    args = bench_args(__doc__, seconds=60.0, commands=500)
+    args = bench_args(__doc__, seconds=60.0, commands=500, interval_ms=10)
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         proc, cmd, tel = _start_daemon(tmp)
+        echo_proc, echo = _start_echo(tmp)
         try:
-            c = _commands(cmd, args.commands)
+            # The margin check runs after READY, compiling on a cold cache: measured
+            # beside it, a request waits on its thread for the GIL (see the report).
+            margins_s = _wait_quiet(proc.pid, 900.0)
+            try:
+                c = _commands(cmd, echo, args.commands, args.interval_ms / 1e3)
+            finally:
+                echo_proc.kill()
+                echo_proc.wait(30)
             with Client(cmd) as cl:
                 cl.reset_stats()
             t = _telemetry(proc.pid, tel, cmd, args.seconds)
@@ -211,16 +305,39 @@ def main() -> int:
             proc.wait(30)
         without = _without_service(args.seconds, tmp)
     j = _jitter(t.pop("loop_with_service"), without)
-    result = {"machine": machine_info(), "commands": c, "telemetry": t, "jitter": j}
+    machine = machine_info()
+    result: dict[str, Any] = {
+        "machine": machine,
+        "margin_check_after_ready_s": margins_s,
+        "commands": c,
+        "telemetry": t,
+        "jitter": j,
+    }
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
-    print(format_machine(result["machine"]))
-    print(f"commands ({c['n']} each, client in this process, daemon in another):")
-    print(f"  ping round trip      p50 {c['ping']['p50_ms']:.3f}  p99 {c['ping']['p99_ms']:.3f} ms")
+    print(format_machine(machine))
+    print(f"commands measured once the daemon's margin check ended, {margins_s:.1f} s after READY")
     print(
-        f"  set_trajectory apply p50 {c['apply']['p50_ms']:.3f}  p99 {c['apply']['p99_ms']:.3f}"
-        f" ms (target p99 < 2 ms: {met(c['apply']['p99_ms'] < 2.0)})"
+        f"commands ({c['n']} each, {c['interval_ms']:g} ms apart, client in this process, "
+        "daemon and echo server in others):"
+    )
+
+    def line(name: str, p: dict[str, float]) -> str:
+        return (
+            f"  {name:22s} p50 {p['p50_ms']:.3f}  p99 {p['p99_ms']:.3f}  max {p['max_ms']:.3f} ms"
+        )
+
+    ratio = _ratio(c["ping"]["p99_ms"], c["echo"]["p99_ms"])
+    print(line("bare pyzmq echo", c["echo"]))
+    print(line("ping round trip", c["ping"]) + f"  (p99 {ratio:.2f}x the echo's,")
+    print(
+        f"{'':24s}p50 {_ratio(c['ping']['p50_ms'], c['echo']['p50_ms']):.2f}x; "
+        f"target p99 <= 3x: {met(ratio <= 3.0)})"
+    )
+    print(
+        line("set_trajectory apply", c["apply"])
+        + f"  (target p99 < 1 ms: {met(c['apply']['p99_ms'] < 1.0)})"
     )
     loss = t["gap_rows"] + t["ring_dropped"]
     print(
@@ -229,7 +346,7 @@ def main() -> int:
     )
     print(
         f"  telemetry thread CPU {t['cpu_percent_of_core']:.2f} % of a core "
-        f"(target < 2 %: {met(t['cpu_percent_of_core'] < 2.0)})"
+        f"(target < 1 %: {met(t['cpu_percent_of_core'] < 1.0)})"
     )
     w, wo = j["with_service"], j["without"]
     print(

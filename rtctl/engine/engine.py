@@ -52,6 +52,10 @@ __all__ = [
 
 _START_TIMEOUT_S = 30.0  # includes compiling the loop for this driver on first use
 _STATE_NAMES = ("idle", "running", "tripped", "stopped")
+# wait_for: how long it spins for a count that is due (20 ticks at 20 kHz: an acknowledgement
+# comes at the next tick; a VM's typical stall is shorter), and how often it polls after.
+_SPIN_S = 0.001
+_STALLED_POLL_S = 0.0002
 # The shortest blend into a new reference: over 2 ms a 20 um change needs accelerations of
 # the order of the Table 3 sines' own, where 0 s would be a 13 V jump in one slot.
 MIN_BLEND_S = 0.002
@@ -264,17 +268,36 @@ class Engine:
     def wait_for(self, what: str, value: int, timeout_s: float = 5.0) -> bool:
         """Block until the loop's tick count (``what="tick"``) reaches ``value``, or the
         parameter set ``value`` is in use (``what="param"``); False on timeout or if the
-        loop ended first. Polls every 0.5 ms: the loop itself never signals Python."""
+        loop ended first.
+
+        The loop never signals Python, so the wait follows its tick: a count more than
+        _SPIN_S away sleeps through all but that (the period says how long), and the
+        last stretch, an acknowledgement's whole wait (due at the next tick), spins on
+        the control word. The answer is seen within microseconds of the tick that gives
+        it, not a sleep's granularity after it (a 0.1 ms sleep takes 0.15-0.2 ms with the
+        default timer slack; even sleep(0) yields the CPU: 60 us on a loaded 2-core VM).
+        Another Python thread that wants the GIL meanwhile gets it at the interpreter's
+        switch interval (rtctl.service.server shortens it). A loop stalled for longer
+        than the spin is polled every _STALLED_POLL_S.
+        """
         index = {"tick": layout.CTL_TICK, "param": layout.CTL_PARAM_SEQ}[what]
-        spin_until = time.monotonic() + 0.0003  # most waits end within a tick or two
-        while control_load(self.ctl, index) < value and time.monotonic() < spin_until:
-            pass
-        deadline = time.monotonic() + timeout_s
-        while control_load(self.ctl, index) < value:
-            if self._done.is_set() or time.monotonic() > deadline:
+        ctl, period_s = self.ctl, 1.0 / self.cfg.loop.rate_hz
+        now = time.monotonic()
+        deadline = now + timeout_s
+        spin_until = now + _SPIN_S
+        while True:
+            got = int(control_load(ctl, index))
+            if got >= value:
+                return True
+            now = time.monotonic()
+            if now > deadline or self._done.is_set():
                 return False
-            time.sleep(0.0001)  # 2 ticks: a command's reply follows the applying tick closely
-        return True
+            ahead_s = (value - got) * period_s if what == "tick" else 0.0
+            if ahead_s > _SPIN_S:  # far ahead: sleep until it is one spin away
+                time.sleep(min(ahead_s - _SPIN_S, deadline - now))
+                spin_until = time.monotonic() + _SPIN_S
+            elif now >= spin_until:
+                time.sleep(_STALLED_POLL_S)
 
     def stop(self, timeout_s: float = 1.0) -> None:
         """Stop the loop, make the driver safe. Raises if the loop did not end in time."""

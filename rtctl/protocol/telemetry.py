@@ -16,11 +16,13 @@ publisher more than the loop spends computing them. Decoding is zero-copy
 from __future__ import annotations
 
 import os
+import struct
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
 import numpy as np
 import zmq
 
@@ -188,11 +190,35 @@ def concat_batches(batches: Iterable[TelemetryBatch]) -> TelemetryBatch:
     return TelemetryBatch(seq0=parts[0].seq0, n=sum(b.n for b in parts), columns=columns)
 
 
+# The batch body's fixed parts, in the order pack() would write the map (COLUMNS' order).
+_INT_ROWS = np.array(sorted(COLUMN_INDEX[name] for name in INT_COLUMNS))
+_COLUMN_ORDER = tuple(COLUMN_INDEX.items())
+_HEAD_KEYS = tuple(pack(key) for key in ("v", "seq0", "n", "columns"))
+_COLUMN_KEYS = tuple(pack(name) for name, _ in _COLUMN_ORDER)
+_PACKER = msgpack.Packer(use_bin_type=True)
+
+
+def _bin_header(nbytes: int) -> bytes:
+    """msgpack's header of a bin of ``nbytes`` (bin 8, 16 or 32, the shortest that fits,
+    as pack writes it)."""
+    if nbytes < 1 << 8:
+        return struct.pack(">BB", 0xC4, nbytes)
+    if nbytes < 1 << 16:
+        return struct.pack(">BH", 0xC5, nbytes)
+    return struct.pack(">BI", 0xC6, nbytes)
+
+
 def encode_batch(rows: np.ndarray) -> bytes:
     """The documented body of ring rows (k, TEL_SIZE) float64, k >= 1.
 
     Integer columns (seq, slot, flags) are converted to int64; the loop writes them as
     exact integers, so nothing is lost. Float columns are sent bit for bit.
+
+    The bytes are what ``pack`` makes of the map ``{"v", "seq0", "n", "columns"}``, put
+    together by hand: the rows are copied once, transposed into one (TEL_SIZE, k) block
+    whose integer rows are converted in place, and the block's rows go into the body
+    with the map's headers in one join. No per-column array or bytes object is made
+    (the publisher's cost, and how long it holds the GIL, is in the copies).
     """
     if rows.ndim != 2 or rows.shape[1] != TEL_SIZE:
         raise TelemetryError(
@@ -201,13 +227,29 @@ def encode_batch(rows: np.ndarray) -> bytes:
     n = rows.shape[0]
     if n == 0:
         raise TelemetryError("encode_batch: no rows to encode (skip the message instead)")
-    # One transposing copy makes every column contiguous (faster than ten strided ones).
-    by_column = np.array(rows.T, dtype="<f8", order="C")
-    cols = {
-        name: (by_column[idx].astype("<i8") if name in INT_COLUMNS else by_column[idx]).tobytes()
-        for name, idx in COLUMN_INDEX.items()
-    }
-    return pack({"v": PROTOCOL_VERSION, "seq0": int(rows[0, TEL_SEQ]), "n": n, "columns": cols})
+    block = np.empty((TEL_SIZE, n), dtype="<f8")
+    block[...] = rows.T
+    ints = block.view("<i8")
+    ints[_INT_ROWS] = block[_INT_ROWS]  # float -> int64, row by row, in place
+    v_key, seq0_key, n_key, columns_key = _HEAD_KEYS
+    pk = _PACKER.pack
+    parts: list[bytes | memoryview] = [
+        _PACKER.pack_map_header(4),
+        v_key,
+        pk(PROTOCOL_VERSION),
+        seq0_key,
+        pk(int(rows[0, TEL_SEQ])),
+        n_key,
+        pk(n),
+        columns_key,
+        _PACKER.pack_map_header(TEL_SIZE),
+    ]
+    nbytes = 8 * n
+    bin_header = _bin_header(nbytes)
+    data = block.data.cast("B")  # the block's rows one after another
+    for key, (_, idx) in zip(_COLUMN_KEYS, _COLUMN_ORDER, strict=True):
+        parts += (key, bin_header, data[idx * nbytes : (idx + 1) * nbytes])
+    return b"".join(parts)
 
 
 def decode_batch(body: bytes, topic: str = "samples") -> TelemetryBatch:

@@ -6,6 +6,7 @@ and counted at its high-water mark)."""
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from pathlib import Path
@@ -24,7 +25,7 @@ from rtctl.kernels.shm import RING_OVERFLOW
 from rtctl.protocol.codec import encode_event, encode_stats
 from rtctl.protocol.endpoints import default_endpoint, needs_curve
 from rtctl.protocol.telemetry import encode_batch
-from rtctl.rt.realtime import name_thread
+from rtctl.rt.realtime import configure_sched_fifo, name_thread
 from rtctl.service.commands import CommandHandler, status_dict
 
 __all__ = [
@@ -37,7 +38,14 @@ __all__ = [
 ]
 
 _log = logging.getLogger("rtctl.server")
-_POLL_MS = 50
+_POLL_MS = 50  # how often a waiting command thread looks at its stop flag (not a latency)
+# The interpreter's GIL switch interval while the channels run: a thread that wants the GIL
+# takes it from one that holds it after this long (Python's default: 5 ms). A request takes
+# the GIL two or three times, so with a busy thread beside it (the margin check compiling
+# after READY, the publisher encoding) each request waited up to 5 ms at each: ping p50 11 ms.
+_SWITCH_INTERVAL_S = 0.0002
+# The command thread's SCHED_FIFO priority below the loop's, when the loop runs SCHED_FIFO.
+_COMMAND_PRIORITY_BELOW_LOOP = 10
 _PUBLISH_PERIOD_S = 0.04  # 25 batches/s of ~800 rows: the per-message cost stays small
 _BURST_LOG_PERIOD_S = 1.0  # at most one overrun-burst line per second
 
@@ -149,14 +157,32 @@ class CommandServer(_Worker):
         bind_endpoint(self.sock, endpoint, svc, "service.command_endpoint")
         self.requests = 0
 
+    def start(self) -> None:
+        if sys.getswitchinterval() > _SWITCH_INTERVAL_S:
+            sys.setswitchinterval(_SWITCH_INTERVAL_S)  # process-wide: see _SWITCH_INTERVAL_S
+        super().start()
+
+    def _realtime(self) -> None:
+        """SCHED_FIFO below the loop's priority when the loop itself runs SCHED_FIFO (a
+        rig): a request is then answered as soon as its thread is runnable, ahead of
+        every ordinary thread, never ahead of the loop. Without the permission the
+        thread stays as it is, logged, and serves all the same."""
+        rt = self.handler.engine.realtime
+        if not rt.sched_fifo:
+            return
+        result = configure_sched_fifo(max(1, rt.priority - _COMMAND_PRIORITY_BELOW_LOOP))
+        level = logging.INFO if result.ok else logging.WARNING
+        _log.log(level, "command thread: %s", result.detail)
+
     def _run(self) -> None:
-        poller = zmq.Poller()
-        poller.register(self.sock, zmq.POLLIN)
+        self._realtime()
+        self.sock.rcvtimeo = _POLL_MS  # a blocking receive wakes on the request itself
         with self.sock:
             while not self._stop.is_set():
-                if not poller.poll(_POLL_MS):
+                try:
+                    frames = self.sock.recv_multipart(copy=False)
+                except zmq.Again:
                     continue
-                frames = self.sock.recv_multipart(copy=False)
                 self.requests += 1
                 # REQ: [identity, b"", body]; DEALER: [identity, body].
                 envelope, body = frames[:-1], frames[-1]
@@ -262,7 +288,10 @@ class TelemetryPublisher(_Worker):
 
     def _send(self, topic: bytes, body: bytes) -> None:
         try:
-            self.sock.send_multipart([topic, body], flags=zmq.NOBLOCK, copy=False)
+            # Copied (5 us for a batch): a zero-copy send of a body over pyzmq's 64 kB
+            # threshold (a batch of 820 rows) hands its freeing to pyzmq's garbage thread,
+            # one more Python thread taking the GIL from the command thread.
+            self.sock.send_multipart([topic, body], flags=zmq.NOBLOCK)
         except zmq.Again:
             self.dropped_messages += 1
 
@@ -272,15 +301,20 @@ class TelemetryPublisher(_Worker):
 
     def _publish_rows(self) -> None:
         rows = self.engine.ring.drain()
-        if rows.shape[0] == 0:
+        n = rows.shape[0]
+        if n == 0:
             return
         self._send(b"samples", encode_batch(rows))
-        seq = rows[:, TEL_SEQ].astype(np.int64)
-        keep = seq % self.decimation == 0
-        if np.any(keep):
-            self._send(b"decimated", encode_batch(rows[keep]))
-        self.published_rows += rows.shape[0]
-        self.last_seq = int(seq[-1])
+        first, last = int(rows[0, TEL_SEQ]), int(rows[-1, TEL_SEQ])
+        step = self.decimation
+        if last - first == n - 1:  # consecutive ticks (seq only grows): a strided view
+            kept = rows[-first % step :: step]
+        else:  # the ring dropped rows: pick by seq
+            kept = rows[rows[:, TEL_SEQ].astype(np.int64) % step == 0]
+        if kept.shape[0]:
+            self._send(b"decimated", encode_batch(kept))
+        self.published_rows += n
+        self.last_seq = last
 
     def _publish_events(self) -> None:
         """Every event the loop wrote since the last cycle, with its own tick, in order:
@@ -303,8 +337,15 @@ class TelemetryPublisher(_Worker):
         next_stats = time.monotonic()
         ring_dropped = 0
         ring = self.engine.ring
+        next_cycle = time.monotonic()
         with self.sock:
-            while not self._stop.wait(_PUBLISH_PERIOD_S):
+            while not self._stop.is_set():
+                # A plain sleep, not the stop event's timed wait: half the CPU a wake-up
+                # costs (43 us against 78 us here); a stop waits for this cycle's end.
+                next_cycle = max(next_cycle + _PUBLISH_PERIOD_S, time.monotonic())
+                time.sleep(max(0.0, next_cycle - time.monotonic()))
+                if self._stop.is_set():
+                    break
                 self._publish_rows()
                 self._publish_events()
                 overflow = int(ring.ctrl[RING_OVERFLOW])  # producer-owned count: a plain read
