@@ -27,6 +27,7 @@ from rtctl.engine.params import LoopParams, ParamState
 from rtctl.errors import ConfigError, EngineError
 from rtctl.kernels import layout
 from rtctl.kernels.paced import control_load, control_store
+from rtctl.kernels.shm import RING_HEAD, RING_OVERFLOW, RING_TAIL
 from rtctl.physics.controller import gain_array
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import (
@@ -362,8 +363,16 @@ class Engine:
     def drain_events(self) -> list[LoopEvent]:
         """The events the loop emitted since the last call, oldest first; one consumer
         (the telemetry publisher). Events the full ring dropped are announced once as an
-        ``events_dropped`` event with the count since the last announcement."""
+        ``events_dropped`` event with the count since the last announcement.
+
+        Nothing new, the usual case, costs two plain reads of the ring's counters: no
+        compiled call, no allocation (a stale read only leaves an event to the next
+        call; the drain itself reads them with acquire ordering)."""
         ring = self.arrays.events
+        ctrl = ring.ctrl
+        quiet = ctrl[RING_HEAD] == ctrl[RING_TAIL] and ctrl[RING_OVERFLOW] == self.events_dropped
+        if quiet:
+            return []
         events = [decode_event(row) for row in ring.drain()]
         dropped = ring.overflow
         if dropped != self.events_dropped:
