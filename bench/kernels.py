@@ -14,6 +14,10 @@ measures, on the machine it runs on:
   so the traces must agree to rounding; the script exits non-zero otherwise), plus two
   short untimed runs that exercise the delay predictor and the disturbance/gain-error paths;
 * numba/C ratio and the unpaced speed as a multiple of real time;
+* whole simulate() calls (memo lookup, trace allocation, kernel, the finiteness check and
+  the metrics) timed in the same interleaved rounds, their trace checked bit for bit
+  against the bare kernel's, and their real-time multiple as a fraction of the C loop's
+  (issue 16: at least 1/1.1);
 * cold (empty cache) and warm (cache filled) import + first simulate() time.
 
 The machine is assumed noisy (shared VM): every figure is a median over repeats, and the
@@ -30,6 +34,7 @@ import importlib
 import json
 import os
 import platform
+import resource
 import shutil
 import statistics
 import subprocess
@@ -70,10 +75,12 @@ C_BUILDS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("C gcc -O2", ("-O2",)),
 )
 NUMBA = "numba"
+SIMULATE = "simulate()"  # the whole call, interleaved with the kernels; not a C build
 REFERENCE_C = C_BUILDS[0][0]  # the ratio target is against the FMA-capable build
 MATCH_TOLERANCE = 1e-9  # max |numba - C| / max |signal|, per trace column
 TARGET_RATIO = 1.2
 TARGET_REALTIME = 300.0
+TARGET_SIMULATE_OVER_C = 1.1  # simulate() wall time per simulated second vs the C loop's
 CHECK_SECONDS = 0.25  # per extra trace-check scenario (5000 ticks)
 COMPILE_PROBE_SECONDS = 0.1  # the shortest run simulate() accepts for the default sine
 
@@ -243,6 +250,28 @@ def load_c_runner(lib_path: Path) -> Runner:
     return run
 
 
+SIMULATE_FAULTS: list[int] = []  # minor page faults of each timed simulate() call
+
+
+def simulate_runner(seconds: float) -> Runner:
+    """A runner timing one whole simulate() call of the benchmark case (the inputs it is
+    given are ignored: simulate() builds, or finds in its memo, its own; the first call,
+    untimed, fills the memo as any repeated study's would be). Each call's minor page
+    faults go to SIMULATE_FAULTS: a trace in fresh memory faults once per 4 KiB page."""
+    cfg, traj, sim = RtctlConfig(), bench_trajectory(), bench_sim_config(seconds)
+    simulate(cfg, traj, sim)
+
+    def run(inputs: KernelInputs) -> tuple[int, np.ndarray]:
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        t0 = time.perf_counter_ns()
+        result = simulate(cfg, traj, sim)
+        elapsed = time.perf_counter_ns() - t0
+        SIMULATE_FAULTS.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults)
+        return elapsed, result.trace
+
+    return run
+
+
 # ---------------------------------------------------------------------------- checking
 
 
@@ -292,6 +321,7 @@ class KernelTiming:
 
     ns_per_tick: dict[str, list[float]]
     checks: dict[str, TraceCheck]
+    simulate_bit_identical: bool = True
 
 
 def time_kernels(inputs: KernelInputs, runners: dict[str, Runner], repeats: int) -> KernelTiming:
@@ -302,10 +332,13 @@ def time_kernels(inputs: KernelInputs, runners: dict[str, Runner], repeats: int)
     the numba trace of the same round, the warm-up round included.
     """
     names = list(runners)
-    checks = {name: TraceCheck() for name in names if name != NUMBA}
+    checks = {name: TraceCheck() for name in names if name not in (NUMBA, SIMULATE)}
+    same_as_simulate = True  # simulate()'s trace equals the bare kernel's, bit for bit
     warm = {name: runners[name](inputs)[1] for name in names}  # numba: compile/cache load
     for name, check in checks.items():
         check.update(warm[NUMBA], warm[name])
+    if SIMULATE in warm:
+        same_as_simulate &= warm[SIMULATE].tobytes() == warm[NUMBA].tobytes()
     ns: dict[str, list[float]] = {name: [] for name in names}
     for r in range(repeats):
         order = names[r % len(names) :] + names[: r % len(names)]
@@ -315,7 +348,9 @@ def time_kernels(inputs: KernelInputs, runners: dict[str, Runner], repeats: int)
             ns[name].append(elapsed / inputs.n_ticks)
         for name, check in checks.items():
             check.update(traces[NUMBA], traces[name])
-    return KernelTiming(ns_per_tick=ns, checks=checks)
+        if SIMULATE in traces:
+            same_as_simulate &= traces[SIMULATE].tobytes() == traces[NUMBA].tobytes()
+    return KernelTiming(ns_per_tick=ns, checks=checks, simulate_bit_identical=same_as_simulate)
 
 
 def check_traces(
@@ -327,22 +362,9 @@ def check_traces(
         reference = runners[NUMBA](inputs)[1]
         out[label] = {}
         for name, runner in runners.items():
-            if name != NUMBA:
+            if name not in (NUMBA, SIMULATE):
                 out[label][name] = TraceCheck()
                 out[label][name].update(reference, runner(inputs)[1])
-    return out
-
-
-def time_simulate(seconds: float, repeats: int) -> list[float]:
-    """Wall seconds of whole simulate() calls (arrays, trace allocation, kernel, metrics):
-    the unpaced speed a user of the offline simulation actually gets."""
-    cfg, traj, sim = RtctlConfig(), bench_trajectory(), bench_sim_config(seconds)
-    simulate(cfg, traj, sim)
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        simulate(cfg, traj, sim)
-        out.append(time.perf_counter() - t0)
     return out
 
 
@@ -401,10 +423,9 @@ def compile_times() -> dict[str, dict[str, float]]:
 def summarise(timing: KernelTiming, inputs: KernelInputs) -> dict[str, Any]:
     """Medians, ratios and real-time multiples from the per-repeat figures."""
     med = {name: statistics.median(v) for name, v in timing.ns_per_tick.items()}
-    paired = [
-        a / b
-        for a, b in zip(timing.ns_per_tick[NUMBA], timing.ns_per_tick[REFERENCE_C], strict=True)
-    ]
+    ref = timing.ns_per_tick[REFERENCE_C]
+    paired = [a / b for a, b in zip(timing.ns_per_tick[NUMBA], ref, strict=True)]
+    sim_paired = [a / b for a, b in zip(timing.ns_per_tick[SIMULATE], ref, strict=True)]
     return {
         "median_ns_per_tick": med,
         "min_ns_per_tick": {name: min(v) for name, v in timing.ns_per_tick.items()},
@@ -412,6 +433,9 @@ def summarise(timing: KernelTiming, inputs: KernelInputs) -> dict[str, Any]:
         "ratio_numba_over_c_ref": med[NUMBA] / med[REFERENCE_C],
         "ratio_numba_over_c_ref_paired_median": statistics.median(paired),
         "ratio_numba_over_c_o2": med[NUMBA] / med[C_BUILDS[1][0]],
+        "ratio_simulate_over_c_ref": med[SIMULATE] / med[REFERENCE_C],
+        "ratio_simulate_over_c_ref_paired_median": statistics.median(sim_paired),
+        "ratio_simulate_over_numba": med[SIMULATE] / med[NUMBA],
     }
 
 
@@ -448,10 +472,20 @@ def print_report(results: dict[str, Any]) -> None:
         f"numba kernel              {rt:.0f}x real time; target >= {TARGET_REALTIME:g}: "
         f"{_met(rt >= TARGET_REALTIME)}"
     )
-    sim = results["simulate"]
+    sim, sim_ratio = results["simulate"], s["ratio_simulate_over_c_ref"]
+    same = "bit-identical to the kernel's" if sim["bit_identical"] else "DIFFERS from the kernel's"
     print(
-        f"simulate() end to end     {sim['realtime_x']:.0f}x real time "
-        f"(median {sim['median_s'] * 1e3:.1f} ms per call, incl. model, arrays, metrics)"
+        f"simulate() end to end     {sim['realtime_x']:.0f}x real time (median "
+        f"{sim['median_s'] * 1e3:.2f} ms per call: memo, trace, kernel, checks, metrics; "
+        f"trace {same}; page faults per call: median {sim['median_page_faults']:g}, "
+        f"max {sim['max_page_faults']})"
+    )
+    print(
+        f"simulate() / C -O3        {sim_ratio:.3f} (paired per-repeat median "
+        f"{s['ratio_simulate_over_c_ref_paired_median']:.3f}; over the bare kernel "
+        f"{s['ratio_simulate_over_numba']:.3f}); real-time multiple "
+        f"{1 / sim_ratio:.3f} of C's, target >= 1/{TARGET_SIMULATE_OVER_C:g}: "
+        f"{_met(sim_ratio <= TARGET_SIMULATE_OVER_C)}"
     )
     if "compile" in results:
         print("\nimport rtctl + first simulate(0.1 s), fresh interpreter, fresh NUMBA_CACHE_DIR")
@@ -487,7 +521,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     inputs = build_inputs(RtctlConfig(), bench_sim_config(args.seconds))
-    runners: dict[str, Runner] = {NUMBA: run_numba}
+    runners: dict[str, Runner] = {NUMBA: run_numba, SIMULATE: simulate_runner(args.seconds)}
     builds: dict[str, list[str]] = {}
     with tempfile.TemporaryDirectory(prefix="rtctl-bench-c-") as tmp:
         for i, (name, flags) in enumerate(C_BUILDS):
@@ -495,7 +529,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             runners[name] = load_c_runner(lib)
         timing = time_kernels(inputs, runners, args.repeats)
         checks = {"timed runs": timing.checks, **check_traces(check_scenarios(), runners)}
-    sim_s = time_simulate(args.seconds, args.repeats)
+    sim_s = [ns * inputs.n_ticks * 1e-9 for ns in timing.ns_per_tick[SIMULATE]]
     results: dict[str, Any] = {
         "machine": bench_machine_info(),
         "run": {
@@ -515,6 +549,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "simulate": {
             "median_s": statistics.median(sim_s),
             "realtime_x": inputs.n_ticks * inputs.dt_s / statistics.median(sim_s),
+            "bit_identical": timing.simulate_bit_identical,
+            "median_page_faults": statistics.median(SIMULATE_FAULTS),
+            "max_page_faults": max(SIMULATE_FAULTS),
         },
         "c_builds": builds,
     }
@@ -535,6 +572,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"{MATCH_TOLERANCE:g}). Did a kernel change without bench/tick_ref.c?",
                     file=sys.stderr,
                 )
+    if not timing.simulate_bit_identical:
+        failed = True
+        print("bench: FAIL: simulate()'s trace differs from the bare kernel's", file=sys.stderr)
     return 1 if failed else 0
 
 

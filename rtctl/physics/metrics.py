@@ -14,6 +14,7 @@ import numpy as np
 
 from rtctl.errors import ConfigError
 from rtctl.kernels.closedloop import TRACE_COLUMNS
+from rtctl.kernels.jit import inline_kernel, kernel
 from rtctl.kernels.layout import F_BAD_SAMPLE, F_BAD_STATE, F_CLAMPED, F_SLEWED
 from rtctl.physics.reference import Trajectory
 
@@ -142,11 +143,182 @@ def _rms(x: np.ndarray) -> float:
     return math.sqrt(float(np.add.reduce(x * x)) / x.shape[0])
 
 
+# Column indices of a closed_loop trace, for the compiled scan below.
+_T, _X, _V, _XD, _VHAT, _U, _FLAGS = (
+    TRACE_COLUMNS.index(c) for c in ("t_s", "x_m", "v_m_s", "xd_m", "v_hat_m_s", "u_v", "flags")
+)
+
+
+TraceScan = tuple[int, bool, int, bool, bool, float, float, float, float, float, float]
+
+
+@inline_kernel
+def _peak(peak: float, value: float) -> float:
+    """max(peak, |value|), NaN aside (a select, not a branch: see _scan_trace)."""
+    a = abs(value)
+    return a if a > peak else peak
+
+
+@kernel
+def _scan_trace(trace: np.ndarray, start: float) -> TraceScan:
+    """One pass over a closed_loop trace: everything the metrics read from the whole run,
+    and every peak (max |.|) over the window ``t >= start``.
+
+    A column scan of the trace reads one cache line per row (a row is 80 bytes), so each
+    numpy pass over a column costs as much memory traffic as the whole trace; this reads it
+    once. Returns (first window row (n if none), the window is the record's tail, window
+    rows, every x finite, any flag set, peak |u| over the run, then over the window: peak
+    |x - xd|, peak |v|, peak |v - v_hat|, peak |u|, largest |u_k - u_k-1| between
+    consecutive window rows, 0 for fewer than two). A peak is NaN when any of its values
+    is (as np.max); max and abs are exact, so each equals numpy's bit for bit. NaN is
+    tracked apart from the running maxima, so that these stay selects.
+    """
+    n = trace.shape[0]
+    finite = True
+    flagged = False
+    nan_u = False
+    peak_u = 0.0
+    first = n
+    for k in range(n):  # before the window: the whole-run figures only
+        if trace[k, _T] >= start:
+            first = k
+            break
+        finite &= abs(trace[k, _X]) < np.inf
+        flagged |= trace[k, _FLAGS] != 0.0  # as ndarray.any(): NaN counts as set
+        u = trace[k, _U]
+        nan_u |= u != u
+        peak_u = _peak(peak_u, u)
+    tail = True
+    count = 0
+    nan_w = nan_uw = nan_step = False  # NaN in the error or velocity figures / u / steps
+    peak_e = peak_v = peak_dv = peak_uw = step = 0.0
+    u_last = 0.0
+    for k in range(first, n):
+        x = trace[k, _X]
+        finite &= abs(x) < np.inf
+        flagged |= trace[k, _FLAGS] != 0.0
+        u = trace[k, _U]
+        nan_u |= u != u
+        peak_u = _peak(peak_u, u)
+        if not trace[k, _T] >= start:  # not a closed_loop trace's time column
+            tail = False
+            continue
+        v = trace[k, _V]
+        e = x - trace[k, _XD]
+        dv = v - trace[k, _VHAT]
+        peak_e = _peak(peak_e, e)
+        peak_v = _peak(peak_v, v)
+        peak_dv = _peak(peak_dv, dv)
+        nan_w |= (e != e) | (v != v) | (dv != dv)
+        nan_uw |= u != u
+        peak_uw = _peak(peak_uw, u)
+        if count > 0:
+            d = u - u_last
+            nan_step |= d != d
+            step = _peak(step, d)
+        u_last = u
+        count += 1
+    if nan_u:
+        peak_u = np.nan
+    if nan_uw:
+        peak_uw = np.nan
+    if nan_step:
+        step = np.nan
+    if nan_w:  # which of the three: rare enough to look again
+        for k in range(first, n):
+            if trace[k, _T] >= start:
+                x, v = trace[k, _X], trace[k, _V]
+                if x - trace[k, _XD] != x - trace[k, _XD]:
+                    peak_e = np.nan
+                if v != v:
+                    peak_v = np.nan
+                if v - trace[k, _VHAT] != v - trace[k, _VHAT]:
+                    peak_dv = np.nan
+    return first, tail, count, finite, flagged, peak_u, peak_e, peak_v, peak_dv, peak_uw, step
+
+
+def _scannable(trace: np.ndarray) -> bool:
+    """Whether _scan_trace takes ``trace`` as it is compiled for (a closed_loop trace: C
+    order, float64, writeable, at least one row); anything else goes the numpy way."""
+    return (
+        isinstance(trace, np.ndarray)
+        and trace.dtype == np.float64
+        and trace.ndim == 2
+        and trace.shape[0] > 0
+        and trace.shape[1] == len(TRACE_COLUMNS)
+        and trace.flags.c_contiguous
+        and trace.flags.writeable
+    )
+
+
 def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Metrics:
     """The metrics over the steady-state window of a closed_loop trace (the same figures
     as error_figures on its error, computed over views of the window)."""
-    col = TRACE_COLUMNS.index
     start, end, periods = steady_window(traj, seconds)
+    if _scannable(trace):
+        return scanned_metrics(trace, traj, (start, end, periods), _scan_trace(trace, start))
+    return _numpy_metrics(trace, traj, (start, end, periods))
+
+
+def scan_trace(trace: np.ndarray, start: float) -> TraceScan:
+    """_scan_trace for a trace closed_loop wrote (rtctl.physics.sim: check _scannable
+    first for any other)."""
+    return _scan_trace(trace, start)  # type: ignore[no-any-return]
+
+
+def scanned_metrics(
+    trace: np.ndarray,
+    traj: Trajectory,
+    window: tuple[float, float, float],
+    scan: TraceScan,
+) -> Metrics:
+    """The metrics from one _scan_trace of ``trace`` (the peaks) and numpy over the window
+    (the two RMS figures: numpy's pairwise sum, as before)."""
+    start, end, periods = window
+    first, tail, count, _, flagged, peak_u, peak, v_peak, peak_dv, peak_uw, step = scan
+    if count == 0:
+        raise ConfigError("sim.seconds", "no sample falls in the steady-state window")
+    win: slice | np.ndarray = slice(first, None) if tail else trace[:, _T] >= start
+    rows = trace[win]
+    rms = _rms(rows[:, _X] - rows[:, _XD])
+    amp_m = traj.amplitude_for_metric_um() * 1e-6
+    scale = 100.0 / amp_m if amp_m > 0 else math.nan
+    v_scale = 100.0 / v_peak if v_peak > _MIN_VELOCITY_M_S else math.nan
+    clamped, slewed, faults = _flag_counts(trace[:, _FLAGS]) if flagged else (0, 0, 0)
+    return Metrics(
+        peak_error_pct=peak * scale,
+        rms_error_pct=rms * scale,
+        peak_error_nm=peak * 1e9,
+        rms_error_nm=rms * 1e9,
+        peak_velocity_error_pct=peak_dv * v_scale,
+        rms_velocity_error_pct=_rms(rows[:, _V] - rows[:, _VHAT]) * v_scale,
+        peak_voltage_v=peak_u,
+        peak_voltage_steady_v=peak_uw,
+        max_step_v=step,
+        clamped_samples=clamped,
+        slewed_samples=slewed,
+        fault_samples=faults,
+        window_start_s=start,
+        window_end_s=end,
+        window_periods=periods,
+    )
+
+
+def _flag_counts(flags: np.ndarray) -> tuple[int, int, int]:
+    """(clamped, slewed, fault) sample counts of a flags column."""
+    bits = flags.astype(np.int64)
+    clamped, slewed, faults = (
+        int(np.count_nonzero(bits & b)) for b in (F_CLAMPED, F_SLEWED, F_BAD_SAMPLE | F_BAD_STATE)
+    )
+    return clamped, slewed, faults
+
+
+def _numpy_metrics(
+    trace: np.ndarray, traj: Trajectory, window: tuple[float, float, float]
+) -> Metrics:
+    """tracking_metrics in numpy, for a trace _scan_trace is not compiled for."""
+    col = TRACE_COLUMNS.index
+    start, end, periods = window
     win = _window(trace[:, col("t_s")], start)
     tail = trace[win]  # the window's rows: a view when it is the tail
     err = tail[:, col("x_m")] - tail[:, col("xd_m")]
@@ -162,14 +334,8 @@ def tracking_metrics(trace: np.ndarray, traj: Trajectory, seconds: float) -> Met
     v_scale = 100.0 / v_peak if v_peak > _MIN_VELOCITY_M_S else math.nan
     u_win = tail[:, col("u_v")]
     flags = trace[:, col("flags")]
-    if flags.any():
-        bits = flags.astype(np.int64)
-        clamped, slewed, faults = (
-            int(np.count_nonzero(bits & b))
-            for b in (F_CLAMPED, F_SLEWED, F_BAD_SAMPLE | F_BAD_STATE)
-        )
-    else:  # no flag anywhere (the usual run): every count is 0
-        clamped = slewed = faults = 0
+    # no flag anywhere (the usual run): every count is 0
+    clamped, slewed, faults = _flag_counts(flags) if flags.any() else (0, 0, 0)
     return Metrics(
         peak_error_pct=peak * scale,
         rms_error_pct=rms * scale,

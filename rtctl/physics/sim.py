@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+import threading
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +25,7 @@ from rtctl.kernels.closedloop import TRACE_COLUMNS, TRACE_UNITS, closed_loop
 from rtctl.kernels.layout import O_SIZE
 from rtctl.physics.controller import gain_array
 from rtctl.physics.memo import IdentityMemo
-from rtctl.physics.metrics import Metrics, steady_window, tracking_metrics
+from rtctl.physics.metrics import Metrics, scan_trace, scanned_metrics, steady_window
 from rtctl.physics.model import ModalModel, modal_model
 from rtctl.physics.reference import Trajectory, reference_array, reference_pair
 from rtctl.physics.simenv import (
@@ -126,6 +129,7 @@ class _KernelInputs:
     """
 
     n_ticks: int
+    window: tuple[float, float, float]  # steady_window(traj, sim.seconds)
     beam: np.ndarray
     plant_m: np.ndarray
     plant_x: np.ndarray
@@ -139,6 +143,62 @@ _DEFAULT_SIM = SimConfig()  # frozen: one shared default keeps the memo hitting
 _INPUTS: IdentityMemo[_KernelInputs] = IdentityMemo(size=32)
 
 
+class _TracePool:
+    """The last few traces simulate() handed out, so that a run can write into one that
+    nothing references any more instead of into fresh memory.
+
+    Fresh memory costs a page fault per 4 KiB on first write (a 1 s trace is 1.6 MB: ~390
+    faults, ~1 ms on a VM, 25 % of the run), and malloc returns freed blocks of that size
+    to the system, so each new trace is fresh. An array here is reused only when the pool
+    holds the sole reference to it: a result, a view or slice of the trace (which refers to
+    it as its base), a memoryview or a weak reference all keep it out. Bounded: ``size``
+    arrays, each at most ``max_bytes``.
+    """
+
+    def __init__(self, size: int, max_bytes: int) -> None:
+        self._size = size
+        self._max_bytes = max_bytes
+        self._arrays: list[np.ndarray] = []
+        self._lock = threading.Lock()
+        self._free_refs = 0
+        self._free_refs = self._refs([np.empty(0)], 0)  # what "only the pool" counts to
+
+    @staticmethod
+    def _refs(arrays: list[np.ndarray], i: int) -> int:
+        a = arrays[i]
+        return sys.getrefcount(a)
+
+    def _unreferenced(self, arrays: list[np.ndarray], i: int) -> bool:
+        """Whether only the pool refers to ``arrays[i]`` (calibrated, not assumed: how
+        CPython counts its own references differs between versions)."""
+        return self._refs(arrays, i) <= self._free_refs and not weakref.getweakrefcount(arrays[i])
+
+    def take(self, shape: tuple[int, int]) -> np.ndarray:
+        """An unreferenced array of ``shape`` from the pool (contents unspecified), or a new
+        one, remembered."""
+        with self._lock:
+            arrays = self._arrays
+            for i in range(len(arrays)):
+                if arrays[i].shape == shape and self._unreferenced(arrays, i):
+                    a = arrays.pop(i)
+                    arrays.append(a)  # most recently used last
+                    return a
+        trace = np.empty(shape)
+        if trace.nbytes <= self._max_bytes:
+            with self._lock:
+                self._arrays.append(trace)
+                if len(self._arrays) > self._size:
+                    del self._arrays[0]
+        return trace
+
+    def clear(self) -> None:
+        with self._lock:
+            self._arrays.clear()
+
+
+_TRACES = _TracePool(size=4, max_bytes=16 << 20)  # 16 MiB: 10 simulated seconds
+
+
 def simulate(
     cfg: RtctlConfig,
     traj: Trajectory,
@@ -149,7 +209,10 @@ def simulate(
     sim = sim or _DEFAULT_SIM
     plant = plant or cfg.model
     inputs = _INPUTS.get((cfg, traj, sim, plant), lambda: _kernel_inputs(cfg, traj, sim, plant))
-    trace = np.zeros((inputs.n_ticks, len(TRACE_COLUMNS)))
+    # Not zeroed (and maybe a dead run's: _TracePool): closed_loop writes every row; a run
+    # it stops early (the beam diverged) has a NaN x in every row it did not write, and is
+    # refused below, unseen.
+    trace = _TRACES.take((inputs.n_ticks, len(TRACE_COLUMNS)))
     closed_loop(
         inputs.n_ticks,
         inputs.beam.copy(),
@@ -163,9 +226,10 @@ def simulate(
         sim.seed,
         trace,
     )
-    if not np.all(np.isfinite(trace[:, TRACE_COLUMNS.index("x_m")])):
+    scan = scan_trace(trace, inputs.window[0])  # one pass: the finiteness check and the peaks
+    if not scan[3]:
         raise SimulationError("the simulated plant diverged (non-finite position)")
-    metrics = tracking_metrics(trace, traj, sim.seconds)
+    metrics = scanned_metrics(trace, traj, inputs.window, scan)
     return SimResult(trace=trace, metrics=metrics, meta=_RunMeta(cfg, traj, sim, plant))
 
 
@@ -174,7 +238,7 @@ def _kernel_inputs(
 ) -> _KernelInputs:
     """closed_loop's inputs for one run, after refusing what cannot be evaluated or would
     be meaningless (in this order)."""
-    steady_window(traj, sim.seconds)
+    window = steady_window(traj, sim.seconds)
     ref = reference_array(traj, cfg.loop.rate_hz, "trajectory")
     model = modal_model(cfg.model)
     _check_excursion(traj, model)
@@ -182,6 +246,7 @@ def _kernel_inputs(
     check_substeps(plant_model, cfg.loop.dt_s, sim.substeps)
     return _KernelInputs(
         n_ticks=round(sim.seconds * cfg.loop.rate_hz),
+        window=window,
         beam=beam_state(plant_model, traj.offset_um * 1e-6),  # at rest where the reference starts
         plant_m=plant_model.kernel_array(),
         plant_x=beam_array(plant_model, cfg.loop.dt_s, sim),
