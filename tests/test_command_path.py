@@ -144,9 +144,11 @@ def test_the_command_server_shortens_the_gil_switch_interval(
     margin check compiling after READY) made every request wait 5 ms at each GIL take."""
     sys.setswitchinterval(0.005)
     srv, reply = _serve_one_ping(tmp_path, NO_RT)
+    serving = sys.getswitchinterval()
     srv.stop()
     assert reply["pong"] is True
-    assert sys.getswitchinterval() == pytest.approx(server._SWITCH_INTERVAL_S)
+    assert serving == pytest.approx(server._SWITCH_INTERVAL_S)
+    assert sys.getswitchinterval() == pytest.approx(0.005)  # given back at stop
 
 
 def _policy(native_id: int) -> tuple[int, int]:

@@ -156,11 +156,22 @@ class CommandServer(_Worker):
         self.max_message_bytes = svc.max_message_bytes
         bind_endpoint(self.sock, endpoint, svc, "service.command_endpoint")
         self.requests = 0
+        self._switch_interval_before: float | None = None
 
     def start(self) -> None:
-        if sys.getswitchinterval() > _SWITCH_INTERVAL_S:
-            sys.setswitchinterval(_SWITCH_INTERVAL_S)  # process-wide: see _SWITCH_INTERVAL_S
+        """Start the thread, with the interpreter's switch interval at most
+        _SWITCH_INTERVAL_S (process-wide) until :meth:`stop`."""
+        self._switch_interval_before = sys.getswitchinterval()
+        if self._switch_interval_before > _SWITCH_INTERVAL_S:
+            sys.setswitchinterval(_SWITCH_INTERVAL_S)
         super().start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        super().stop(timeout_s)
+        before = self._switch_interval_before
+        if before is not None and abs(sys.getswitchinterval() - _SWITCH_INTERVAL_S) < 1e-7:
+            sys.setswitchinterval(before)  # unless someone set another one meanwhile
+        self._switch_interval_before = None
 
     def _realtime(self) -> None:
         """SCHED_FIFO below the loop's priority when the loop itself runs SCHED_FIFO (a
