@@ -7,7 +7,11 @@
   one request every ``--interval-ms``; next to them, the baseline: a bare pyzmq
   DEALER -> ROUTER echo (the daemon's socket pattern, the same request bytes as ping) in
   a third process, its requests interleaved with the daemon's pings in the same run, so a
-  shared machine's load weighs on both alike;
+  shared machine's load weighs on both alike; measured once the daemon's margin check
+  (compiling after READY on a cold cache) has gone quiet;
+* the same beside a Python thread that never waits (as that margin check is): a command
+  server on an engine in a process of its own, with a busy thread, after the daemon
+  ended: what the GIL costs a request (issue 16's "GIL held by another thread");
 * full-rate telemetry over N seconds: rows received, sequence gaps, rows the ring or the
   socket dropped, and the CPU the telemetry thread used (its OS thread is named
   rtctl-telemetry; utime + stime from /proc) as a percentage of one core;
@@ -159,6 +163,56 @@ def _start_echo(tmp: Path) -> tuple[subprocess.Popen[bytes], str]:
     return proc, endpoint
 
 
+# The command server on an engine, with a Python thread beside it that never gives the GIL
+# up of itself (what the daemon's margin check is while it compiles on a cold cache).
+_BESIDE_BUSY_THREAD = """
+import sys, threading, zmq
+from drivers.sim import SimDriver
+from rtctl.config import NO_TIMING_TRIPS, RtctlConfig
+from rtctl.engine.engine import Engine
+from rtctl.physics.reference import Trajectory
+from rtctl.rt.realtime import NO_REALTIME
+from rtctl.schema import replace
+from rtctl.service.server import CommandServer
+cfg = replace(RtctlConfig(), {"loop": dict(NO_TIMING_TRIPS)})
+traj = Trajectory(kind="sine", amplitude_um=20.0, freq_rad_s=2500.0)
+engine = Engine(cfg, SimDriver.from_config(cfg), traj, NO_REALTIME)
+engine.start()
+server = CommandServer(zmq.Context(), engine, sys.argv[1], cfg.service)
+server.start()
+def busy():
+    while True:
+        sum(range(2000))
+threading.Thread(target=busy, daemon=True).start()
+print("bound", flush=True)
+sys.stdin.read()  # until the bench closes it
+server.stop()
+engine.stop()
+"""
+
+
+def _beside_busy_thread(tmp: Path, echo: str, n: int, interval_s: float) -> dict[str, Any]:
+    endpoint = f"ipc://{tmp}/busy.sock"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _BESIDE_BUSY_THREAD, endpoint],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    try:
+        if proc.stdout.readline().strip() != b"bound":
+            raise RuntimeError("the command server beside a busy thread did not start")
+        return _commands(endpoint, echo, n, interval_s)
+    finally:
+        proc.stdin.close()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(30)
+
+
 def _pause_until(t: float) -> None:
     """Sleep to the next request's start (a request every interval, as a client would)."""
     dt = t - time.perf_counter()
@@ -289,20 +343,21 @@ def main() -> int:
         proc, cmd, tel = _start_daemon(tmp)
         echo_proc, echo = _start_echo(tmp)
         try:
-            # The margin check runs after READY, compiling on a cold cache: measured
-            # beside it, a request waits on its thread for the GIL (see the report).
-            margins_s = _wait_quiet(proc.pid, 900.0)
             try:
+                # The margin check runs after READY, compiling on a cold cache: beside
+                # it, a request waits on its thread for the GIL (measured below).
+                margins_s = _wait_quiet(proc.pid, 900.0)
                 c = _commands(cmd, echo, args.commands, args.interval_ms / 1e3)
+                with Client(cmd) as cl:
+                    cl.reset_stats()
+                t = _telemetry(proc.pid, tel, cmd, args.seconds)
             finally:
-                echo_proc.kill()
-                echo_proc.wait(30)
-            with Client(cmd) as cl:
-                cl.reset_stats()
-            t = _telemetry(proc.pid, tel, cmd, args.seconds)
+                proc.terminate()
+                proc.wait(30)
+            busy = _beside_busy_thread(tmp, echo, args.commands, args.interval_ms / 1e3)
         finally:
-            proc.terminate()
-            proc.wait(30)
+            echo_proc.kill()
+            echo_proc.wait(30)
         without = _without_service(args.seconds, tmp)
     j = _jitter(t.pop("loop_with_service"), without)
     machine = machine_info()
@@ -310,6 +365,7 @@ def main() -> int:
         "machine": machine,
         "margin_check_after_ready_s": margins_s,
         "commands": c,
+        "commands_beside_a_busy_thread": busy,
         "telemetry": t,
         "jitter": j,
     }
@@ -328,17 +384,23 @@ def main() -> int:
             f"  {name:22s} p50 {p['p50_ms']:.3f}  p99 {p['p99_ms']:.3f}  max {p['max_ms']:.3f} ms"
         )
 
-    ratio = _ratio(c["ping"]["p99_ms"], c["echo"]["p99_ms"])
-    print(line("bare pyzmq echo", c["echo"]))
-    print(line("ping round trip", c["ping"]) + f"  (p99 {ratio:.2f}x the echo's,")
-    print(
-        f"{'':24s}p50 {_ratio(c['ping']['p50_ms'], c['echo']['p50_ms']):.2f}x; "
-        f"target p99 <= 3x: {met(ratio <= 3.0)})"
-    )
-    print(
-        line("set_trajectory apply", c["apply"])
-        + f"  (target p99 < 1 ms: {met(c['apply']['p99_ms'] < 1.0)})"
-    )
+    def report(c: dict[str, Any]) -> None:
+        ratio = _ratio(c["ping"]["p99_ms"], c["echo"]["p99_ms"])
+        print(line("bare pyzmq echo", c["echo"]))
+        print(line("ping round trip", c["ping"]) + f"  (p99 {ratio:.2f}x the echo's,")
+        print(
+            f"{'':24s}p50 {_ratio(c['ping']['p50_ms'], c['echo']['p50_ms']):.2f}x; "
+            f"target p99 <= 3x: {met(ratio <= 3.0)})"
+        )
+        print(
+            line("set_trajectory apply", c["apply"])
+            + f"  (target p99 < 1 ms: {met(c['apply']['p99_ms'] < 1.0)})"
+        )
+
+    report(c)
+    print("the command server beside a Python thread that never waits (the margin check")
+    print("compiling on a cold cache), engine on sim, no RT, in a process of its own:")
+    report(busy)
     loss = t["gap_rows"] + t["ring_dropped"]
     print(
         f"telemetry over {t['seconds']:.1f} s: {t['rows']} rows ({t['rows_per_s']:.0f}/s), "
