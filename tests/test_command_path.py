@@ -29,8 +29,9 @@ from rtctl.physics.reference import Trajectory
 from rtctl.protocol.codes import COLUMN_INDEX, INT_COLUMNS, PROTOCOL_VERSION
 from rtctl.protocol.telemetry import decode_batch, encode_batch
 from rtctl.rt.realtime import RealtimeConfig
-from rtctl.schema import replace
+from rtctl.schema import replace, to_dict
 from rtctl.service import server
+from rtctl.service.commands import status_dict
 from rtctl.service.server import CommandServer, TelemetryPublisher
 
 HOLD = Trajectory(kind="hold", offset_um=0.0)
@@ -277,3 +278,21 @@ def test_decimated_batches_hold_every_decimation_th_tick(tmp_path: Path, seq: np
         assert b"decimated" not in sent
     assert pub.published_rows == seq.size
     assert pub.last_seq == seq[-1]
+
+
+# --- the status map -----------------------------------------------------------------------
+
+
+def test_the_status_map_follows_a_replaced_trajectory_and_gains() -> None:
+    """status_dict keeps the records' dicts while the same objects are in use."""
+    engine = _engine()
+    first = status_dict(engine)
+    assert first["trajectory"] == to_dict(HOLD)
+    assert status_dict(engine)["trajectory"] == first["trajectory"]
+    step = Trajectory(kind="step", offset_um=0.0, target_um=5.0, ramp_s=0.01)
+    engine.trajectory = step  # what Engine.publish does once the loop has it
+    engine.cfg = replace(engine.cfg, {"controller": {"lambda_rad_s": 7000.0}})
+    later = status_dict(engine)
+    assert later["trajectory"] == to_dict(step)
+    assert later["gains"] == to_dict(engine.cfg.controller)
+    assert later["gains"] != first["gains"]

@@ -241,6 +241,32 @@ def _warning(st: EngineStatus, acts_in: str, what: str) -> str:
     )
 
 
+class _LastConverted:
+    """``convert(obj)`` of the last object given, while that same object is given again.
+
+    For the frozen records the status reply and the stats message (4 a second, from the
+    publisher) carry: the trajectory, the gains and the real-time set-up change only
+    when replaced by another object. What it returns is shared: packed, never changed.
+    Thread-safe: the (object, value) pair is one attribute, read and replaced whole."""
+
+    def __init__(self, convert: Callable[[Any], Any]) -> None:
+        self._convert = convert
+        self._last: tuple[Any, Any] = (None, None)
+
+    def __call__(self, obj: Any) -> Any:
+        last = self._last
+        if last[0] is obj and obj is not None:
+            return last[1]
+        value = self._convert(obj)
+        self._last = (obj, value)
+        return value
+
+
+_trajectory_dict = _LastConverted(to_dict)
+_gains_dict = _LastConverted(to_dict)
+_realtime_list = _LastConverted(lambda results: [asdict(r) for r in results])
+
+
 def status_dict(engine: Engine) -> dict[str, Any]:
     """The status reply and the stats message: what the operator needs at a glance."""
     st = engine.status()
@@ -251,9 +277,9 @@ def status_dict(engine: Engine) -> dict[str, Any]:
         "trip": _trip_dict(st),
         "param": {"seq": st.param_seq, "tick": st.param_tick},
         "stats": engine.stats().as_dict(),
-        "trajectory": to_dict(engine.trajectory),
-        "gains": to_dict(engine.cfg.controller),
-        "realtime": [asdict(r) for r in setup.results] if setup else [],
+        "trajectory": _trajectory_dict(engine.trajectory),
+        "gains": _gains_dict(engine.cfg.controller),
+        "realtime": _realtime_list(setup.results) if setup else [],
         "driver": engine.driver.backend,
         "driver_health": engine.driver.health(),
     }
