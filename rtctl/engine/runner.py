@@ -23,7 +23,7 @@ from rtctl.driver.base import Driver
 from rtctl.engine.engine import Engine, EngineStatus
 from rtctl.engine.loopstats import LoopStats
 from rtctl.kernels.layout import TEL_SEQ, TEL_SLOT, TEL_T, TEL_U, TEL_XD, TEL_Y
-from rtctl.physics.metrics import ErrorFigures, error_figures
+from rtctl.physics.metrics import ErrorFigures, error_figures, reference_earlier
 from rtctl.physics.reference import Trajectory
 from rtctl.rt.realtime import RealtimeConfig
 
@@ -146,7 +146,7 @@ def _tracking(
         return None
     t, xd = rows[:, TEL_T], rows[:, TEL_XD]
     if age_s > 0.0:
-        xd = np.interp(t - age_s, t, xd)
+        xd = reference_earlier(t, xd, age_s)
     try:
         return error_figures(t, rows[:, TEL_Y] - xd, traj, seconds)
     except ValueError:  # no steady state before the trip

@@ -23,6 +23,7 @@ __all__ = [
     "ErrorFigures",
     "Metrics",
     "error_figures",
+    "reference_earlier",
     "steady_window",
     "tracking_metrics",
 ]
@@ -121,6 +122,34 @@ def error_figures(
     return ErrorFigures(
         peak * scale, rms * scale, peak * 1e9, rms * 1e9, start, end, periods, int(err.size)
     )
+
+
+def reference_earlier(t_s: np.ndarray, xd: np.ndarray, age_s: float) -> np.ndarray:
+    """The reference ``age_s`` before each time of a record (``xd`` sampled at ``t_s``,
+    increasing), by cubic interpolation between the record's own samples: a sample that
+    old is compared with the reference of its measuring time. Linear interpolation would
+    not do at a fractional age: half a sample between the points of a 20 um sine at
+    2500 rad/s and 20 kHz it misses by 20 um x (2500 x 50 us / 2)^2 / 2 = 39 nm, more
+    than the tracking error it measures. Times before the record take its first value;
+    where two of the four points share a time (a sample served twice), linear it is."""
+    n = t_s.shape[0]
+    query = t_s - age_s
+    linear = np.interp(query, t_s, xd)
+    if age_s <= 0.0 or n < 4:
+        return linear
+    i = np.clip(np.searchsorted(t_s, query) - 2, 0, n - 4)  # points i .. i + 3 bracket it
+    ts = [t_s[i + k] for k in range(4)]
+    out = np.zeros(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(4):  # Lagrange's basis on the four points
+            w = np.ones(n)
+            for j in range(4):
+                if j != k:
+                    w *= (query - ts[j]) / (ts[k] - ts[j])
+            out += w * xd[i + k]
+    out = np.where(np.isfinite(out), out, linear)
+    out[query <= t_s[0]] = xd[0]
+    return out
 
 
 def _window(t_s: np.ndarray, start: float) -> slice | np.ndarray:
