@@ -3,7 +3,8 @@
     python bench/rig.py [--seconds 1.0] [--repeats 3] [--json]
 
 Every case runs the same compiled loop (paced, 20 kHz, no RT privileges asked beyond the
-timer slack), one after the other, ``repeats`` times; the figures are medians over the
+timer slack; on two CPUs or more pinned to the last, with the laser emulator's sender on
+the first), one after the other, ``repeats`` times; the figures are medians over the
 repeats. The trajectory is 20 um at 2500 rad/s unless the case names a Table 3 row.
 
 * ``sim d0`` / ``sim d1``: the simulated backend (no delay / one sample of delay): the
@@ -40,6 +41,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import os
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
@@ -66,7 +68,7 @@ from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.driver.base import Driver
 from rtctl.engine.runner import run_paced
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
-from rtctl.physics.metrics import TABLE3
+from rtctl.physics.metrics import TABLE3, reference_earlier
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
 from rtctl.rt.realtime import NO_REALTIME
@@ -76,6 +78,15 @@ LATENCY_CYCLES = 2  # the Ethernet sender's latency, measuring cycles
 # What the predictor compensates on Ethernet: the sender's latency, the half period a
 # value waits on average for the tick that reads it, and the transport.
 ETH_LATENCY_SAMPLES = LATENCY_CYCLES + 0.5
+# With two CPUs or more, every row's loop runs on the last CPU and the emulated laser's
+# sender on the first: on a rig the sensor is hardware of its own, and a spinning loop and
+# a SCHED_FIFO sender that share one CPU of a 2-core VM delay each other by whole slots.
+SENDER_CPU = 0 if (os.cpu_count() or 1) >= 2 else None
+LOOP_REALTIME = (
+    replace(NO_REALTIME, cpus=((os.cpu_count() or 1) - 1,))
+    if SENDER_CPU is not None
+    else NO_REALTIME
+)
 ETH_FAULT_TICKS = 40  # 2 ms: the emulator's sender is a thread on a shared 2-core VM
 HW_MARGIN_SAMPLES = 0.4  # the rig's default scan_margin_us (20 us) in sample periods
 # The PCI-1716's 16-bit code over the 0..10 V input, through the laser's 2 mm per 10 V:
@@ -163,6 +174,7 @@ class Bench:
             latency_cycles=LATENCY_CYCLES,
             source=Constant(),
             rt_priority=10,  # SCHED_FIFO where permitted: a sensor's timing, not a thread's
+            sender_cpu=SENDER_CPU,  # a sensor's own hardware: not the loop's CPU
         )
         with emulator as em:
             laser = {
@@ -192,7 +204,7 @@ def _period_rms_um(rows: np.ndarray, traj: Trajectory, age_s: float) -> float:
     ``age_s`` (the latency its predictor compensates) after the sample, as in
     rtctl.engine.runner's tracking figures."""
     t = rows[:, TEL_T]
-    xd_at_sample = np.interp(t - age_s, t, rows[:, TEL_XD]) if age_s > 0 else rows[:, TEL_XD]
+    xd_at_sample = reference_earlier(t, rows[:, TEL_XD], age_s)
     e_um = (rows[:, TEL_Y] - xd_at_sample) * 1e6
     period_s = 2 * np.pi / traj.freq_rad_s
     k = np.floor(t / period_s).astype(int)
@@ -207,7 +219,7 @@ def _run(case: Case, traj: Trajectory, seconds: float) -> dict[str, Any]:
         if not drv.is_open:
             drv.open()
         try:
-            report, rows = run_paced(cfg, drv, traj, seconds, NO_REALTIME)
+            report, rows = run_paced(cfg, drv, traj, seconds, LOOP_REALTIME)
             io = drv.io_stats() if isinstance(drv, RigDriver) else {}
         finally:
             drv.close()

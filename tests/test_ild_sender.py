@@ -17,6 +17,7 @@ import ctypes
 import errno
 import gc
 import math
+import os
 import select
 import socket
 import time
@@ -543,6 +544,33 @@ def test_sched_fifo_is_asked_for_and_reported(link: tuple[socket.socket, socket.
         _receive(client, 20)
         stats = s.stats()
     assert stats.sched_fifo in (1, -errno.EPERM), stats
+
+
+def _threads_on(cpus: str) -> int:
+    """How many of this process's threads may run on exactly ``cpus`` (a list like "1")."""
+    n = 0
+    for status in Path("/proc/self/task").glob("*/status"):
+        fields = dict(line.split(":\t", 1) for line in status.read_text().splitlines())
+        n += fields.get("Cpus_allowed_list", "").strip() == cpus
+    return n
+
+
+def test_the_sender_runs_on_the_cpu_asked_for(link: tuple[socket.socket, socket.socket]) -> None:
+    """cpu: the sender's thread, and only it, is pinned to that CPU (pinned 1); unasked,
+    it is left alone (pinned 0); a CPU the machine lacks is refused, naming the field."""
+    conn, client = link
+    cpu = (os.cpu_count() or 1) - 1
+    before = _threads_on(str(cpu))
+    t0 = time.monotonic_ns() + 1_000_000
+    with IldSender(conn.fileno(), LAYOUT, (t0, 0, RATE_HZ), first_k=0, cpu=cpu) as s:
+        _receive(client, 20)
+        assert s.stats().pinned == 1
+        assert _threads_on(str(cpu)) == before + 1
+    with IldSender(conn.fileno(), LAYOUT, (t0, 0, RATE_HZ), first_k=40) as s:
+        _receive(client, 20)
+        assert s.stats().pinned == 0
+    with pytest.raises(ConfigError, match=r"emulator\.cpu"):
+        IldSender(conn.fileno(), LAYOUT, (t0, 0, RATE_HZ), first_k=0, cpu=4096)
 
 
 def test_the_emulators_source_can_change_while_streaming() -> None:

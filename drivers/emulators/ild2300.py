@@ -90,11 +90,13 @@ class Ild2300Emulator(SensorClock):
         spin_us: float = 0.0,
         source: Source | None = None,
         rt_priority: int = 0,
+        sender_cpu: int | None = None,
     ) -> None:
         """``sender``: "python" (this module's thread, in bursts) or "c" (a C thread per
         connection: ``latency_cycles`` periods after each value's measuring instant,
         spinning ``spin_us`` before each instant, values from ``source``; default: the
-        middle of the range; ``rt_priority`` > 0: SCHED_FIFO if the process may)."""
+        middle of the range; ``rt_priority`` > 0: SCHED_FIFO if the process may;
+        ``sender_cpu``: the one CPU it runs on, as a sensor's own hardware would)."""
         super().__init__(  # any rate here; MEASRATE offers the sensor's
             measrate_hz=measrate_hz,
             measuring_range_mm=measuring_range_mm,
@@ -119,6 +121,7 @@ class Ild2300Emulator(SensorClock):
         self._latency_cycles = latency_cycles
         self._spin_us = spin_us
         self._rt_priority = rt_priority
+        self._sender_cpu = sender_cpu
         self._source: Source = source or Constant(0.0, zero_m=measuring_range_mm * 1e-3 / 2)
         self._sender: IldSender | None = None  # the C sender of the current connection
         self._sender_final: SenderStats | None = None  # the last one's, once closed
@@ -378,6 +381,7 @@ class Ild2300Emulator(SensorClock):
                 serial=self._serial,
                 error=(raw, left),
                 rt_priority=self._rt_priority,
+                cpu=self._sender_cpu,
             )
             self._sender = sender
         try:

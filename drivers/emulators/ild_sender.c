@@ -90,7 +90,7 @@ struct ild_sender_config {
 	uint32_t error_raw;   /* initial error injection */
 	int32_t error_left;
 	int32_t rt_priority;  /* > 0: try SCHED_FIFO at this priority (needs the privilege) */
-	int32_t reserved;
+	int32_t cpu;          /* >= 0: pin the thread to this CPU (a sensor has its own clock) */
 };
 
 /* Mirrored by ild_sender.py (_Stats). */
@@ -109,7 +109,7 @@ struct ild_sender_stats {
 	int64_t snapshot_failures;
 	int64_t error_left;
 	int32_t sched_fifo;     /* 1: SCHED_FIFO took; 0: not asked; -errno: refused */
-	int32_t reserved;
+	int32_t pinned;         /* 1: the CPU affinity took; 0: not asked; -errno: refused */
 };
 
 struct ild_sender {
@@ -249,6 +249,15 @@ static void *run(void *arg)
 		int err = pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp);
 		pthread_mutex_lock(&s->lock);
 		s->st.sched_fifo = err == 0 ? 1 : -err;
+		pthread_mutex_unlock(&s->lock);
+	}
+	if (s->cfg.cpu >= 0) {
+		cpu_set_t cpus;
+		CPU_ZERO(&cpus);
+		CPU_SET(s->cfg.cpu, &cpus);
+		int err = pthread_setaffinity_np(pthread_self(), sizeof cpus, &cpus);
+		pthread_mutex_lock(&s->lock);
+		s->st.pinned = err == 0 ? 1 : -err;
 		pthread_mutex_unlock(&s->lock);
 	}
 	int64_t j = s->cfg.first_k; /* the next instant: measure j, send j - L */

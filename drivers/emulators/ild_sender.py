@@ -131,7 +131,7 @@ class _Config(ctypes.Structure):
         ("error_raw", ctypes.c_uint32),
         ("error_left", ctypes.c_int32),
         ("rt_priority", ctypes.c_int32),
-        ("reserved", ctypes.c_int32),
+        ("cpu", ctypes.c_int32),
     )
 
 
@@ -151,7 +151,7 @@ class _Stats(ctypes.Structure):
         ("snapshot_failures", ctypes.c_int64),
         ("error_left", ctypes.c_int64),
         ("sched_fifo", ctypes.c_int32),
-        ("reserved", ctypes.c_int32),
+        ("pinned", ctypes.c_int32),
     )
 
 
@@ -176,6 +176,7 @@ class SenderStats:
     snapshot_failures: int
     errors_left: int
     sched_fifo: int  # 1: the thread runs SCHED_FIFO; 0: not asked; -errno: refused
+    pinned: int  # 1: the thread runs on the CPU asked for; 0: not asked; -errno: refused
 
 
 # -- the library -----------------------------------------------------------------------
@@ -278,6 +279,7 @@ def _config(
     source: Source | None = None,
     error: tuple[int, int] = (0, 0),
     rt_priority: int = 0,
+    cpu: int | None = None,
 ) -> _Config:
     n_words, distance_word, counter_word = _layout_words(layout)
     t0_ns, k0, rate_hz = anchor
@@ -291,6 +293,8 @@ def _config(
         raise ConfigError("emulator.spin_us", f"must be >= 0, got {spin_ns / 1e3!r}")
     if not 0 <= rt_priority <= 99:
         raise ConfigError("emulator.rt_priority", f"0..99, got {rt_priority!r}")
+    if cpu is not None and not 0 <= cpu < (os.cpu_count() or 1):
+        raise ConfigError("emulator.cpu", f"0..{(os.cpu_count() or 1) - 1}, got {cpu!r}")
     src = source or Constant()
     c = _Config(
         fd=fd,
@@ -311,6 +315,7 @@ def _config(
         error_raw=error[0] & 0xFFFFFFFF,
         error_left=max(0, error[1]),
         rt_priority=rt_priority,
+        cpu=-1 if cpu is None else cpu,
     )
     if isinstance(src, Constant):
         c.source, c.constant_m = _SRC_CONSTANT, src.x_m
@@ -351,7 +356,9 @@ class IldSender(Closeable):
     Value k is measured at ``t0_ns + (k - k0) / rate_hz`` (``anchor``, as
     :meth:`SensorClock.anchor` gives it) and sent ``latency_cycles`` periods later; the
     first is ``first_k``. ``rt_priority`` > 0 asks for SCHED_FIFO (where the process may:
-    :attr:`SenderStats.sched_fifo` says whether it took). The thread ends by itself at the
+    :attr:`SenderStats.sched_fifo` says whether it took); ``cpu`` pins it to one CPU, as
+    a sensor's own hardware would not share the loop's (:attr:`SenderStats.pinned`). The
+    thread ends by itself at the
     first failed send (the peer gone, or its buffer full: :attr:`SenderStats.send_failures`);
     :meth:`close` stops and joins it. The fd is not closed here.
     """
@@ -371,6 +378,7 @@ class IldSender(Closeable):
         serial: int = 0,
         error: tuple[int, int] = (0, 0),
         rt_priority: int = 0,
+        cpu: int | None = None,
         library: Path | None = None,
     ) -> None:
         self.layout = layout
@@ -391,6 +399,7 @@ class IldSender(Closeable):
             source=source,
             error=error,
             rt_priority=rt_priority,
+            cpu=cpu,
         )
         self._lock = threading.Lock()
         self._anchor = anchor
@@ -420,6 +429,7 @@ class IldSender(Closeable):
             snapshot_failures=int(raw.snapshot_failures),
             errors_left=int(raw.error_left),
             sched_fifo=int(raw.sched_fifo),
+            pinned=int(raw.pinned),
         )
 
     def stats(self) -> SenderStats:
