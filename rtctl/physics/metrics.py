@@ -134,7 +134,7 @@ def reference_earlier(t_s: np.ndarray, xd: np.ndarray, age_s: float) -> np.ndarr
     where two of the four points share a time (a sample served twice), linear it is."""
     n = t_s.shape[0]
     query = t_s - age_s
-    linear = np.interp(query, t_s, xd)
+    linear: np.ndarray = np.interp(query, t_s, xd)
     if age_s <= 0.0 or n < 4:
         return linear
     i = np.clip(np.searchsorted(t_s, query) - 2, 0, n - 4)  # points i .. i + 3 bracket it
