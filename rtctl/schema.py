@@ -13,6 +13,7 @@ messages and the check itself can never disagree.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import typing
 from collections.abc import Mapping
@@ -303,6 +304,13 @@ def check_field(cls: type, name: str, value: Any, path: str | None = None) -> An
 
 
 def _hints(cls: type) -> dict[str, Any]:
+    """A class's resolved annotations, once per class (shared: read only). Resolving them
+    is most of what building a small record costs: 0.35-0.5 ms of each set_* command."""
+    return _class_hints(cls)
+
+
+@functools.cache
+def _class_hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
