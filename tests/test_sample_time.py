@@ -24,6 +24,7 @@ from rtctl.engine.runner import run_paced
 from rtctl.kernels import layout
 from rtctl.kernels.clock import now_ns
 from rtctl.kernels.jit import kernel
+from rtctl.physics.metrics import reference_earlier
 from rtctl.physics.reference import Trajectory
 from rtctl.schema import replace
 
@@ -122,3 +123,87 @@ def test_slots_start_at_the_drivers_sample_phase(phase_ns: int) -> None:
     offset_ns = (wake_ns - phase_ns) % period_ns
     offset_ns = np.minimum(offset_ns, period_ns - offset_ns)
     assert np.median(offset_ns) < 5_000, np.median(offset_ns)
+
+
+STALE_PERIOD_NS = 50_000  # the default loop rate's period: the stale sensor's clock
+
+
+@kernel
+def stale_read(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int, int]:
+    """The simulated read of a sensor whose value is the plant's sensor latency old, with
+    its true measuring time. Slots start on whole periods (phase 0), so the loop's start
+    is the earliest ``now`` rounded down to a period, less ``slot`` periods, over the run
+    (a late tick only raises that figure; a slot count that did not rise is a new run:
+    the engine's compile run reads too). The integer state ends with that start and the
+    last slot; the float state with the age (samples)."""
+    y, status, _ = sim_read_position(fs, is_, slot)
+    n = is_.shape[0]
+    start_ns = now_ns() // STALE_PERIOD_NS * STALE_PERIOD_NS - slot * STALE_PERIOD_NS
+    if is_[n - 2] < 0 or slot <= is_[n - 1] or start_ns < is_[n - 2]:
+        is_[n - 2] = start_ns
+    is_[n - 1] = slot
+    age_ns = round(fs[fs.shape[0] - 1] * STALE_PERIOD_NS)
+    return y, status, is_[n - 2] + slot * STALE_PERIOD_NS - age_ns
+
+
+class StaleSim(SimDriver):
+    """The sim backend behind a sensor ``age_samples`` old that says when it measured."""
+
+    backend = "sim"
+
+    def __init__(self, cfg: RtctlConfig, age_samples: float) -> None:
+        plant = replace(cfg.model, {"sensor": {"latency_samples": age_samples}})
+        super().__init__(cfg, plant=plant)
+        self.age_samples = age_samples
+
+    def open(self) -> None:
+        super().open()
+        self.fstate = np.concatenate([self.fstate, [self.age_samples]])
+        self.istate = np.concatenate([self.istate, np.full(2, -1, dtype=np.int64)])
+
+    def kernels(self) -> tuple[Any, Any]:
+        return stale_read, sim_write_voltage
+
+    def sample_phase_ns(self, period_ns: int) -> int | None:
+        return 0
+
+
+def _period_rms_nm(rows: np.ndarray, age_s: float) -> float:
+    """The median over whole periods (after the first 0.1 s) of the RMS error between each
+    sample and the reference at its measuring time (TEL_XD is the reference ``age_s``
+    later). A median over periods: one stall of this shared VM spoils a period, not the
+    figure."""
+    t = rows[:, layout.TEL_T]
+    e_nm = (rows[:, layout.TEL_Y] - reference_earlier(t, rows[:, layout.TEL_XD], age_s)) * 1e9
+    period = np.floor(t * SINE.freq_rad_s / (2 * math.pi)).astype(int)
+    first = int(0.1 * SINE.freq_rad_s / (2 * math.pi)) + 1
+    whole = [period == k for k in range(first, period.max())]
+    rms = [np.sqrt(np.mean(e_nm[m] ** 2)) for m in whole if np.count_nonzero(m) > 10]
+    return float(np.median(rms))
+
+
+@pytest.mark.parametrize("age_samples", [2.0, 3.0])
+def test_the_predictor_takes_each_samples_measured_age(age_samples: float) -> None:
+    """The model declares 2.5 samples of latency (a stream's 2 cycles plus half a period
+    of waiting, on average); the sensor's values are 2 or 3 periods old by the phase of
+    its frames against the slots. The predictor's horizon is each sample's own age: the
+    per-period error is then that of the sim backend told the latency exactly. Before,
+    the declared 2.5 was compensated whatever the age: half a period off (measured here
+    52 nm at age 2 and 32 nm at age 3, against 6 nm for the exactly-told sim)."""
+    dt = _cfg().loop.dt_s
+    told = replace(_cfg(), {"model": {"sensor": {"latency_samples": age_samples}}})
+    with SimDriver(told) as exact:
+        report, rows = run_paced(told, exact, SINE, 0.5, NO_RT)
+    assert report.status.trip_reason == "none"
+    exact_nm = _period_rms_nm(rows, age_samples * dt)
+
+    cfg = replace(_cfg(), {"model": {"sensor": {"latency_samples": 2.5}}})
+    with StaleSim(cfg, age_samples) as drv:
+        report, rows = run_paced(cfg, drv, SINE, 0.5, NO_RT)
+    assert report.status.trip_reason == "none"
+    # the sample's age at its slot, as measured: the sensor's own
+    sample_t = rows[:, layout.TEL_T] - 2.5 * dt
+    age = rows[:, layout.TEL_SLOT] - sample_t / dt
+    assert np.median(age) == pytest.approx(age_samples, abs=0.01)
+    stale_nm = _period_rms_nm(rows, 2.5 * dt)
+    assert stale_nm < 1.15 * exact_nm, (stale_nm, exact_nm)

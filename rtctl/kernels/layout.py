@@ -93,7 +93,12 @@ O_RB_ZFH = O_RB_ZH + O_RB_RING_N  # the reference shaping's higher-mode tip, new
 O_RB_YH = O_RB_ZFH + O_RB_RING_N  # the corrected samples, newest first, m
 O_HIST = O_RB_YH + O_RB_RING_N  # the outputs issued by the last O_HIST_N ticks, newest
 O_HIST_N = 12  # first, V; covers the longest compensated latency (3 + 8 samples) plus one
-O_SIZE = O_HIST + O_HIST_N
+# The age the predictor compensates for this tick's sample, samples: the paced loop sets
+# it from the sample's measured time (a driver on its own sample clock) and O_AGE_SET to
+# 1; with O_AGE_SET 0 (zeroed arrays, the sim backend) the model's C_LATENCY is used.
+O_AGE = O_HIST + O_HIST_N
+O_AGE_SET = O_AGE + 1
+O_SIZE = O_AGE_SET + 1
 
 # Reference: a header, up to R_MAX_COMPONENTS sine components, then a periodic waveform
 # table (samples and the periodic cubic spline's second derivatives). References come in

@@ -62,6 +62,9 @@ from rtctl.kernels.layout import (
     LV_XD,
     LV_Y,
     MODE_OFF,
+    O_AGE,
+    O_AGE_SET,
+    O_HIST_N,
     ST_TICKS,
     ST_WRITE_FAILS,
     TM_FROZEN_TICKS,
@@ -87,6 +90,7 @@ from rtctl.kernels.loopsteps import (
     trip,
 )
 from rtctl.kernels.rawmem import borrow
+from rtctl.kernels.reference import reference_at
 from rtctl.kernels.shm import slot_try_read
 from rtctl.kernels.tick import push_output
 
@@ -235,10 +239,21 @@ def paced_loop(
             cc = freeze_gains(gains)
         y, status, sample_ns = read_position(fstate, istate, slot)
         # The sample's time in the loop's seconds: the slot's start, unless the driver
-        # says when it was measured (rtctl.driver.base); then that, plus the latency the
-        # predictor compensates (C_LATENCY: it takes the sample as that much older than
-        # the tick's time).
-        t_s = t if sample_ns < 0 else (sample_ns - start) * 1e-9 + cc[C_LATENCY] * dt
+        # says when it was measured (rtctl.driver.base). Then, when the model declares a
+        # latency to compensate (C_LATENCY > 0), the predictor's horizon is the sample's
+        # own age at the slot's start (O_AGE): a stream's value is 2 or 3 periods old by
+        # the phase of its frames against the slots, not the declared 2.5.
+        sample_t = t
+        t_s = t
+        obs[O_AGE_SET] = 0.0
+        if sample_ns >= 0:
+            sample_t = (sample_ns - start) * 1e-9
+            t_s = sample_t
+            if cc[C_LATENCY] > 0.0:
+                age = min(max((t - sample_t) / dt, 0.0), O_HIST_N - 3.0 - cc[C_DELAY])
+                obs[O_AGE] = age
+                obs[O_AGE_SET] = 1.0
+                t_s = sample_t + age * dt
         sensor_run, reason, value, limit, unit = check_sample(
             y, status, sensor_run, stats, sensor_ticks, pos_limit
         )
@@ -249,9 +264,9 @@ def paced_loop(
             slots = slot - last_sample_slot if last_sample_slot >= 0 else 1
             elapsed = slots * dt
             if sample_ns >= 0 and last_sample_slot >= 0:
-                elapsed = t_s - last_sample_t
+                elapsed = sample_t - last_sample_t  # the samples' own spacing
             last_sample_slot = slot
-            last_sample_t = t_s
+            last_sample_t = sample_t
             u, s, xd, v_hat, flags, reason, value, limit, unit = run_control(
                 t_s,
                 dt,
@@ -275,6 +290,13 @@ def paced_loop(
                 gains,
                 model,
             )
+            if obs[O_AGE_SET] != 0.0:
+                # Telemetry keeps its rule (TEL_T: the sample's time plus the declared
+                # latency, TEL_XD the reference then), which the tracking figures
+                # (rtctl.engine.runner) undo to compare each sample with its reference.
+                t_s = sample_t + cc[C_LATENCY] * dt
+                if math.isfinite(xd):
+                    xd = reference_at(t_s, refs)[0]
         if not tripped and reason != TRIP_NONE:
             tripped = True
             trip(ctl, live, ev_rows, ev_ctrl, reason, tick, value, limit, unit)

@@ -60,6 +60,8 @@ from rtctl.kernels.layout import (
     M_MU,
     M_MU1,
     M_WN2,
+    O_AGE,
+    O_AGE_SET,
     O_HIST,
     O_HIST_N,
     O_RB,
@@ -151,13 +153,20 @@ def _issued(obs: np.ndarray, age: int) -> float:
 
 
 @inline_kernel
+def sample_age(obs: np.ndarray, c: Params) -> float:
+    """The sample's age the predictor compensates, samples: the one the paced loop measured
+    for this tick (O_AGE, from a driver's sample time), else the model's C_LATENCY."""
+    return obs[O_AGE] if obs[O_AGE_SET] != 0.0 else c[C_LATENCY]
+
+
+@inline_kernel
 def _predicted_state(
     dt: float, y: float, obs: np.ndarray, c: Params, m: Params
 ) -> tuple[float, float, float]:
     """The latency predictor: the observer on a sample L samples old (``dt`` after the
     previous one), then the model over the L + D sample periods to when this tick's output
     starts acting. Returns (x, v) predicted then and the velocity estimate at the sample."""
-    latency = c[C_LATENCY]
+    latency = sample_age(obs, c)
     delay = int(c[C_DELAY])
     n = int(latency)
     f = latency - n
@@ -458,7 +467,7 @@ def real_beam_tick(
         return 0.0, math.nan, reference_at(t, refs)[0], math.nan, F_BAD_SAMPLE
     period = c[C_DT]
     delay = int(c[C_DELAY])
-    latency = c[C_LATENCY]
+    latency = sample_age(obs, c)
     n = int(latency)
     f = latency - n
     g = int(c[C_GDELAY])

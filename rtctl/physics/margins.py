@@ -127,7 +127,7 @@ def _state_indices(c: np.ndarray) -> list[int]:
     coast's records (never read by a tick on time), not the real-beam design's identified
     stiffness (a parameter estimate adapting over 10 ms, frozen like the beam's own
     coefficients), and none of that design's slots when the tick does not use them."""
-    skip = {layout.O_READY, layout.O_PEAK, layout.O_COAST_MISS}
+    skip = {layout.O_READY, layout.O_PEAK, layout.O_COAST_MISS, layout.O_AGE, layout.O_AGE_SET}
     skip |= {layout.O_RB_KHAT, layout.O_RB_READY, layout.O_RB_TICKS}
     if c[layout.C_DESIGN] == 0.0:
         skip.update(range(layout.O_RB, layout.O_HIST))
