@@ -99,6 +99,7 @@ __all__ = [
     "PS_REPEATED",
     "PS_REPEAT_RUN",
     "PS_RESYNCS",
+    "PS_RX_STAMPS",
     "PS_SEARCHING",
     "PS_SEEN_BPF",
     "PS_SEQ",
@@ -113,6 +114,7 @@ __all__ = [
     "FrameLayout",
     "SensorReader",
     "StreamReader",
+    "enable_receive_stamps",
     "encode_packet",
     "error_name",
     "parse_state",
@@ -210,7 +212,16 @@ PS_DRIFT_PPM = 41  # how fast the on-time estimate may rise (config; clock toler
 # frames whose counter did not advance (the sensor repeating itself)
 PS_REPEATED = 42  # total: counter equal to the last, or a re-sent packet's (see above)
 PS_REPEAT_RUN = 43  # repeats since the last advancing frame (0: the newest frame is new)
-PS_SIZE = 44
+# arrival times: the kernel's receive timestamp of the bytes (SO_TIMESTAMPNS, set by
+# enable_receive_stamps), not when the reader got round to them: a loop that reads once a
+# tick would date a frame up to a period late, a different amount each run by the phase
+# of its slots against the frames (measured 18-33 us late on the emulated rig)
+PS_RX_STAMPS = 44  # receives dated by the kernel's timestamp (the rest: the clock after)
+PS_MSG = 45  # scratch for recvmsg: struct msghdr (7 words)
+PS_IOV = 52  # struct iovec (2 words)
+PS_CMSG = 54  # the control buffer (8 words)
+PS_TS = 62  # a struct timespec (2 words), CLOCK_REALTIME
+PS_SIZE = 64
 
 CONN_OK, CONN_EOF, CONN_ERROR = 0, 1, 2
 LOG_COUNTER, LOG_VALUE_NM, LOG_ERROR, LOG_ARRIVAL_NS = 0, 1, 2, 3
@@ -603,9 +614,57 @@ def stream_feed(buf: np.ndarray, ps: np.ndarray, n_new: int, now_ns: int, log: n
 
 
 # --- compiled socket reader -----------------------------------------------------------
-# ssize_t recv(int fd, void *buf, size_t len, int flags)
-_recv = function("recv", ctypes.c_int64, ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_int)
+# ssize_t recvmsg(int fd, struct msghdr *msg, int flags)
+_recvmsg = function("recvmsg", ctypes.c_int64, ctypes.c_int, ctypes.c_int64, ctypes.c_int)
+# int clock_gettime(clockid_t clk, struct timespec *ts)
+_clock_gettime = function("clock_gettime", ctypes.c_int, ctypes.c_int, ctypes.c_int64)
 _MSG_DONTWAIT = socket.MSG_DONTWAIT
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # = SCM_TIMESTAMPNS (Linux)
+# the first control message's level and type words, as one little-endian int64
+_CMSG_STAMP = socket.SOL_SOCKET | (_SO_TIMESTAMPNS << 32)
+_CMSG_BYTES = 8 * (PS_TS - PS_CMSG)
+_CLOCK_REALTIME = 0
+_NS = 1_000_000_000
+
+
+def enable_receive_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to date each received segment (SO_TIMESTAMPNS); False where it
+    refuses (the reader then dates bytes when it reads them)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+@io_kernel
+def _receive(fd: int, ps: np.ndarray, addr: int, free: int) -> tuple[int, int]:
+    """recv(2) through recvmsg(2): (bytes or -1, CLOCK_MONOTONIC ns at which the kernel
+    received the newest of them, or -1 without a timestamp). The kernel's stamp is on
+    CLOCK_REALTIME; it is moved to CLOCK_MONOTONIC by the clocks' offset read now."""
+    base = np.int64(ps.ctypes.data)
+    ps[PS_MSG] = 0  # msg_name
+    ps[PS_MSG + 1] = 0  # msg_namelen
+    ps[PS_MSG + 2] = base + 8 * PS_IOV  # msg_iov
+    ps[PS_MSG + 3] = 1  # msg_iovlen
+    ps[PS_MSG + 4] = base + 8 * PS_CMSG  # msg_control
+    ps[PS_MSG + 5] = _CMSG_BYTES  # msg_controllen (the kernel writes back what it used)
+    ps[PS_MSG + 6] = 0  # msg_flags
+    ps[PS_IOV] = addr
+    ps[PS_IOV + 1] = free
+    ps[PS_CMSG + 1] = 0
+    n = _recvmsg(fd, base + 8 * PS_MSG, _MSG_DONTWAIT)
+    if n <= 0 or ps[PS_MSG + 5] < 32 or ps[PS_CMSG + 1] != _CMSG_STAMP:
+        return n, -1
+    rx_real_ns = ps[PS_CMSG + 2] * _NS + ps[PS_CMSG + 3]
+    before = _clock_ns()
+    _clock_gettime(_CLOCK_REALTIME, base + 8 * PS_TS)
+    after = _clock_ns()
+    real_ns = ps[PS_TS] * _NS + ps[PS_TS + 1]
+    ps[PS_RX_STAMPS] += 1
+    return n, rx_real_ns - real_ns + (before + after) // 2
+
+
 _EAGAIN, _EWOULDBLOCK, _EINTR = errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR
 
 
@@ -627,8 +686,9 @@ def read_failed(state: np.ndarray, conn_index: int, errno_index: int) -> bool:
 def stream_poll(fd: int, buf: np.ndarray, ps: np.ndarray, now_ns: int, log: np.ndarray) -> int:
     """Receive what the socket holds (non-blocking) and parse it; the frames decoded.
 
-    ``now_ns`` stamps the bytes' arrival; prefer -1, which reads CLOCK_MONOTONIC after
-    each recv: a stamp taken before the call is too early whenever the thread is
+    ``now_ns`` stamps the bytes' arrival; prefer -1: the kernel's receive timestamp where
+    the socket has them (:func:`enable_receive_stamps`), else CLOCK_MONOTONIC read after
+    each recv. A stamp taken before the call is too early whenever the thread is
     preempted before its recv (hundreds of us on a VM), and one early stamp makes the
     frames after it look late until PS_DRIFT_PPM lets the estimate catch up.
     ``buf`` must be C-contiguous.
@@ -648,10 +708,12 @@ def stream_poll(fd: int, buf: np.ndarray, ps: np.ndarray, now_ns: int, log: np.n
     for _ in range(ps[PS_POLL_MAX_CALLS]):
         fill = ps[PS_FILL]
         free = cap - fill
-        n = _recv(fd, addr + fill, free, _MSG_DONTWAIT)
+        n, rx_ns = _receive(fd, ps, addr + fill, free)
         ps[PS_RECV_CALLS] += 1
         if n > 0:
-            stamp = _clock_ns() if now_ns < 0 else now_ns
+            stamp = now_ns
+            if now_ns < 0:
+                stamp = rx_ns if rx_ns >= 0 else _clock_ns()
             decoded += stream_feed(buf, ps, n, stamp, log)
             received += n
             if n < free:
@@ -738,6 +800,7 @@ class StreamReader(SensorReader):
                 hint=_CONNECT_HINT,
             ) from exc
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        enable_receive_stamps(sock)
         sock.setblocking(False)
         self._sock: socket.socket | None = sock
 

@@ -70,6 +70,7 @@ from drivers.ild_stream import (
     PS_RESYNCS,
     PS_SIZE,
     FrameLayout,
+    enable_receive_stamps,
     parse_state,
     stream_poll,
 )
@@ -549,6 +550,7 @@ class RigDriver(Driver):
             ) from None
         self._sock = sock
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        enable_receive_stamps(sock)  # frames dated at arrival, not at the tick's read
         sock.setblocking(False)
         ps = parse_state(self._layout(), 1e3 * laser.measrate_khz, _STREAM_BUFFER_BYTES)
         self._place_parser(ps, sock.fileno())  # fresh counters for this connection

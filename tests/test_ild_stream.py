@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import os
+import select
 import socket
 import time
 from collections.abc import Iterator, Sequence
@@ -33,12 +34,14 @@ from drivers.ild_stream import (
     PS_FILL,
     PS_LAST_COUNTER,
     PS_NEW,
+    PS_RX_STAMPS,
     PS_VALUE_ERROR,
     PS_VALUE_LATE_NS,
     PS_VALUE_NM,
     PS_VALUE_NS,
     FrameLayout,
     StreamReader,
+    enable_receive_stamps,
     encode_packet,
     error_name,
     parse_state,
@@ -403,6 +406,40 @@ def test_poll_stamps_arrival_itself_when_asked(pair: tuple[socket.socket, socket
     before = time.monotonic_ns()
     assert stream_poll(a.fileno(), p.buf, p.ps, -1, p.log) == 1
     assert before <= p.ps[PS_VALUE_NS] <= time.monotonic_ns()
+
+
+@pytest.fixture
+def tcp_pair() -> Iterator[tuple[socket.socket, socket.socket]]:
+    """(the reader's end, the sender's end) of a loopback TCP connection, the reader's
+    asking for the kernel's receive timestamps."""
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        b = socket.create_connection(server.getsockname())
+        a, _ = server.accept()
+    with a, b:
+        b.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        assert enable_receive_stamps(a)
+        a.setblocking(False)
+        yield a, b
+
+
+def test_poll_dates_bytes_when_the_kernel_received_them(
+    tcp_pair: tuple[socket.socket, socket.socket],
+) -> None:
+    """A frame read 5 ms after it came is dated when it came (the kernel's receive
+    timestamp), not when the reader got to it: a loop reading once a tick dated frames
+    up to a period late. Failed before (dated at the read: >= 5 ms after sending)."""
+    a, b = tcp_pair
+    p = Parser(CNT)
+    sent = time.monotonic_ns()
+    b.sendall(packets(CNT, 0, 1))
+    select.select([a], [], [], 2.0)  # arrived
+    read_at = sent + 5_000_000
+    while time.monotonic_ns() < read_at:  # the reader is busy elsewhere for 5 ms
+        pass
+    assert stream_poll(a.fileno(), p.buf, p.ps, -1, p.log) == 1
+    arrival = int(p.ps[PS_VALUE_NS])
+    assert sent <= arrival + 50_000 and arrival - sent < 1_000_000, (arrival - sent) / 1e3
+    assert p.ps[PS_RX_STAMPS] == 1
 
 
 def test_reset_connection_keeps_counts_and_reanchors_timing() -> None:
