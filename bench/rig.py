@@ -28,7 +28,12 @@ repeats. The trajectory is 20 um at 2500 rad/s unless the case names a Table 3 r
   Ethernet stream sent by its C sender (one frame per value, ``LATENCY_CYCLES`` measuring
   cycles after the value was measured, the beam read through the comedi emulator's
   snapshot), closed loop with the latency predictor, at each of the paper's five Table 3
-  trajectories; ``table3_peak_pct`` is the paper's row.
+  trajectories; ``table3_peak_pct`` is the paper's row. The host dates each value from
+  when its frame was read (the sensor's on-time clock + the configured latency), which
+  is later than the value's true measuring instant by the sender's and the loopback's
+  delay and the wait for the loop's read; the emulator knows the true instant, so these
+  rows also give ``true_time_bias_us`` and the error at the true times
+  (``true_peak_pct``, ``true_rms_pct``, ``true_period_rms_um``): what the beam did.
 
 Columns: RMS and peak error over the steady-state window (% of the amplitude), the median
 of the per-period RMS error (a VM stall spoils a few periods, not the median), missed
@@ -41,6 +46,7 @@ from __future__ import annotations
 
 import ctypes
 import json
+import math
 import os
 import sys
 import tempfile
@@ -61,14 +67,15 @@ from drivers.comedi import load_library
 from drivers.emulators.comedi_build import build_comedi_emulator, plant_settings, write_device_file
 from drivers.emulators.ild2300 import Ild2300Emulator
 from drivers.emulators.ild_sender import Constant, Snapshot
+from drivers.ild_stream import PS_CLOCK_NS, PS_FRAME_NS, PS_LAST_COUNTER, PS_SEQ
 from drivers.rig import RigDriver
-from drivers.rig_kernels import I_DEV
+from drivers.rig_kernels import I_DEV, I_LATENCY_NS, I_PS_OFF
 from drivers.sim import SimDriver, SimDriverConfig
 from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.driver.base import Driver
 from rtctl.engine.runner import run_paced
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
-from rtctl.physics.metrics import TABLE3, reference_earlier
+from rtctl.physics.metrics import TABLE3, error_figures, reference_earlier
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
 from rtctl.rt.realtime import NO_REALTIME
@@ -127,6 +134,7 @@ class Bench:
         self.lib.lib.rtctl_emu_get.restype = ctypes.c_double
         plant = plant_settings(modal_model(RtctlConfig().model).kernel_array())
         self.plant = {**plant, **LASER}
+        self.emulator: Ild2300Emulator | None = None
 
     def _device(self, name: str, board: str, **settings: Any) -> Path:
         return write_device_file(self.tmp / name, board, **self.plant, **settings)
@@ -177,6 +185,7 @@ class Bench:
             sender_cpu=SENDER_CPU,  # a sensor's own hardware: not the loop's CPU
         )
         with emulator as em:
+            self.emulator = em
             laser = {
                 "source": "ethernet",
                 "host": "127.0.0.1",
@@ -196,6 +205,21 @@ class Bench:
             finally:
                 em.set_source(Constant())  # returns once the sender no longer calls it
                 drv.close()
+                self.emulator = None
+
+    def true_time_bias_ns(self, drv: Driver) -> float:
+        """On the Ethernet laser: how much later than its true measuring instant the host
+        dates the newest value (its on-time clock + seq x period - the configured latency,
+        against the emulator's measuring instant of that counter). The host cannot see it
+        (no common clock with a real sensor); the emulator can, so the figures below are
+        also given at the true times: what the beam did. NaN for any other case."""
+        if self.emulator is None or not isinstance(drv, RigDriver):
+            return math.nan  # the emulator is there only inside ethernet()
+        ps_off = int(drv.istate[I_PS_OFF])
+        ps = drv.istate[ps_off:]
+        k = int(ps[PS_LAST_COUNTER]) - self.emulator.counter_start
+        host_ns = ps[PS_CLOCK_NS] + ps[PS_SEQ] * ps[PS_FRAME_NS] - drv.istate[I_LATENCY_NS]
+        return float(host_ns - self.emulator.due_ns(k))
 
 
 def _period_rms_um(rows: np.ndarray, traj: Trajectory, age_s: float) -> float:
@@ -214,22 +238,43 @@ def _period_rms_um(rows: np.ndarray, traj: Trajectory, age_s: float) -> float:
     return float(np.nanmedian(rms)) if rms else float("nan")
 
 
-def _run(case: Case, traj: Trajectory, seconds: float) -> dict[str, Any]:
+def _true_figures(
+    rows: np.ndarray, traj: Trajectory, seconds: float, age_s: float, bias_ns: float
+) -> dict[str, float]:
+    """Peak, RMS and per-period error of each sample against the reference at its true
+    measuring instant (the host's date less ``bias_ns``): what the beam did."""
+    if not math.isfinite(bias_ns):
+        return {"true_peak_pct": math.nan, "true_rms_pct": math.nan, "true_period_rms_um": math.nan}
+    true_age_s = age_s + bias_ns * 1e-9
+    t = rows[:, TEL_T]
+    err = error_figures(
+        t, rows[:, TEL_Y] - reference_earlier(t, rows[:, TEL_XD], true_age_s), traj, seconds
+    )
+    return {
+        "true_peak_pct": err.peak_pct,
+        "true_rms_pct": err.rms_pct,
+        "true_period_rms_um": _period_rms_um(rows, traj, true_age_s),
+    }
+
+
+def _run(b: Bench, case: Case, traj: Trajectory, seconds: float) -> dict[str, Any]:
     with case() as (cfg, drv):
         if not drv.is_open:
             drv.open()
         try:
             report, rows = run_paced(cfg, drv, traj, seconds, LOOP_REALTIME)
             io = drv.io_stats() if isinstance(drv, RigDriver) else {}
+            bias_ns = b.true_time_bias_ns(drv)
         finally:
             drv.close()
     track = report.tracking
+    age_s = cfg.model.sensor.total_latency_samples * cfg.loop.dt_s
     return {
         "rms_pct": track.rms_pct if track else float("nan"),
         "peak_pct": track.peak_pct if track else float("nan"),
-        "period_rms_um": _period_rms_um(
-            rows, traj, cfg.model.sensor.total_latency_samples * cfg.loop.dt_s
-        ),
+        "period_rms_um": _period_rms_um(rows, traj, age_s),
+        "true_time_bias_us": bias_ns / 1e3,
+        **_true_figures(rows, traj, seconds, age_s, bias_ns),
         "missed": float(report.stats.missed),
         "late_p50_us": float(np.percentile(rows[:, TEL_LATE_NS], 50) / 1e3),
         "io_mean_us": float(io.get("io_mean_us", 0.0)),
@@ -280,7 +325,11 @@ def _targets(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
         "ethernet_table3_no_trip_peak_at_or_below_paper": {
             "met": all(
                 not r["trips"] and r["peak_pct"] <= r["table3_peak_pct"] for r in eth.values()
-            )
+            ),
+            # the same at the true measuring instants (the host dates values late)
+            "met_at_true_times": all(
+                not r["trips"] and r["true_peak_pct"] <= r["table3_peak_pct"] for r in eth.values()
+            ),
         },
     }
 
@@ -288,11 +337,12 @@ def _targets(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
 def main() -> int:
     args = bench_args(__doc__, seconds=1.0, repeats=3)
     with tempfile.TemporaryDirectory() as tmp:
-        cases = _cases(Bench(Path(tmp)))
+        bench = Bench(Path(tmp))
+        cases = _cases(bench)
         runs: dict[str, list[dict[str, Any]]] = {name: [] for name in cases}
         for _ in range(args.repeats):
             for name, (case, traj) in cases.items():
-                runs[name].append(_run(case, traj, args.seconds))
+                runs[name].append(_run(bench, case, traj, args.seconds))
     table: dict[str, dict[str, Any]] = {
         name: {k: float(np.median([r[k] for r in rs])) for k in rs[0] if k != "trip"}
         for name, rs in runs.items()
@@ -311,7 +361,12 @@ def main() -> int:
     head = f"{'case':20s} {'rms %':>7s} {'peak %':>7s} {'per-period um':>14s} {'missed':>7s}"
     print(head + f" {'late p50 us':>12s} {'age us':>7s} {'io mean us':>11s} {'io max us':>10s}")
     for name, r in table.items():
-        paper = f"  (paper {r['table3_peak_pct']:g} %)" if "table3_peak_pct" in r else ""
+        paper = ""
+        if "table3_peak_pct" in r:
+            paper = (
+                f"  (paper {r['table3_peak_pct']:g} %; at true times peak "
+                f"{r['true_peak_pct']:.2f} %, dated {r['true_time_bias_us']:.1f} us late)"
+            )
         print(
             f"{name:20s} {r['rms_pct']:7.2f} {r['peak_pct']:7.2f} {r['period_rms_um']:14.3f} "
             f"{r['missed']:7.0f} {r['late_p50_us']:12.1f} {r['sample_age_mean_us']:7.1f} "
@@ -320,7 +375,11 @@ def main() -> int:
             + (f"  tripped: {', '.join(r['trips'])}" if r["trips"] else "")
         )
     for name, t in targets.items():
-        detail = ", ".join(f"{k} {v:.3g}" for k, v in t.items() if k != "met")
+        detail = ", ".join(
+            f"{k} {v:.3g}" if not isinstance(v, bool) else f"{k} {v}"
+            for k, v in t.items()
+            if k != "met"
+        )
         print(
             f"target {name}: {'met' if t['met'] else 'NOT met'}"
             + (f" ({detail})" if detail else "")
