@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 USERS = {
     "rtctl.kernels.clock": ("_c_clock_gettime", "_c_clock_nanosleep"),
     "rtctl.rt.realtime": ("_mlockall", "_prctl"),
-    "drivers.ild_stream": ("_recv",),
+    "drivers.ild_stream": ("_recvmsg", "_clock_gettime"),
     "drivers.ild_rs422": ("_read",),
 }
 
