@@ -207,3 +207,61 @@ def test_the_predictor_takes_each_samples_measured_age(age_samples: float) -> No
     assert np.median(age) == pytest.approx(age_samples, abs=0.01)
     stale_nm = _period_rms_nm(rows, 2.5 * dt)
     assert stale_nm < 1.15 * exact_nm, (stale_nm, exact_nm)
+
+
+HOLD_EVERY = 400  # slots: a stall of the sensor's stream every 20 ms ...
+HOLD_TICKS = 6  # ... for 6 periods, then it catches up (the newest value is on time)
+
+
+@kernel
+def holding_read(fs: np.ndarray, is_: np.ndarray, slot: int) -> tuple[float, int, int]:
+    """The simulated read of a sensor on its own clock (sample time: the slot's start)
+    that holds its last value (DS_HELD, with that value's time) for HOLD_TICKS slots of
+    every HOLD_EVERY: an Ethernet stream that stalled. The integer state ends with the
+    last value's time, the loop's start and the last slot (as :func:`stale_read`); the
+    float state with the last value."""
+    y, status, _ = sim_read_position(fs, is_, slot)  # the beam moves on meanwhile
+    n = is_.shape[0]
+    start_ns = now_ns() // STALE_PERIOD_NS * STALE_PERIOD_NS - slot * STALE_PERIOD_NS
+    if is_[n - 2] < 0 or slot <= is_[n - 1] or start_ns < is_[n - 2]:
+        is_[n - 2] = start_ns
+    is_[n - 1] = slot
+    if slot > HOLD_EVERY and slot % HOLD_EVERY < HOLD_TICKS:
+        return fs[fs.shape[0] - 1], layout.DS_HELD, is_[n - 3]
+    fs[fs.shape[0] - 1] = y
+    is_[n - 3] = is_[n - 2] + slot * STALE_PERIOD_NS
+    return y, status, is_[n - 3]
+
+
+class HoldingSim(SimDriver):
+    """The sim backend behind a sensor stream that stalls now and then."""
+
+    backend = "sim"
+
+    def open(self) -> None:
+        super().open()
+        self.fstate = np.concatenate([self.fstate, [0.0]])
+        self.istate = np.concatenate([self.istate, np.full(3, -1, dtype=np.int64)])
+
+    def kernels(self) -> tuple[Any, Any]:
+        return holding_read, sim_write_voltage
+
+    def sample_phase_ns(self, period_ns: int) -> int | None:
+        return 0
+
+
+def test_a_sample_after_a_held_run_is_judged_over_its_own_spacing() -> None:
+    """95 um at 2500 rad/s (0.24 m/s at the crossings) over a stream that holds for 6
+    periods every 20 ms: the beam moves up to 71 um in such a hold. The innovation check
+    predicts the sample after it over the 6 periods since the last new one, so the loop
+    runs through 25 holds without a trip. Before, it predicted one period's motion:
+    tripped on innovation (32 um against the 20 um limit, as measured on the emulated
+    rig's Ethernet stream)."""
+    cfg = replace(_cfg(), {"loop": {"sensor_fault_ticks": 40}})
+    traj = Trajectory(amplitude_um=95.0, freq_rad_s=2500.0)
+    with HoldingSim(cfg) as drv:
+        report, rows = run_paced(cfg, drv, traj, 0.5, NO_RT)
+    status = (rows[:, layout.TEL_FLAGS].astype(np.int64) >> layout.FW_STATUS_SHIFT) & 0xFF
+    held = np.count_nonzero(status == layout.DS_HELD)
+    assert held >= 20 * HOLD_TICKS, held
+    assert report.status.trip_reason == "none", report.status

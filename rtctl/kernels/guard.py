@@ -37,6 +37,9 @@ from rtctl.kernels.layout import M_B, M_MU, M_WN2, Params
 from rtctl.kernels.plant import rk4_step
 
 __all__ = [
+    "G_PRED_U",
+    "G_PRED_V",
+    "G_PRED_Y",
     "G_SIZE",
     "G_TRUST",
     "frozen_check",
@@ -46,6 +49,7 @@ __all__ = [
     "miss_density",
     "observer_age",
     "predict_next",
+    "predict_over",
     "trust_after",
 ]
 
@@ -60,7 +64,15 @@ G_DENSITY = 6  # missed-slot density, 0..1
 G_OBS_TICKS = 7  # good samples since the observer (re)started
 G_V_MEAN = 8  # the observer's velocity, averaged over ~1/V_MEAN_GAIN samples, m/s
 G_PRED = 9  # the position the last tick predicted for this sample, m
-G_SIZE = 10
+# The last new sample, its velocity estimate and the voltage acting after it: a sample
+# that comes more than a period after it (a sensor that held its value for some ticks,
+# then caught up) is judged against the model's prediction over that spacing, not one
+# period's. Judged against one period's, a stream that stalled for 6 periods at 95 um,
+# 2500 rad/s read as a 32 um innovation: a trip on a sensor that had done nothing wrong.
+G_PRED_Y = 10  # m
+G_PRED_V = 11  # m/s
+G_PRED_U = 12  # V
+G_SIZE = 13
 # A coarse ADC's code step kicks the velocity estimate for a sample or two (h x one code:
 # 5 mm/s at 0.49 um); a still run starts exactly there. Averaged over 8 samples the kick
 # is a quarter as large, a real velocity is kept (the run's start is judged with it).
@@ -155,6 +167,21 @@ def predict_next(y: float, v_hat: float, volts: float, dt: float, m: Params) -> 
     excursion the limit is checked on now, and the next sample's innovation reference."""
     x_next, _ = rk4_step(y, v_hat, volts, dt, m)
     return x_next
+
+
+@inline_kernel
+def predict_over(
+    y: float, v_hat: float, volts: float, spacing: float, dt: float, m: Params
+) -> float:
+    """:func:`predict_next` over ``spacing`` seconds, in steps of at most ``dt`` (up to
+    64 of them; RK4 is accurate to well under 1 % at one period's step)."""
+    n = min(64, max(1, int(spacing / dt - 1e-9) + 1))
+    h = spacing / n
+    x = y
+    v = v_hat
+    for _ in range(n):
+        x, v = rk4_step(x, v, volts, h, m)
+    return x
 
 
 @inline_kernel

@@ -24,12 +24,16 @@ import numpy as np
 from rtctl.kernels.atomics import store_release
 from rtctl.kernels.guard import (
     G_PRED,
+    G_PRED_U,
+    G_PRED_V,
+    G_PRED_Y,
     frozen_check,
     frozen_reset,
     guard_reset,
     miss_density,
     observer_age,
     predict_next,
+    predict_over,
     trust_after,
 )
 from rtctl.kernels.jit import inline_kernel, kernel
@@ -303,6 +307,7 @@ def _guards(
     jitter_s: float,
     trust: float,
     dt: float,
+    spacing: float,
     lim: np.ndarray,
     frozen_ticks: int,
     m: Params,
@@ -313,7 +318,8 @@ def _guards(
     acted up to this sample, ``volts_next``: the one that acts until the next;
     ``coast_peak``/``coast_miss``: the largest |x| of its coast when ``slots`` > 1 were
     skipped over, and how far from the sample the coast ended; ``jitter_s``: this tick's
-    and the previous one's lateness within their slots, added."""
+    and the previous one's lateness within their slots, added; ``spacing``: the seconds
+    since the previous new sample."""
     pos_limit = lim[LP_POSITION_LIMIT_M]
     # The sample is judged against the observer's estimate only once that is one (not
     # its start's assumption of 0 velocity), and only when the sample is new.
@@ -329,7 +335,10 @@ def _guards(
     if slots == 1 and trust >= 1.0 and settled and not held and innov_limit > 0.0:
         # A card that samples when the tick wakes took these two samples up to their
         # ticks' lateness off their slots: the beam moved |v| x that meanwhile.
-        r = abs(y - g[G_PRED]) - abs(v_prev) * jitter_s
+        pred = g[G_PRED]
+        if spacing > 1.5 * dt:  # the sensor held for some ticks: its own spacing
+            pred = predict_over(g[G_PRED_Y], g[G_PRED_V], g[G_PRED_U], spacing, dt, m)
+        r = abs(y - pred) - abs(v_prev) * jitter_s
         r_nm = int(r * 1e9)
         if r_nm > st[ST_MAX_INNOVATION_NM]:
             st[ST_MAX_INNOVATION_NM] = r_nm
@@ -343,6 +352,10 @@ def _guards(
             return TRIP_FROZEN, motion, lim[LP_FROZEN_MOTION_M], TU_M
     x_next = predict_next(y, v_hat, volts_next, dt, m)
     g[G_PRED] = x_next  # the next sample's innovation: one model step per tick, not two
+    if not held:
+        g[G_PRED_Y] = y
+        g[G_PRED_V] = v_hat
+        g[G_PRED_U] = volts_next
     excursion = max(abs(y), abs(x_next))
     if excursion > pos_limit:
         return TRIP_PREDICTED, excursion, pos_limit, TU_M
@@ -563,6 +576,7 @@ def run_control(
         jitter_s,
         trust,
         dt,
+        elapsed,
         lim,
         frozen_ticks,
         mm,
