@@ -53,3 +53,15 @@ def test_the_reference_earlier_falls_back_where_times_repeat() -> None:
     assert np.all(np.isfinite(out))
     exact = np.sin(2500.0 * (t - 0.5 * DT_S))
     assert np.max(np.abs(out - exact)[60:]) < 2e-5  # linear: 2e-3 of the amplitude
+
+
+def test_ticks_without_a_used_sample_are_left_out() -> None:
+    """A stale sample's tick has no reference (NaN) in telemetry: the figures are over the
+    samples the loop used. Failed before: one such row in the window made them NaN (as
+    tests/test_rig_ethernet_loop.py saw on a clean clone)."""
+    rows = _exact_rows(2.5)
+    rows[5000:5003, layout.TEL_XD] = np.nan
+    figures = _tracking(rows, SINE, 0.3, 0, 2.5 * DT_S)
+    assert figures is not None
+    assert figures.peak_nm < 1.0, figures
+    assert figures.samples >= 1900, figures

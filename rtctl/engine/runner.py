@@ -142,6 +142,9 @@ def _tracking(
     if trip_tick > 0:
         rows = rows[rows[:, TEL_SEQ] < trip_tick]
         seconds = float(rows[-1, TEL_T]) if rows.shape[0] else 0.0
+    # A tick whose sample the loop did not use (a stale or missing one: the sensor fault
+    # counters have it) has neither; left in, one such row made every figure NaN.
+    rows = rows[np.isfinite(rows[:, TEL_Y]) & np.isfinite(rows[:, TEL_XD])]
     if rows.shape[0] == 0:
         return None
     t, xd = rows[:, TEL_T], rows[:, TEL_XD]
