@@ -75,7 +75,7 @@ from rtctl.config import NO_TIMING_TRIPS, RtctlConfig, load_config
 from rtctl.driver.base import Driver
 from rtctl.engine.runner import run_paced
 from rtctl.kernels.layout import TEL_LATE_NS, TEL_T, TEL_XD, TEL_Y
-from rtctl.physics.metrics import TABLE3, error_figures, reference_earlier
+from rtctl.physics.metrics import TABLE3, error_figures, period_rms_m, reference_earlier
 from rtctl.physics.model import modal_model
 from rtctl.physics.reference import Trajectory
 from rtctl.rt.realtime import NO_REALTIME
@@ -228,14 +228,8 @@ def _period_rms_um(rows: np.ndarray, traj: Trajectory, age_s: float) -> float:
     ``age_s`` (the latency its predictor compensates) after the sample, as in
     rtctl.engine.runner's tracking figures."""
     t = rows[:, TEL_T]
-    xd_at_sample = reference_earlier(t, rows[:, TEL_XD], age_s)
-    e_um = (rows[:, TEL_Y] - xd_at_sample) * 1e6
-    period_s = 2 * np.pi / traj.freq_rad_s
-    k = np.floor(t / period_s).astype(int)
-    first = int(0.1 / period_s) + 1  # whole periods after the ramp and the transient
-    full = [k == p for p in range(first, k.max()) if np.count_nonzero(k == p) > 10]
-    rms = [np.sqrt(np.mean(e_um[m] ** 2)) for m in full]
-    return float(np.nanmedian(rms)) if rms else float("nan")
+    e_m = rows[:, TEL_Y] - reference_earlier(t, rows[:, TEL_XD], age_s)
+    return period_rms_m(t, e_m, traj.freq_rad_s) * 1e6
 
 
 def _true_figures(

@@ -24,7 +24,7 @@ from rtctl.engine.runner import run_paced
 from rtctl.kernels import layout
 from rtctl.kernels.clock import now_ns
 from rtctl.kernels.jit import kernel
-from rtctl.physics.metrics import reference_earlier
+from rtctl.physics.metrics import period_rms_m, reference_earlier
 from rtctl.physics.reference import Trajectory
 from rtctl.schema import replace
 
@@ -174,12 +174,8 @@ def _period_rms_nm(rows: np.ndarray, age_s: float) -> float:
     later). A median over periods: one stall of this shared VM spoils a period, not the
     figure."""
     t = rows[:, layout.TEL_T]
-    e_nm = (rows[:, layout.TEL_Y] - reference_earlier(t, rows[:, layout.TEL_XD], age_s)) * 1e9
-    period = np.floor(t * SINE.freq_rad_s / (2 * math.pi)).astype(int)
-    first = int(0.1 * SINE.freq_rad_s / (2 * math.pi)) + 1
-    whole = [period == k for k in range(first, period.max())]
-    rms = [np.sqrt(np.mean(e_nm[m] ** 2)) for m in whole if np.count_nonzero(m) > 10]
-    return float(np.median(rms))
+    e_m = rows[:, layout.TEL_Y] - reference_earlier(t, rows[:, layout.TEL_XD], age_s)
+    return period_rms_m(t, e_m, SINE.freq_rad_s) * 1e9
 
 
 @pytest.mark.parametrize("age_samples", [2.0, 3.0])

@@ -23,6 +23,7 @@ __all__ = [
     "ErrorFigures",
     "Metrics",
     "error_figures",
+    "period_rms_m",
     "reference_earlier",
     "steady_window",
     "tracking_metrics",
@@ -150,6 +151,20 @@ def reference_earlier(t_s: np.ndarray, xd: np.ndarray, age_s: float) -> np.ndarr
     out = np.where(np.isfinite(out), out, linear)
     out[query <= t_s[0]] = xd[0]
     return out
+
+
+def period_rms_m(
+    t_s: np.ndarray, error_m: np.ndarray, freq_rad_s: float, settle_s: float = 0.1
+) -> float:
+    """The median over the whole periods after ``settle_s`` (the ramp and the transient)
+    of the RMS error in each: one stall of a shared machine spoils a period, not the
+    figure. Periods with 10 samples or fewer are left out; NaN when none is left."""
+    period_s = 2 * math.pi / freq_rad_s
+    k = np.floor(t_s / period_s).astype(int)
+    first = int(settle_s / period_s) + 1
+    whole = [k == p for p in range(first, k.max()) if np.count_nonzero(k == p) > 10]
+    rms = [np.sqrt(np.mean(error_m[m] ** 2)) for m in whole]
+    return float(np.nanmedian(rms)) if rms else math.nan
 
 
 def _window(t_s: np.ndarray, start: float) -> slice | np.ndarray:
